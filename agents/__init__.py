@@ -1,0 +1,1 @@
+"""Agents: SB3 training and evaluation on uncertainty observations, baselines."""

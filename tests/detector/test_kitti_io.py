@@ -1,0 +1,194 @@
+"""KITTI layout I/O: exact round trips, real KITTI text, atomic writes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from detector import kitti_io
+from detector.frames import Calibration, Frame, FrameMeta, ObjectLabels
+
+# KITTI object benchmark, training/calib/000000.txt (P2, R0_rect, Tr_velo_to_cam).
+KITTI_000000_CALIB = """P0: 7.070493000000e+02 0.000000000000e+00 6.040814000000e+02 0.000000000000e+00 0.000000000000e+00 7.070493000000e+02 1.805066000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00
+P1: 7.070493000000e+02 0.000000000000e+00 6.040814000000e+02 -3.797842000000e+02 0.000000000000e+00 7.070493000000e+02 1.805066000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00
+P2: 7.070493000000e+02 0.000000000000e+00 6.040814000000e+02 4.575831000000e+01 0.000000000000e+00 7.070493000000e+02 1.805066000000e+02 -3.454157000000e-01 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 4.981016000000e-03
+P3: 7.070493000000e+02 0.000000000000e+00 6.040814000000e+02 -3.341081000000e+02 0.000000000000e+00 7.070493000000e+02 1.805066000000e+02 2.330660000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 3.201153000000e-03
+R0_rect: 9.999128000000e-01 1.009263000000e-02 -8.511932000000e-03 -1.012729000000e-02 9.999406000000e-01 -4.037671000000e-03 8.470675000000e-03 4.123522000000e-03 9.999556000000e-01
+Tr_velo_to_cam: 6.927964000000e-03 -9.999722000000e-01 -2.757829000000e-03 -2.457729000000e-02 -1.162982000000e-03 2.749836000000e-03 -9.999955000000e-01 -6.127237000000e-02 9.999753000000e-01 6.931141000000e-03 -1.143899000000e-03 -3.321029000000e-01
+Tr_imu_to_velo: 9.999976000000e-01 7.553071000000e-04 -2.035826000000e-03 -8.086759000000e-01 -7.854027000000e-04 9.998898000000e-01 -1.482298000000e-02 3.195559000000e-01 2.024406000000e-03 1.482454000000e-02 9.998881000000e-01 -7.997231000000e-01
+"""
+
+KITTI_000000_LABEL = (
+    "Pedestrian 0.00 0 -0.20 712.40 143.00 810.73 307.92 1.89 0.48 1.20 1.84 1.47 8.41 0.01\n"
+)
+
+
+def _labels(n: int, rng: np.random.Generator, with_score: bool = False) -> ObjectLabels:
+    return ObjectLabels(
+        type=np.array(["Car"] * n),
+        truncated=rng.uniform(0, 1, n),
+        occluded=rng.integers(0, 4, n),
+        alpha=rng.uniform(-np.pi, np.pi, n),
+        bbox=rng.uniform(0, 400, (n, 4)),
+        dimensions=rng.uniform(1, 5, (n, 3)),
+        location=rng.normal(0, 20, (n, 3)),
+        rotation_y=rng.uniform(-np.pi, np.pi, n),
+        score=rng.uniform(0, 1, n) if with_score else None,
+    )
+
+
+def test_reads_real_kitti_calibration(tmp_path):
+    path = tmp_path / "000000.txt"
+    path.write_text(KITTI_000000_CALIB)
+    calib = kitti_io.read_calib(path)
+    assert calib.P2[0, 0] == pytest.approx(707.0493)
+    assert calib.R0_rect.shape == (3, 3)
+    # A point 10 m ahead of the LiDAR lies ~9.67 m ahead of camera 0 (the LiDAR
+    # sits 0.27 m behind and 0.08 m above it in KITTI's rig).
+    rect = calib.lidar_to_rect(np.array([[10.0, 0.0, 0.0]]))
+    assert rect[0, 2] == pytest.approx(9.668, abs=0.01)
+    back = calib.rect_to_lidar(rect)
+    np.testing.assert_allclose(back, [[10.0, 0.0, 0.0]], atol=1e-9)
+    # Straight ahead projects next to the principal point of camera 2.
+    uv, depth = calib.rect_to_image(np.array([[0.0, 0.0, 50.0]]))
+    assert uv[0, 0] == pytest.approx((604.0814 * 50 + 45.75831) / (50 + 0.004981016))
+    assert depth[0] == 50.0
+
+
+def test_points_behind_the_camera_do_not_project(tmp_path):
+    path = tmp_path / "c.txt"
+    path.write_text(KITTI_000000_CALIB)
+    uv, _ = kitti_io.read_calib(path).rect_to_image(np.array([[0.0, 0.0, -5.0]]))
+    assert np.isnan(uv).all()
+
+
+def test_calibration_round_trip_is_exact(tmp_path):
+    src = tmp_path / "a.txt"
+    src.write_text(KITTI_000000_CALIB)
+    calib = kitti_io.read_calib(src)
+    kitti_io.write_calib(tmp_path / "b.txt", calib)
+    again = kitti_io.read_calib(tmp_path / "b.txt")
+    for key in ("P0", "P1", "P2", "P3", "R0_rect", "Tr_velo_to_cam", "Tr_imu_to_velo"):
+        np.testing.assert_array_equal(getattr(again, key), getattr(calib, key))
+
+
+def test_calibration_missing_matrix_names_it(tmp_path):
+    path = tmp_path / "c.txt"
+    path.write_text("P2: " + " ".join(["1"] * 12) + "\n")
+    with pytest.raises(ValueError, match="R0_rect"):
+        kitti_io.read_calib(path)
+
+
+def test_reads_real_kitti_label_line(tmp_path):
+    path = tmp_path / "000000.txt"
+    path.write_text(KITTI_000000_LABEL)
+    labels = kitti_io.read_labels(path)
+    assert len(labels) == 1 and labels.type[0] == "Pedestrian" and labels.score is None
+    np.testing.assert_allclose(labels.boxes[0], [1.89, 0.48, 1.20, 1.84, 1.47, 8.41, 0.01])
+    np.testing.assert_allclose(labels.bbox[0], [712.40, 143.00, 810.73, 307.92])
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(0, 6), seed=st.integers(0, 2**31 - 1), with_score=st.booleans())
+def test_label_round_trip_is_exact(tmp_path_factory, n, seed, with_score):
+    labels = _labels(n, np.random.default_rng(seed), with_score)
+    path = tmp_path_factory.mktemp("labels") / "x.txt"
+    kitti_io.write_labels(path, labels)
+    again = kitti_io.read_labels(path)
+    assert len(again) == n
+    np.testing.assert_array_equal(again.boxes, labels.boxes)
+    np.testing.assert_array_equal(again.bbox, labels.bbox)
+    np.testing.assert_array_equal(again.alpha, labels.alpha)
+    np.testing.assert_array_equal(again.truncated, labels.truncated)
+    np.testing.assert_array_equal(again.occluded, labels.occluded)
+    if with_score:
+        np.testing.assert_array_equal(again.score, labels.score)
+    else:
+        assert again.score is None
+
+
+def test_mixed_field_counts_are_rejected(tmp_path):
+    path = tmp_path / "x.txt"
+    path.write_text(KITTI_000000_LABEL + KITTI_000000_LABEL.strip() + " 0.5\n")
+    with pytest.raises(ValueError, match="fields"):
+        kitti_io.read_labels(path)
+
+
+def test_empty_label_file_gives_no_objects(tmp_path):
+    path = tmp_path / "x.txt"
+    kitti_io.write_labels(path, ObjectLabels.empty())
+    assert path.read_text() == ""
+    assert len(kitti_io.read_labels(path)) == 0
+
+
+def test_frame_round_trip_through_dataset(tmp_path):
+    rng = np.random.default_rng(0)
+    calib_path = tmp_path / "c.txt"
+    calib_path.write_text(KITTI_000000_CALIB)
+    frame = Frame(
+        frame_id=kitti_io.format_frame_id(7),
+        image=rng.integers(0, 256, (16, 40, 3), dtype=np.uint8),
+        points=rng.normal(0, 10, (100, 4)).astype(np.float32),
+        calib=kitti_io.read_calib(calib_path),
+        labels=_labels(3, rng),
+        meta=FrameMeta(
+            weather="fog", severity=0.5, seed=3, image_scale=16 / 375, lidar_hits=(1, 2, 3)
+        ),
+    )
+    root = tmp_path / "set"
+    kitti_io.write_frame(root, frame)
+    kitti_io.write_split(root, "test", [frame.frame_id])
+    dataset = kitti_io.KittiDataset(root)
+    assert dataset.ids("test") == ["000007"] == dataset.ids()
+    again = dataset.frame("000007")
+    np.testing.assert_array_equal(again.image, frame.image)
+    np.testing.assert_array_equal(again.points, frame.points)
+    np.testing.assert_array_equal(again.calib.P2, frame.calib.P2)
+    assert again.labels is not None and frame.labels is not None
+    np.testing.assert_array_equal(again.labels.boxes, frame.labels.boxes)
+    assert again.meta == frame.meta
+
+
+def test_dataset_rejects_a_folder_without_kitti_layout(tmp_path):
+    with pytest.raises(FileNotFoundError, match="training"):
+        kitti_io.KittiDataset(tmp_path)
+
+
+def test_bounds_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    corners = rng.normal(size=(4, 8, 3))
+    bounds = kitti_io.PredictionBounds(
+        corners=corners,
+        lower=corners - 1,
+        upper=corners + 1,
+        nmi=rng.uniform(size=4),
+        mau=np.full(4, 2.0),
+    )
+    kitti_io.write_bounds(tmp_path / "b.npz", bounds)
+    again = kitti_io.read_bounds(tmp_path / "b.npz")
+    for key in ("corners", "lower", "upper", "nmi", "mau"):
+        np.testing.assert_array_equal(getattr(again, key), getattr(bounds, key))
+
+
+def test_failed_write_keeps_the_previous_file(tmp_path):
+    path = tmp_path / "pts.bin"
+    kitti_io.write_velodyne(path, np.ones((3, 4), np.float32))
+    with pytest.raises(ValueError):
+        kitti_io.write_velodyne(path, np.ones((3, 5), np.float32))
+    np.testing.assert_array_equal(kitti_io.read_velodyne(path), np.ones((3, 4), np.float32))
+    assert [p.name for p in tmp_path.iterdir()] == ["pts.bin"]  # no temp files left
+
+
+def test_meta_rejects_unknown_keys(tmp_path):
+    path = tmp_path / "m.json"
+    path.write_text('{"weather": "fog", "sevrity": 0.2}')
+    with pytest.raises(ValueError, match="sevrity"):
+        kitti_io.read_meta(path)
+
+
+def test_frame_ids_are_six_digits():
+    assert kitti_io.format_frame_id(12) == "000012"
+    with pytest.raises(ValueError):
+        kitti_io.format_frame_id(-1)
