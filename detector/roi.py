@@ -1,0 +1,137 @@
+"""Per-proposal inputs of the two branches: image crops and frustum point sets.
+
+For each 2D proposal the camera branch gets the RoI crop resized to a fixed
+size, and the LiDAR branch the points whose projection falls inside the box.
+Following Frustum PointNets (Qi et al. 2018), the frustum is rotated about the
+camera's y axis so that the ray through the box centre becomes the +z axis;
+the regression then works in a frame where every object looks "straight
+ahead", and :func:`frustum_to_camera` maps results back.
+
+Frames: points arrive in the LiDAR frame (x fwd, y left, z up) and leave in
+the rotated rectified camera frame (x right, y down, z along the frustum ray).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from detector.frames import Calibration
+
+
+def crop_rois(image: torch.Tensor, boxes: torch.Tensor, size: int) -> torch.Tensor:
+    """Bilinear crops of (K, 4) pixel boxes ``l, t, r, b`` from one (3, H, W) image.
+
+    Returns (K, 3, size, size). Pixel edges are at integer coordinates, so a
+    box ``(0, 0, W, H)`` samples the whole image.
+    """
+    _, height, width = image.shape
+    k = boxes.shape[0]
+    if k == 0:
+        return image.new_zeros((0, 3, size, size))
+    steps = (torch.arange(size, dtype=image.dtype, device=image.device) + 0.5) / size  # (S,)
+    left, top, right, bottom = boxes.to(image.dtype).unbind(dim=1)  # (K,) each
+    xs = left[:, None] + (right - left)[:, None] * steps  # (K, S) pixel coordinates
+    ys = top[:, None] + (bottom - top)[:, None] * steps
+    grid_x = (2.0 * xs / width - 1.0)[:, None, :].expand(k, size, size)
+    grid_y = (2.0 * ys / height - 1.0)[:, :, None].expand(k, size, size)
+    grid = torch.stack([grid_x, grid_y], dim=-1)  # (K, S, S, 2)
+    batch = image.unsqueeze(0).expand(k, -1, -1, -1)
+    return F.grid_sample(batch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+class FrustumPoints(NamedTuple):
+    """Fixed-size point sets, one per proposal.
+
+    ``points`` (K, P, 4): x, y, z relative to ``centroid`` in the rotated
+    camera frame (metres) and intensity; ``mask`` (K, P) True for real points;
+    ``centroid`` (K, 3) the mean of the frustum's points in the rotated frame
+    (the box-centre anchor; on the ray at ``default_depth_m`` when the frustum
+    is empty); ``angle`` (K,) the frustum rotation (radians about camera y);
+    ``count`` (K,) points in the frustum before sampling.
+    """
+
+    points: np.ndarray
+    mask: np.ndarray
+    centroid: np.ndarray
+    angle: np.ndarray
+    count: np.ndarray
+
+
+def frustum_angle(boxes: np.ndarray, calib: Calibration) -> np.ndarray:
+    """(K,) angle ``atan2(x, z)`` of the camera ray through each box centre."""
+    u = 0.5 * (boxes[:, 0] + boxes[:, 2])
+    p2 = calib.P2
+    # Direction of the ray through pixel u on the image's horizontal line.
+    return np.arctan2(u - p2[0, 2], p2[0, 0])
+
+
+def rotation_y(angle: np.ndarray) -> np.ndarray:
+    """(K,) angles -> (K, 3, 3) rotations about the camera's y axis (KITTI's ry sense)."""
+    c, s = np.cos(angle), np.sin(angle)
+    zero, one = np.zeros_like(angle), np.ones_like(angle)
+    return np.stack(
+        [np.stack([c, zero, s], -1), np.stack([zero, one, zero], -1), np.stack([-s, zero, c], -1)],
+        axis=-2,
+    )
+
+
+def frustum_points(
+    points: np.ndarray,
+    calib: Calibration,
+    boxes: np.ndarray,
+    num_points: int,
+    rng: np.random.Generator | None = None,
+    default_depth_m: float = 20.0,
+    max_depth_m: float = 80.0,
+) -> FrustumPoints:
+    """Gather, rotate, centre and sample the points of every proposal's frustum.
+
+    ``points`` (N, 4) LiDAR frame; ``boxes`` (K, 4) pixels. With ``rng`` the
+    sample is random (training); without, evenly spaced in the frustum's
+    depth order, so inference is deterministic.
+    """
+    k = len(boxes)
+    out_points = np.zeros((k, num_points, 4), np.float32)
+    mask = np.zeros((k, num_points), bool)
+    centroid = np.zeros((k, 3))
+    count = np.zeros(k, np.int64)
+    angle = frustum_angle(boxes, calib) if k else np.zeros(0)
+    if k == 0:
+        return FrustumPoints(out_points, mask, centroid, angle, count)
+    rect = calib.lidar_to_rect(points[:, :3])  # (N, 3)
+    uv, depth = calib.rect_to_image(rect)
+    valid = (depth > 0.1) & (depth < max_depth_m)
+    # (K, N) membership; K and N are small enough (K <= ~50, N <= ~30k) for a dense mask.
+    inside = (
+        valid[None]
+        & (uv[None, :, 0] >= boxes[:, 0, None])
+        & (uv[None, :, 0] <= boxes[:, 2, None])
+        & (uv[None, :, 1] >= boxes[:, 1, None])
+        & (uv[None, :, 1] <= boxes[:, 3, None])
+    )
+    rotations = rotation_y(-angle)  # (K, 3, 3): the frustum ray -> +z
+    for i in range(k):
+        index = np.flatnonzero(inside[i])
+        count[i] = len(index)
+        if len(index) == 0:
+            centroid[i] = (0.0, 0.0, default_depth_m)
+            continue
+        local = rect[index] @ rotations[i].T  # (n, 3)
+        if len(index) > num_points:
+            if rng is not None:
+                pick = rng.choice(len(index), num_points, replace=False)
+            else:
+                pick = np.argsort(local[:, 2], kind="stable")[
+                    np.linspace(0, len(index) - 1, num_points).round().astype(np.int64)
+                ]
+            index, local = index[pick], local[pick]
+        n = len(index)
+        centroid[i] = local.mean(axis=0)
+        out_points[i, :n, :3] = local - centroid[i]
+        out_points[i, :n, 3] = points[index, 3]
+        mask[i, :n] = True
+    return FrustumPoints(out_points, mask, centroid, angle, count)
