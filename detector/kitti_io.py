@@ -74,7 +74,7 @@ def meta_path(root: str | Path, frame_id: str) -> Path:
     return frame_paths(root, frame_id).meta
 
 
-def _atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> None:
+def _atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> None:
     """Write through a temporary file in the same folder, then rename over ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

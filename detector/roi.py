@@ -51,14 +51,14 @@ class FrustumPoints(NamedTuple):
     ``centroid`` (K, 3) the mean of the frustum's points in the rotated frame
     (the box-centre anchor; on the ray at ``default_depth_m`` when the frustum
     is empty); ``angle`` (K,) the frustum rotation (radians about camera y);
-    ``count`` (K,) points in the frustum before sampling.
+    ``point_count`` (K,) points in the frustum before sampling.
     """
 
     points: np.ndarray
     mask: np.ndarray
     centroid: np.ndarray
     angle: np.ndarray
-    count: np.ndarray
+    point_count: np.ndarray
 
 
 def frustum_angle(boxes: np.ndarray, calib: Calibration) -> np.ndarray:

@@ -55,7 +55,7 @@ def test_frustum_keeps_only_points_projecting_inside_the_box():
     points = np.c_[np.r_[ahead, aside], np.full(100, 0.5)].astype(np.float32)
     box = np.array([[70.0, 20.0, 90.0, 40.0]])
     out = frustum_points(points, calib, box, num_points=64)
-    assert out.count[0] == 50 and out.mask[0].sum() == 50
+    assert out.point_count[0] == 50 and out.mask[0].sum() == 50
     # The centroid sits ~10 m down the (nearly straight) ray; points are centred on it.
     assert abs(out.centroid[0, 2] - ahead[:, 0].mean()) < 1e-5
     np.testing.assert_allclose(out.points[0, :50, :3].mean(axis=0), 0.0, atol=1e-5)
@@ -71,7 +71,7 @@ def test_sampling_caps_the_count_and_is_deterministic_without_rng():
     box = np.array([[60.0, 10.0, 100.0, 50.0]])
     a = frustum_points(points, calib, box, num_points=32)
     b = frustum_points(points, calib, box, num_points=32)
-    assert a.count[0] == 500 and a.mask[0].all()
+    assert a.point_count[0] == 500 and a.mask[0].all()
     np.testing.assert_array_equal(a.points, b.points)
     c = frustum_points(points, calib, box, num_points=32, rng=np.random.default_rng(5))
     assert c.mask[0].all() and not np.array_equal(a.points, c.points)
@@ -81,6 +81,6 @@ def test_an_empty_frustum_anchors_on_the_ray():
     out = frustum_points(
         np.zeros((0, 4), np.float32), pinhole_calib(), np.array([[0.0, 0, 10, 10]]), 16
     )
-    assert out.count[0] == 0 and not out.mask.any()
+    assert out.point_count[0] == 0 and not out.mask.any()
     np.testing.assert_allclose(out.centroid[0], [0, 0, 20.0])
     assert np.isfinite(out.points).all()

@@ -1,0 +1,164 @@
+"""The MCFF decoder: fused latent + proposal geometry -> corners and quantile corners.
+
+SPEC 2.7: the decoder takes ``z`` concatenated with the normalised 2D box and
+simple frustum geometry, and outputs the mean corners ``y_hat`` and the
+quantile corners ``Q_l <= y_hat <= Q_h`` (each (8, 3), camera frame, metres).
+
+The mean is a box parametrisation decoded differentiably into corners, so it
+is always a valid cuboid (as Frustum PointNets do), in the frustum's rotated
+frame (see :mod:`detector.roi`):
+
+- bottom-face centre = frustum point centroid + a residual (metres),
+- size = KITTI's mean car size times ``exp`` of a bounded residual,
+- yaw from an unnormalised (cos, sin) pair (continuous, no bin boundary),
+
+then rotated back into the rectified camera frame. The quantile corners are
+``y_hat -/+ softplus(.)`` per coordinate in the camera frame, which keeps the
+ordering by construction. A score head gives the ranking confidence for AP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from detector.fusion import LATENT_DIM
+
+KITTI_CAR_MEAN_SIZE_M = (1.53, 1.63, 3.88)
+"""Mean (h, w, l) of KITTI's training cars, the size anchor."""
+
+GEOMETRY_FEATURES = 9
+"""Proposal geometry fed beside z: normalised 2D box (4: centre u, v, width,
+height over the image size), frustum centroid (3, scaled), log(1 + points),
+and a has-points flag."""
+
+# x = l/2 [1 1 -1 -1 1 1 -1 -1], y = -h [0 0 0 0 1 1 1 1], z = w/2 [1 -1 -1 1 1 -1 -1 1]
+_CORNER_SIGNS = torch.tensor(
+    [
+        [1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0],
+        [0.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0, -1.0],
+        [1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0, 1.0],
+    ]
+)
+
+
+def box_corners(boxes: Tensor) -> Tensor:
+    """(B, 7) ``h, w, l, x, y, z, ry`` -> (B, 8, 3) corners, KITTI devkit order.
+
+    The torch twin of :func:`detector.geometry.boxes_to_corners` (tested equal),
+    differentiable in every parameter.
+    """
+    h, w, l_, x, y, z, ry = boxes.unbind(dim=1)
+    signs = _CORNER_SIGNS.to(boxes)
+    local = torch.stack(
+        [0.5 * l_[:, None] * signs[0], h[:, None] * signs[1], 0.5 * w[:, None] * signs[2]], dim=2
+    )  # (B, 8, 3)
+    c, s = torch.cos(ry)[:, None], torch.sin(ry)[:, None]
+    rx = c * local[..., 0] + s * local[..., 2]
+    rz = -s * local[..., 0] + c * local[..., 2]
+    return torch.stack([rx + x[:, None], local[..., 1] + y[:, None], rz + z[:, None]], dim=2)
+
+
+def rotate_y(points: Tensor, angle: Tensor) -> Tensor:
+    """Rotate (B, ..., 3) points by (B,) angles about the camera's y axis."""
+    c = torch.cos(angle).view(-1, *([1] * (points.dim() - 2)))
+    s = torch.sin(angle).view(-1, *([1] * (points.dim() - 2)))
+    x, y, z = points.unbind(dim=-1)
+    return torch.stack([c * x + s * z, y, -s * x + c * z], dim=-1)
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """The decoder MLP."""
+
+    hidden: int = 128
+    """Width of the two hidden layers, in [8, 4096]."""
+    centre_scale_m: tuple[float, float, float] = (1.0, 1.0, 2.0)
+    """Scale of the centre residual per rotated-frame axis (x, y, z), metres, > 0."""
+    size_log_bound: float = 0.7
+    """Bound on |log(size / mean size)|, in (0, 3]."""
+    initial_half_width_m: float = 0.5
+    """Quantile offset at initialisation, metres, > 0."""
+
+    def __post_init__(self) -> None:
+        if not 8 <= self.hidden <= 4096:
+            raise ValueError(f"DecoderConfig.hidden must lie in [8, 4096], got {self.hidden}")
+        if len(self.centre_scale_m) != 3 or min(self.centre_scale_m) <= 0:
+            raise ValueError(
+                f"DecoderConfig.centre_scale_m must be three values > 0, got {self.centre_scale_m}"
+            )
+        if not 0 < self.size_log_bound <= 3:
+            raise ValueError(
+                f"DecoderConfig.size_log_bound must lie in (0, 3], got {self.size_log_bound}"
+            )
+        if self.initial_half_width_m <= 0:
+            raise ValueError(
+                f"DecoderConfig.initial_half_width_m must be > 0, got {self.initial_half_width_m}"
+            )
+
+
+class DecoderOutput(NamedTuple):
+    """``boxes`` (B, 7) camera frame; ``corners``, ``q_lo``, ``q_hi`` (B, 8, 3)
+    camera frame, metres; ``score_logit`` (B,)."""
+
+    boxes: Tensor
+    corners: Tensor
+    q_lo: Tensor
+    q_hi: Tensor
+    score_logit: Tensor
+
+
+_OUTPUTS = 3 + 3 + 2 + 24 + 24 + 1  # centre, size, (cos, sin), lower, upper, score
+
+
+class BoxDecoder(nn.Module):
+    """(z (B, 4), geometry (B, 9), centroid (B, 3), angle (B,)) -> :class:`DecoderOutput`."""
+
+    mean_size: Tensor
+    centre_scale: Tensor
+
+    def __init__(self, config: DecoderConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or DecoderConfig()
+        hidden = self.config.hidden
+        self.mlp = nn.Sequential(
+            nn.Linear(LATENT_DIM + GEOMETRY_FEATURES, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, _OUTPUTS),
+        )
+        self.register_buffer("mean_size", torch.tensor(KITTI_CAR_MEAN_SIZE_M), persistent=False)
+        self.register_buffer(
+            "centre_scale", torch.tensor(self.config.centre_scale_m), persistent=False
+        )
+        with torch.no_grad():
+            last = self.mlp[-1]
+            assert isinstance(last, nn.Linear)
+            last.weight.mul_(0.1)
+            last.bias.zero_()
+            last.bias[6] = 1.0  # yaw starts at 0 (cos = 1, sin = 0) in the frustum frame
+            # softplus(b) = initial half width
+            width = torch.tensor(self.config.initial_half_width_m)
+            last.bias[8:56] = width + torch.log(-torch.expm1(-width))
+
+    def forward(
+        self, z: Tensor, geometry: Tensor, centroid: Tensor, angle: Tensor
+    ) -> DecoderOutput:
+        out = self.mlp(torch.cat([z, geometry], dim=1))  # (B, 57)
+        centre = centroid + out[:, 0:3] * self.centre_scale  # (B, 3) rotated frame, bottom face
+        bound = self.config.size_log_bound
+        size = self.mean_size * torch.exp(bound * torch.tanh(out[:, 3:6] / bound))  # (B, 3) h w l
+        yaw_local = torch.atan2(out[:, 7], out[:, 6])  # (B,)
+        local = torch.cat([size, centre, yaw_local[:, None]], dim=1)  # (B, 7) rotated frame
+        corners = rotate_y(box_corners(local), angle)  # (B, 8, 3) camera frame
+        location = rotate_y(centre, angle)
+        ry = torch.remainder(yaw_local + angle + torch.pi, 2 * torch.pi) - torch.pi
+        boxes = torch.cat([size, location, ry[:, None]], dim=1)
+        q_lo = corners - F.softplus(out[:, 8:32]).view(-1, 8, 3)
+        q_hi = corners + F.softplus(out[:, 32:56]).view(-1, 8, 3)
+        return DecoderOutput(boxes, corners, q_lo, q_hi, out[:, 56])
