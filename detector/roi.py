@@ -25,9 +25,17 @@ from detector.frames import Calibration
 def crop_rois(image: torch.Tensor, boxes: torch.Tensor, size: int) -> torch.Tensor:
     """Bilinear crops of (K, 4) pixel boxes ``l, t, r, b`` from one (3, H, W) image.
 
-    Returns (K, 3, size, size). Pixel edges are at integer coordinates, so a
-    box ``(0, 0, W, H)`` samples the whole image.
+    Returns (K, 3, size, size): a torchvision-free ``roi_align``. Pixel edges
+    are at integer coordinates, so a box ``(0, 0, W, H)`` samples the whole
+    image; parts of a box outside the image read as black, so truncated
+    objects keep their aspect ratio.
     """
+    if image.ndim != 3 or image.shape[0] != 3:
+        raise ValueError(f"image must be (3, H, W), got {tuple(image.shape)}")
+    if boxes.ndim != 2 or boxes.shape[1] != 4:
+        raise ValueError(f"boxes must be (K, 4), got {tuple(boxes.shape)}")
+    if size < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
     _, height, width = image.shape
     k = boxes.shape[0]
     if k == 0:
@@ -135,3 +143,90 @@ def frustum_points(
         out_points[i, :n, 3] = points[index, 3]
         mask[i, :n] = True
     return FrustumPoints(out_points, mask, centroid, angle, count)
+
+
+def above_ground(points: np.ndarray, plane: np.ndarray, clearance_m: float) -> np.ndarray:
+    """(N,) mask of LiDAR points more than ``clearance_m`` above ``z = a x + b y + c``."""
+    a, b, c = plane
+    return points[:, 2] - (a * points[:, 0] + b * points[:, 1] + c) > clearance_m
+
+
+class RoiBatch(NamedTuple):
+    """The model's input for B proposals (torch tensors).
+
+    ``crops`` (B, 3, S, S) float RGB in [0, 1]; ``points`` (B, P, 4) and
+    ``mask`` (B, P) from :func:`frustum_points`; ``geometry`` (B, 9) the
+    decoder's proposal features (see :data:`detector.decoder.GEOMETRY_FEATURES`);
+    ``centroid`` (B, 3) rotated-frame anchor, metres; ``angle`` (B,) radians.
+    """
+
+    crops: torch.Tensor
+    points: torch.Tensor
+    mask: torch.Tensor
+    geometry: torch.Tensor
+    centroid: torch.Tensor
+    angle: torch.Tensor
+
+    def __len__(self) -> int:  # type: ignore[override]
+        return int(self.angle.shape[0])
+
+    def select(self, index: torch.Tensor) -> RoiBatch:
+        return RoiBatch(*(t[index] for t in self))
+
+
+# Rough scales of the rotated-frame centroid (lateral, height, depth), metres.
+_CENTROID_SCALE_M = np.array([2.0, 2.0, 40.0])
+
+
+def proposal_geometry(
+    boxes: np.ndarray, image_hw: tuple[int, int], frustum: FrustumPoints
+) -> np.ndarray:
+    """(K, 9) decoder features: normalised box centre and size, scaled centroid,
+    log point count and a has-points flag."""
+    h, w = image_hw
+    centre_u = 0.5 * (boxes[:, 0] + boxes[:, 2]) / w
+    centre_v = 0.5 * (boxes[:, 1] + boxes[:, 3]) / h
+    width = (boxes[:, 2] - boxes[:, 0]) / w
+    height = (boxes[:, 3] - boxes[:, 1]) / h
+    return np.c_[
+        centre_u,
+        centre_v,
+        width,
+        height,
+        frustum.centroid / _CENTROID_SCALE_M,
+        np.log1p(frustum.point_count) / 5.0,
+        (frustum.point_count > 0).astype(np.float64),
+    ].astype(np.float32)
+
+
+def build_roi_batch(
+    image: np.ndarray,
+    points: np.ndarray,
+    calib: Calibration,
+    boxes: np.ndarray,
+    crop_size_px: int,
+    num_points: int,
+    rng: np.random.Generator | None = None,
+) -> RoiBatch:
+    """One frame's proposals -> :class:`RoiBatch`.
+
+    ``image`` (H, W, 3) uint8; ``points`` (N, 4) LiDAR frame, ground already
+    removed by the caller (see :func:`above_ground`); ``boxes`` (K, 4) pixels.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    tensor_image = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+    crops = crop_rois(tensor_image, torch.from_numpy(boxes).float(), crop_size_px)
+    frustum = frustum_points(points, calib, boxes, num_points, rng)
+    geometry = proposal_geometry(boxes, image.shape[:2], frustum)
+    return RoiBatch(
+        crops=crops,
+        points=torch.from_numpy(frustum.points),
+        mask=torch.from_numpy(frustum.mask),
+        geometry=torch.from_numpy(geometry),
+        centroid=torch.from_numpy(frustum.centroid).float(),
+        angle=torch.from_numpy(frustum.angle).float(),
+    )
+
+
+def concatenate_batches(batches: list[RoiBatch]) -> RoiBatch:
+    return RoiBatch(*(torch.cat(parts) for parts in zip(*batches, strict=True)))
