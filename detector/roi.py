@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from detector.frames import Calibration
+from detector.lidar_proposals import LidarProposalConfig, estimate_ground
 
 
 def crop_rois(image: torch.Tensor, boxes: torch.Tensor, size: int) -> torch.Tensor:
@@ -149,6 +150,16 @@ def above_ground(points: np.ndarray, plane: np.ndarray, clearance_m: float) -> n
     """(N,) mask of LiDAR points more than ``clearance_m`` above ``z = a x + b y + c``."""
     a, b, c = plane
     return points[:, 2] - (a * points[:, 0] + b * points[:, 1] + c) > clearance_m
+
+
+def non_ground_points(points: np.ndarray, config: LidarProposalConfig) -> np.ndarray:
+    """(N, 4) LiDAR points -> those above the estimated road plane.
+
+    The frustums of training and inference both go through here, so the LiDAR
+    branch sees the same point sets in both.
+    """
+    plane = estimate_ground(points, config)
+    return points[above_ground(points, plane, config.ground_clearance_m)]
 
 
 class RoiBatch(NamedTuple):
