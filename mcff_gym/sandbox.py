@@ -1,0 +1,476 @@
+"""The sandbox: a KITTI-layout synthetic dataset with ground truth.
+
+``generate(out_dir, config)`` runs episodes of traffic, mirrors each saved
+step into the pybullet scene, renders the camera and the LiDAR, computes the
+ground truth (before degradation), degrades the sensors (weather preset and
+severity drawn per episode) and writes, per frame (ARCHITECTURE.md)::
+
+    OUT/training/image_2/NNNNNN.png      degraded RGB
+    OUT/training/velodyne/NNNNNN.bin     degraded points, float32 x y z intensity
+    OUT/training/calib/NNNNNN.txt        P0-P3, R0_rect, Tr_velo_to_cam, Tr_imu_to_velo
+    OUT/training/label_2/NNNNNN.txt      ground truth, 15 fields (empty file: no object)
+    OUT/meta/NNNNNN.json                 weather, severity, seed, image scale, lidar_hits
+    OUT/ImageSets/{train,calib,test}.txt split by episode
+
+Randomness: ``np.random.SeedSequence(seed)`` spawns one child per episode,
+and each child spawns the traffic's, the policy's, the severity's and the
+degradation's generators, so the same seed writes the same bytes in every
+file. The whole dataset is written into a temporary folder beside
+``out_dir`` and moved into place at the end, so an interrupted run never
+leaves a half-written dataset, nor one mixed with an older one.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Generator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from gymnasium import spaces
+from tqdm import tqdm
+
+from detector.frames import KITTI_IMAGE_HEIGHT_PX, Calibration, Frame, FrameMeta
+from detector.kitti_io import SPLITS, format_frame_id, write_frame, write_split
+from mcff_gym.camera import Camera, CameraConfig, CameraImage
+from mcff_gym.degradation import PRESET_NAMES, Degradation, DegradationConfig
+from mcff_gym.ground_truth import GroundTruth, ground_truth
+from mcff_gym.lidar import Lidar, LidarConfig, LidarScan
+from mcff_gym.rig import RigConfig, calibration, rigid_inverse
+from mcff_gym.scene import Scene, SceneConfig
+from mcff_gym.traffic import Traffic, TrafficConfig, TrafficState
+
+POLICIES = ("lane_keep", "random")
+
+
+@dataclass(frozen=True)
+class SandboxConfig:
+    """What ``generate`` writes.
+
+    - ``frames``: frames in the dataset, >= 1.
+    - ``seed``: root seed, >= 0; the same seed gives the same bytes.
+    - ``weather``: one of ``WEATHER_PRESETS`` or ``"mix"`` (one preset drawn
+      per episode by the degradation's generator).
+    - ``severity_range``: ``(lo, hi)`` within [0, 1]; each episode's severity
+      is drawn uniformly from it and held for the episode.
+    - ``frames_per_episode``: saved frames per episode, >= 1 (an episode also
+      ends early when the ego crashes or the traffic's duration runs out).
+    - ``steps_between_frames``: policy steps between saved frames, >= 1;
+      the first frame of an episode is its reset state.
+    - ``policy``: the ego's actions, ``"lane_keep"`` (mostly IDLE, some
+      FASTER/SLOWER; zero steering for continuous actions) or ``"random"``
+      (uniform over the action space), drawn from the episode's generator.
+    - ``split_fractions``: ``(train, calib, test)`` fractions of the episodes,
+      each >= 0, summing to 1; whole episodes go to one split.
+    - ``traffic``, ``scene``, ``camera``, ``lidar``, ``rig``: the simulation's
+      configs.
+    """
+
+    frames: int = 100
+    seed: int = 0
+    weather: str = "clear"
+    severity_range: tuple[float, float] = (0.0, 1.0)
+    frames_per_episode: int = 10
+    steps_between_frames: int = 2
+    policy: str = "lane_keep"
+    split_fractions: tuple[float, float, float] = (0.7, 0.15, 0.15)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig.dense)
+    rig: RigConfig = field(default_factory=RigConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("frames", "frames_per_episode", "steps_between_frames"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"SandboxConfig.{name} must be an integer >= 1, got {value!r}")
+        if (
+            isinstance(self.seed, bool)
+            or not isinstance(self.seed, (int, np.integer))
+            or self.seed < 0
+        ):
+            raise ValueError(f"SandboxConfig.seed must be an integer >= 0, got {self.seed!r}")
+        if self.weather not in PRESET_NAMES:
+            raise ValueError(
+                f"SandboxConfig.weather must be one of {list(PRESET_NAMES)}, got {self.weather!r}"
+            )
+        if self.policy not in POLICIES:
+            raise ValueError(
+                f"SandboxConfig.policy must be one of {list(POLICIES)}, got {self.policy!r}"
+            )
+        lo_hi = tuple(float(v) for v in self.severity_range)
+        if len(lo_hi) != 2 or not 0.0 <= lo_hi[0] <= lo_hi[1] <= 1.0:
+            raise ValueError(
+                "SandboxConfig.severity_range must be (lo, hi) with 0 <= lo <= hi <= 1, "
+                f"got {self.severity_range!r}"
+            )
+        object.__setattr__(self, "severity_range", lo_hi)
+        fractions = tuple(float(v) for v in self.split_fractions)
+        if (
+            len(fractions) != len(SPLITS)
+            or min(fractions) < 0
+            or not np.isclose(sum(fractions), 1.0)
+        ):
+            raise ValueError(
+                "SandboxConfig.split_fractions must be 3 fractions (train, calib, test), "
+                f"each >= 0, summing to 1, got {self.split_fractions!r}"
+            )
+        object.__setattr__(self, "split_fractions", fractions)
+        kinds = {
+            "traffic": TrafficConfig,
+            "scene": SceneConfig,
+            "camera": CameraConfig,
+            "lidar": LidarConfig,
+            "rig": RigConfig,
+        }
+        for name, kind in kinds.items():
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(
+                    f"SandboxConfig.{name} must be a {kind.__name__}, "
+                    f"got {type(getattr(self, name)).__name__}"
+                )
+
+        if self.scene.lanes_count != self.traffic.lanes_count:
+            raise ValueError(
+                f"SandboxConfig.scene.lanes_count ({self.scene.lanes_count}) must equal "
+                f"traffic.lanes_count ({self.traffic.lanes_count})"
+            )
+
+    @property
+    def image_scale(self) -> float:
+        """Image height over KITTI's 375 px (scales the difficulty thresholds)."""
+        return self.camera.height_px / KITTI_IMAGE_HEIGHT_PX
+
+
+@dataclass(frozen=True)
+class SandboxSummary:
+    """What ``generate`` wrote: counts per split, difficulty and weather, and its speed."""
+
+    out_dir: str
+    frames: int
+    episodes: int
+    objects: int
+    split_frames: dict[str, int]
+    split_episodes: dict[str, int]
+    difficulty_counts: dict[str, int]
+    weather_frames: dict[str, int]
+    elapsed_s: float
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.elapsed_s if self.elapsed_s > 0 else float("inf")
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "out_dir": self.out_dir,
+            "frames": self.frames,
+            "episodes": self.episodes,
+            "objects": self.objects,
+            "split_frames": dict(self.split_frames),
+            "split_episodes": dict(self.split_episodes),
+            "difficulty_counts": dict(self.difficulty_counts),
+            "weather_frames": dict(self.weather_frames),
+            "elapsed_s": self.elapsed_s,
+            "frames_per_s": self.frames_per_s,
+        }
+
+
+# --- pure pieces ---------------------------------------------------------------------
+
+
+def split_episodes(n_episodes: int, fractions: tuple[float, float, float]) -> np.ndarray:
+    """(n_episodes,) split index (0 train, 1 calib, 2 test) per episode, in order.
+
+    Counts by largest remainder of ``fractions * n``; a split with a positive
+    fraction gets at least one episode whenever there are enough episodes,
+    taken from the largest split, so that a small dataset still has a calib
+    and a test split.
+    """
+    if n_episodes < 0:
+        raise ValueError(f"n_episodes must be >= 0, got {n_episodes}")
+    f = np.asarray(fractions, dtype=np.float64)
+    raw = f * n_episodes
+    counts = np.floor(raw).astype(np.int64)
+    order = np.argsort(-(raw - counts), kind="stable")
+    counts[order[: n_episodes - int(counts.sum())]] += 1
+    if n_episodes >= int((f > 0).sum()):
+        for k in np.flatnonzero((f > 0) & (counts == 0)):
+            counts[int(np.argmax(counts))] -= 1
+            counts[k] += 1
+    return np.repeat(np.arange(len(f)), counts)
+
+
+def policy_action(
+    action_space: spaces.Space,
+    policy: str,
+    rng: np.random.Generator,
+    action_labels: dict[int, str] | None = None,
+) -> int | np.ndarray:
+    """One ego action drawn from ``rng`` (see ``SandboxConfig.policy``).
+
+    ``action_labels`` names the discrete actions (``Traffic.action_labels``);
+    ``"lane_keep"`` picks IDLE with probability 0.8, else FASTER or SLOWER
+    (whichever of them exist), and falls back on uniform draws when the
+    space has no IDLE action.
+    """
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
+    if isinstance(action_space, spaces.Discrete):
+        n, start = int(action_space.n), int(action_space.start)
+        index = {name: i for i, name in (action_labels or {}).items()}
+        if policy == "random" or "IDLE" not in index:
+            return start + int(rng.integers(n))
+        # Mostly hold the lane and the speed; speed changes vary the gaps.
+        others = [index[name] for name in ("FASTER", "SLOWER") if name in index]
+        choices = [index["IDLE"], *others]
+        p = [0.8, *([0.2 / len(others)] * len(others))] if others else [1.0]
+        return start + int(rng.choice(choices, p=p))
+    if isinstance(action_space, spaces.Box):
+        low = np.where(np.isfinite(action_space.low), action_space.low, -1.0)
+        high = np.where(np.isfinite(action_space.high), action_space.high, 1.0)
+        if policy == "random":
+            return rng.uniform(low, high).astype(action_space.dtype)
+        # Continuous actions are (acceleration, steering): gentle throttle, wheel straight.
+        action = np.zeros(action_space.shape, dtype=action_space.dtype)
+        action.reshape(-1)[0] = 0.2 * rng.uniform(low.reshape(-1)[0], high.reshape(-1)[0])
+        return action
+    raise ValueError(f"unsupported action space {action_space}")
+
+
+# --- the frame pipeline --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CapturedFrame:
+    """One saved step.
+
+    ``frame`` what is written (degraded sensors, ground-truth labels and
+    meta); ``truth`` the full ground truth; ``camera`` and ``scan`` the raw
+    sensor outputs before degradation (with their id buffers); ``episode``
+    the episode's index in the run.
+    """
+
+    frame: Frame
+    truth: GroundTruth
+    camera: CameraImage
+    scan: LidarScan
+    episode: int
+
+
+class SensorSuite:
+    """Scene, camera and LiDAR of one generation run, and the frame they make.
+
+    One pybullet client for the whole run (``close`` releases it), so that a
+    dataset of many episodes does not open one per episode.
+    """
+
+    def __init__(self, config: SandboxConfig) -> None:
+        self.config = config
+        self.calib: Calibration = calibration(config.camera, config.rig)
+        self.scene = Scene(config.scene)
+        self.camera = Camera(config.camera, config.rig)
+        self.lidar = Lidar(config.lidar, config.rig)
+
+    def capture(
+        self, frame_id: str, episode: int, state: TrafficState, degradation: Degradation
+    ) -> CapturedFrame:
+        """Sync, render, label (before degradation), degrade: one frame."""
+        self.scene.sync(state)
+        image = self.camera.render(self.scene, state)
+        scan = self.lidar.scan(self.scene, state)
+        camera_from_world = rigid_inverse(image.world_from_camera)
+        truth = ground_truth(
+            state, camera_from_world, self.calib, image.vehicle_id, scan.vehicle_id
+        )
+        sensors = degradation.apply(
+            image.rgb, image.depth_m, scan.points, scan.beam, scan.vehicle_id, state.time_s
+        )
+        meta = FrameMeta(
+            weather=sensors.preset,
+            severity=float(sensors.severity),
+            seed=self.config.seed,
+            image_scale=self.config.image_scale,
+            lidar_hits=tuple(int(h) for h in truth.lidar_hits),
+        )
+        frame = Frame(
+            frame_id=frame_id,
+            image=sensors.rgb,
+            points=sensors.points,
+            calib=self.calib,
+            labels=truth.labels,
+            meta=meta,
+        )
+        return CapturedFrame(frame=frame, truth=truth, camera=image, scan=scan, episode=episode)
+
+    def close(self) -> None:
+        self.scene.close()
+
+
+def iter_frames(config: SandboxConfig) -> Generator[CapturedFrame, None, None]:
+    """The ``config.frames`` frames of a run, in order, with ids ``000000``, ``000001``, ...
+
+    Episode ``e`` draws everything from child ``e`` of ``SeedSequence(config.seed)``;
+    its first frame is the reset state, then one every ``steps_between_frames``
+    policy steps until ``frames_per_episode`` frames, a crash or the traffic's
+    duration. The simulation is released when the iterator is exhausted or closed.
+    """
+    if not isinstance(config, SandboxConfig):
+        raise ValueError(f"config must be a SandboxConfig, got {type(config).__name__}")
+    root_seed = np.random.SeedSequence(config.seed)
+    traffic = Traffic(config.traffic)
+    try:
+        sensors = SensorSuite(config)
+    except BaseException:
+        traffic.close()
+        raise
+    try:
+        count = 0
+        episode = 0
+        while count < config.frames:
+            traffic_seq, policy_seq, severity_seq, degradation_seq = root_seed.spawn(1)[0].spawn(4)
+            state = traffic.reset(np.random.default_rng(traffic_seq))
+            policy_rng = np.random.default_rng(policy_seq)
+            lo, hi = config.severity_range
+            severity = float(np.random.default_rng(severity_seq).uniform(lo, hi))
+            degradation = Degradation(DegradationConfig(preset=config.weather, severity=severity))
+            degradation.reset(np.random.default_rng(degradation_seq))
+            action_labels = traffic.action_labels
+            saved = 0
+            while saved < config.frames_per_episode and count < config.frames:
+                if saved > 0:
+                    for _ in range(config.steps_between_frames):
+                        action = policy_action(
+                            traffic.action_space, config.policy, policy_rng, action_labels
+                        )
+                        state = traffic.step(action)
+                        if state.crashed:
+                            break
+                    if state.crashed or state.time_s >= config.traffic.duration_s:
+                        break
+                yield sensors.capture(format_frame_id(count), episode, state, degradation)
+                saved += 1
+                count += 1
+            episode += 1
+    finally:
+        sensors.close()
+        traffic.close()
+
+
+# --- the output folder -----------------------------------------------------------------
+
+
+def check_out_dir(out_dir: str | Path, overwrite: bool) -> Path:
+    """``out_dir`` as a Path, or ValueError (naming ``out_dir``) if it cannot be written.
+
+    Refused: a path that is a file, and a non-empty folder unless ``overwrite``.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out_dir {str(out)!r} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise ValueError(
+            f"out_dir {str(out)!r} is not empty; pass overwrite=True (--overwrite) to replace it"
+        )
+    for parent in out.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"out_dir {str(out)!r}: {str(parent)!r} is a file")
+            break
+    return out
+
+
+def _swap_into_place(staging: Path, out: Path) -> None:
+    """Move the finished ``staging`` folder to ``out``, replacing what was there."""
+    if not out.exists():
+        os.replace(staging, out)
+        return
+    trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+    os.replace(out, trash / "old")
+    try:
+        os.replace(staging, out)
+    except BaseException:
+        os.replace(trash / "old", out)
+        shutil.rmtree(trash, ignore_errors=True)
+        raise
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+def generate(
+    out_dir: str | Path,
+    config: SandboxConfig,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> SandboxSummary:
+    """Write a KITTI-layout sandbox dataset of ``config.frames`` frames to ``out_dir``.
+
+    Raises ValueError before any work if ``out_dir`` is a file, or a
+    non-empty folder and ``overwrite`` is False. See the module docstring
+    for the layout and the determinism contract.
+    """
+    if not isinstance(config, SandboxConfig):
+        raise ValueError(f"config must be a SandboxConfig, got {type(config).__name__}")
+    out = check_out_dir(out_dir, overwrite)
+    out.absolute().parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.absolute().parent))
+    try:
+        episode_of_frame, truths, weather = _write_frames(staging, config, progress)
+        splits = split_episodes(int(episode_of_frame[-1]) + 1, config.split_fractions)
+        for k, name in enumerate(SPLITS):
+            ids = [format_frame_id(int(i)) for i in np.flatnonzero(splits[episode_of_frame] == k)]
+            write_split(staging, name, ids)
+        # mkdtemp makes the folder private; a dataset is as readable as any other output.
+        staging.chmod(0o755)
+        _swap_into_place(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    elapsed = time.perf_counter() - start
+
+    difficulty = Counter(int(d) for t in truths for d in t.difficulty)
+    names = {0: "easy", 1: "moderate", 2: "hard", -1: "none"}
+    return SandboxSummary(
+        out_dir=str(out),
+        frames=config.frames,
+        episodes=len(splits),
+        objects=sum(len(t) for t in truths),
+        split_frames={
+            name: int(np.sum(splits[episode_of_frame] == k)) for k, name in enumerate(SPLITS)
+        },
+        split_episodes={name: int(np.sum(splits == k)) for k, name in enumerate(SPLITS)},
+        difficulty_counts={names[k]: difficulty.get(k, 0) for k in (0, 1, 2, -1)},
+        weather_frames=dict(sorted(Counter(weather).items())),
+        elapsed_s=elapsed,
+    )
+
+
+def _write_frames(
+    root: Path, config: SandboxConfig, progress: bool
+) -> tuple[np.ndarray, list[GroundTruth], list[str]]:
+    """Write every frame of ``iter_frames(config)`` under ``root``.
+
+    Returns the (frames,) episode index of each frame, the ground truths and
+    the weather presets, in frame order.
+    """
+    episodes: list[int] = []
+    truths: list[GroundTruth] = []
+    weather: list[str] = []
+    with tqdm(total=config.frames, desc="sandbox", unit="frame", disable=not progress) as bar:
+        frames = iter_frames(config)
+        try:
+            for captured in frames:
+                write_frame(root, captured.frame)
+                episodes.append(captured.episode)
+                truths.append(captured.truth)
+                assert captured.frame.meta is not None
+                weather.append(captured.frame.meta.weather)
+                bar.update(1)
+        finally:
+            frames.close()
+    return np.array(episodes, dtype=np.int64), truths, weather
