@@ -79,6 +79,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     generate.add_argument(
         "--overwrite", action="store_true", help="replace a non-empty output folder"
     )
+    generate.add_argument(
+        "--splits",
+        type=_fractions,
+        default=(0.7, 0.15, 0.15),
+        metavar="TRAIN,CALIB,TEST",
+        help="fractions of the episodes in ImageSets/{train,calib,test} (default 0.7,0.15,0.15;"
+        " 0,0,1 makes a pure test set)",
+    )
     generate.add_argument("--json", type=Path, default=None, help="write the summary as JSON")
     generate.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     generate.set_defaults(handler=run_generate)
@@ -97,6 +105,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.set_defaults(handler=run_demo)
 
 
+def _fractions(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected three numbers like 0.7,0.15,0.15, got {text!r}"
+        ) from None
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"expected three fractions TRAIN,CALIB,TEST, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
 def run_generate(args: argparse.Namespace) -> int:
     """``mcff sandbox generate``: validate everything, then write the dataset."""
     from mcff_gym.sandbox import SandboxConfig, check_out_dir, generate
@@ -105,7 +125,9 @@ def run_generate(args: argparse.Namespace) -> int:
     if args.json is not None and args.json.is_dir():
         return _usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
     try:
-        config = SandboxConfig(frames=args.frames, seed=args.seed, weather=args.weather)
+        config = SandboxConfig(
+            frames=args.frames, seed=args.seed, weather=args.weather, split_fractions=args.splits
+        )
     except ValueError as exc:
         return _usage_error(command, str(exc))
     try:
