@@ -19,18 +19,13 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 import tracemalloc  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-try:
-    from detector.iou import iou_3d
-except ModuleNotFoundError:  # run from a checkout without `pip install -e .`
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from detector.iou import iou_3d
+from detector.iou import iou_3d  # noqa: E402
 
 
 def kitti_like_scene(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
