@@ -132,9 +132,3 @@ def test_bad_iou_is_an_argparse_error(tmp_path):
     with pytest.raises(SystemExit) as exc:
         run(tmp_path, "--iou", "1.5")
     assert exc.value.code == 2
-
-
-@pytest.mark.parametrize("name", ["train", "calibrate", "predict", "bench", "plot"])
-def test_unbuilt_subcommands_say_so(name, capsys):
-    assert main(["detector", name]) == 1
-    assert f"mcff detector {name}: not implemented yet (issue 4)" in capsys.readouterr().err

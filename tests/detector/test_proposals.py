@@ -1,0 +1,175 @@
+"""Proposal container, NMS against a looped reference, the RGB + LiDAR merge, oracle boxes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from detector.frames import ObjectLabels
+from detector.iou import iou_2d
+from detector.proposals import (
+    SOURCE_BOTH,
+    SOURCE_LIDAR,
+    SOURCE_ORACLE,
+    SOURCE_RGB,
+    Proposals,
+    merge_proposals,
+    nms_2d,
+    oracle_proposals,
+)
+
+
+def make(boxes: list[list[float]], scores: list[float], source: int) -> Proposals:
+    return Proposals(
+        boxes=np.array(boxes, dtype=np.float64).reshape(-1, 4),
+        scores=np.array(scores),
+        source=np.full(len(scores), source, dtype=np.int8),
+    )
+
+
+def test_nms_keeps_the_highest_scored_of_overlapping_boxes() -> None:
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [50, 50, 60, 60], [0.5, 0, 10.5, 10]])
+    scores = np.array([0.5, 0.9, 0.3, 0.7])
+    keep = nms_2d(boxes, scores, iou_threshold=0.5)
+    np.testing.assert_array_equal(keep, [1, 2])
+    # With a threshold above every overlap, nothing is suppressed: all, best first.
+    np.testing.assert_array_equal(nms_2d(boxes, scores, iou_threshold=0.99), [1, 3, 0, 2])
+
+
+def test_nms_of_nothing_is_nothing() -> None:
+    keep = nms_2d(np.zeros((0, 4)), np.zeros(0), 0.5)
+    assert keep.shape == (0,) and keep.dtype == np.int64
+
+
+def _nms_reference(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> list[int]:
+    order = sorted(range(len(scores)), key=lambda i: (-scores[i], i))
+    keep: list[int] = []
+    for i in order:
+        if all(iou_2d(boxes[i : i + 1], boxes[j : j + 1])[0, 0] <= threshold for j in keep):
+            keep.append(i)
+    return keep
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(0, 12).flatmap(
+        lambda n: st.tuples(
+            st.lists(
+                st.tuples(st.floats(0, 50), st.floats(0, 50), st.floats(1, 30), st.floats(1, 30)),
+                min_size=n,
+                max_size=n,
+            ),
+            st.lists(st.floats(0, 1), min_size=n, max_size=n),
+        )
+    ),
+    st.floats(0.1, 0.9),
+)
+def test_nms_matches_the_greedy_reference(data: tuple[list, list], threshold: float) -> None:
+    raw, score_list = data
+    boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in raw]).reshape(-1, 4)
+    scores = np.array(score_list)
+    keep = nms_2d(boxes, scores, threshold)
+    assert list(keep) == _nms_reference(boxes, scores, threshold)
+    kept = boxes[keep]
+    overlap = iou_2d(kept, kept) - np.eye(len(kept))
+    assert np.all(overlap <= threshold)
+
+
+def test_camera_blackout_still_returns_the_lidar_proposals() -> None:
+    lidar = make([[10, 10, 50, 40], [100, 20, 130, 60]], [0.8, 0.6], SOURCE_LIDAR)
+    merged = merge_proposals(Proposals.empty(), lidar, iou_threshold=0.5)
+    np.testing.assert_array_equal(merged.boxes, lidar.boxes)
+    np.testing.assert_array_equal(merged.scores, lidar.scores)
+    np.testing.assert_array_equal(merged.source, [SOURCE_LIDAR, SOURCE_LIDAR])
+
+
+def test_lidar_blackout_returns_the_rgb_proposals() -> None:
+    rgb = make([[10, 10, 50, 40]], [0.7], SOURCE_RGB)
+    merged = merge_proposals(rgb, Proposals.empty(), iou_threshold=0.5)
+    np.testing.assert_array_equal(merged.boxes, rgb.boxes)
+    np.testing.assert_array_equal(merged.source, [SOURCE_RGB])
+
+
+def test_duplicates_are_merged_and_marked_both() -> None:
+    rgb = make([[10, 10, 50, 40], [200, 10, 240, 40]], [0.6, 0.9], SOURCE_RGB)
+    lidar = make(
+        [[11, 11, 51, 41], [300, 10, 340, 40], [201, 10, 241, 40]], [0.8, 0.5, 0.4], SOURCE_LIDAR
+    )
+    merged = merge_proposals(rgb, lidar, iou_threshold=0.5)
+    # Every RGB proposal keeps its box; the lone LiDAR one is appended.
+    np.testing.assert_array_equal(merged.boxes, np.r_[rgb.boxes, lidar.boxes[1:2]])
+    np.testing.assert_array_equal(merged.source, [SOURCE_BOTH, SOURCE_BOTH, SOURCE_LIDAR])
+    # A LiDAR confirmation never lowers the RGB score: the larger of the two.
+    np.testing.assert_allclose(merged.scores, [0.8, 0.9, 0.5])
+
+
+def test_merge_threshold_decides_what_counts_as_a_duplicate() -> None:
+    rgb = make([[0, 0, 10, 10]], [0.5], SOURCE_RGB)
+    lidar = make([[0, 0, 10, 5]], [0.9], SOURCE_LIDAR)  # IoU 0.5 exactly
+    assert len(merge_proposals(rgb, lidar, iou_threshold=0.49)) == 1
+    loose = merge_proposals(rgb, lidar, iou_threshold=0.5)
+    np.testing.assert_array_equal(loose.source, [SOURCE_RGB, SOURCE_LIDAR])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 6), st.integers(0, 6), st.integers(0, 2**31 - 1))
+def test_merge_keeps_all_rgb_and_adds_only_unmatched_lidar(n_rgb: int, n_lidar: int, seed: int):
+    rng = np.random.default_rng(seed)
+
+    def random_boxes(n: int) -> np.ndarray:
+        corner = rng.uniform(0, 100, (n, 2))
+        return np.c_[corner, corner + rng.uniform(5, 40, (n, 2))]
+
+    rgb = Proposals(random_boxes(n_rgb), rng.uniform(0, 1, n_rgb), np.zeros(n_rgb, np.int8))
+    lidar = Proposals(random_boxes(n_lidar), rng.uniform(0, 1, n_lidar), np.ones(n_lidar, np.int8))
+    merged = merge_proposals(rgb, lidar, iou_threshold=0.3)
+    np.testing.assert_array_equal(merged.boxes[:n_rgb], rgb.boxes)
+    assert np.all(merged.scores[:n_rgb] >= rgb.scores)
+    matched = (iou_2d(lidar.boxes, rgb.boxes) > 0.3).any(axis=1) if n_rgb else np.zeros(n_lidar)
+    assert len(merged) == n_rgb + int((~matched.astype(bool)).sum())
+    assert np.all(merged.source[n_rgb:] == SOURCE_LIDAR)
+
+
+def test_oracle_proposals_are_the_car_boxes() -> None:
+    labels = ObjectLabels(
+        type=np.array(["Car", "DontCare", "Car", "Pedestrian"]),
+        truncated=np.zeros(4),
+        occluded=np.zeros(4, dtype=np.int64),
+        alpha=np.zeros(4),
+        bbox=np.array([[0, 0, 10, 10], [5, 5, 9, 9], [20, 20, 40, 30], [1, 1, 2, 3]]),
+        dimensions=np.ones((4, 3)),
+        location=np.ones((4, 3)),
+        rotation_y=np.zeros(4),
+    )
+    oracle = oracle_proposals(labels)
+    np.testing.assert_array_equal(oracle.boxes, labels.bbox[[0, 2]])
+    np.testing.assert_array_equal(oracle.scores, [1.0, 1.0])
+    np.testing.assert_array_equal(oracle.source, [SOURCE_ORACLE, SOURCE_ORACLE])
+    assert len(oracle_proposals(labels, classes=None)) == 4
+    assert len(oracle_proposals(ObjectLabels.empty())) == 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"boxes": np.zeros((2, 3)), "scores": np.zeros(2), "source": np.zeros(2)}, "boxes"),
+        ({"boxes": np.zeros((2, 4)), "scores": np.zeros(3), "source": np.zeros(2)}, "scores"),
+        ({"boxes": np.zeros((1, 4)), "scores": [1.5], "source": [0]}, "scores"),
+        ({"boxes": np.zeros((1, 4)), "scores": [0.5], "source": [7]}, "source"),
+        ({"boxes": [[10, 0, 5, 5]], "scores": [0.5], "source": [0]}, "right"),
+        ({"boxes": [[np.nan, 0, 5, 5]], "scores": [0.5], "source": [0]}, "finite"),
+    ],
+)
+def test_bad_proposals_raise(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        Proposals(**kwargs)
+
+
+@pytest.mark.parametrize("threshold", [-0.1, 1.5])
+def test_bad_iou_threshold_raises(threshold: float) -> None:
+    with pytest.raises(ValueError, match="iou_threshold"):
+        nms_2d(np.zeros((0, 4)), np.zeros(0), threshold)
+    with pytest.raises(ValueError, match="iou_threshold"):
+        merge_proposals(Proposals.empty(), Proposals.empty(), threshold)
