@@ -33,6 +33,8 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
+from detector.kitti_io import file_mode
+
 FORMAT = "mcff-detector"
 FORMAT_VERSION = 1
 DEFAULT_CHECKPOINT = "mcff_default.pt"
@@ -147,6 +149,7 @@ def save_checkpoint(
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

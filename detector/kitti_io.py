@@ -74,6 +74,13 @@ def meta_path(root: str | Path, frame_id: str) -> Path:
     return frame_paths(root, frame_id).meta
 
 
+def file_mode() -> int:
+    """Permissions of a new file under the current umask (mkstemp's are 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def _atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> None:
     """Write through a temporary file in the same folder, then rename over ``path``."""
     path = Path(path)
@@ -82,6 +89,7 @@ def _atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> Non
     try:
         with os.fdopen(fd, "wb") as handle:
             write(handle)
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

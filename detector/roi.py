@@ -178,7 +178,9 @@ class RoiBatch(NamedTuple):
     centroid: torch.Tensor
     angle: torch.Tensor
 
-    def __len__(self) -> int:  # type: ignore[override]
+    @property
+    def size(self) -> int:
+        """B, the number of proposals (``len`` stays the NamedTuple's field count)."""
         return int(self.angle.shape[0])
 
     def select(self, index: torch.Tensor) -> RoiBatch:
