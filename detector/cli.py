@@ -6,6 +6,17 @@ that ``agents/cli.py`` builds; every leaf parser sets ``handler``, a function
 yet, 2 bad input (reported before any evaluation starts). ``main`` runs the
 group alone, for tests.
 
+``mcff detector train --data DIR --out CKPT [--epochs E] [--seed S] [--modalities M]
+[--fixed-nmi X] [--batch-size B] [--proposal-epochs P] [--resume]``,
+``mcff detector calibrate --data DIR --checkpoint CKPT [--split calib] [--alpha 0.1]
+[--out CKPT2]``, ``mcff detector predict --data DIR --split test --checkpoint CKPT|default
+[--calibration coordinate|boxwise|mondrian|none] [--proposals merged|rgb|lidar|oracle]
+--out PRED [--overwrite]``, ``mcff detector bench --checkpoint CKPT|default [--data DIR]``
+and ``mcff detector plot --log CSV --out PNG``: each checks its input (folders, split
+lists, the checkpoint, which must load) and exits 2 on bad input before any work;
+each takes ``--json OUT``. The logic lives in ``detector.train``, ``detector.calibrate``,
+``detector.detect``, ``detector.bench`` and ``detector.training_log``.
+
 ``mcff detector eval --data DIR --split test --pred PRED [--json OUT] [--iou 0.7]``
 needs only ``DIR/training/label_2`` and ``DIR/ImageSets/<split>.txt`` (and
 reads ``DIR/meta/<id>.json`` for the image scale where present). ``PRED``
@@ -23,23 +34,11 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-
-_NOT_BUILT = {
-    "train": "train the MCFF detector",
-    "calibrate": "conformal calibration on held-out frames",
-    "predict": "write KITTI result and bounds files",
-    "bench": "detector latency and IoU/evaluation benchmarks",
-    "plot": "uncertainty-NMI figures from a training log",
-}
+from typing import Any
 
 
 class InputError(Exception):
     """Bad command-line input, reported with exit status 2."""
-
-
-def _not_built(name: str) -> int:
-    print(f"mcff detector {name}: not implemented yet (issue 4)", file=sys.stderr)
-    return 1
 
 
 def _iou(text: str) -> float:
@@ -71,9 +70,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
     ev.add_argument("--iou", type=_iou, default=0.7, help="IoU threshold (default 0.7)")
     ev.set_defaults(handler=run_eval)
-    for name, summary in _NOT_BUILT.items():
-        sub = commands.add_parser(name, help=f"{summary} (not built yet)")
-        sub.set_defaults(handler=lambda args, name=name: _not_built(name))
+    _register_lifecycle(commands)
 
 
 def _check_eval_input(data: Path, split: str, pred: Path) -> tuple[list[str], int, bool]:
@@ -185,6 +182,488 @@ def run_eval(args: argparse.Namespace) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(payload, indent=1, sort_keys=True) + "\n")
         print(f"wrote {args.json}")
+    return 0
+
+
+# --------------------------------------------------------------------------- #
+# train / calibrate / predict / bench / plot
+# --------------------------------------------------------------------------- #
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 1), got {value}")
+    return value
+
+
+def _unit_interval(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {value}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be comma-separated integers, got {text!r}"
+        ) from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"must be integers >= 1, got {text!r}")
+    return values
+
+
+def _edges(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
+    if any(not 0.0 < v < 1.0 for v in values) or any(
+        b <= a for a, b in zip(values, values[1:], strict=False)
+    ):
+        raise argparse.ArgumentTypeError(
+            f"must be strictly increasing numbers in (0, 1), got {text!r}"
+        )
+    return values
+
+
+def _add_json(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
+
+
+def _add_progress(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+# Spelled out rather than imported, so that building the parser does not load
+# torch (`mcff --help` stays fast); a test checks them against detector.detect/model.
+PROPOSAL_SOURCES = ("merged", "rgb", "lidar", "oracle")
+CALIBRATION_KINDS = ("coordinate", "boxwise", "mondrian", "none")
+MODALITIES = ("fusion", "camera", "lidar")
+
+
+def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
+    tr = commands.add_parser(
+        "train",
+        help="train the MCFF detector (proposal net + fusion network) on a sandbox folder",
+        description="Needs DIR/training and DIR/ImageSets/train.txt. Writes CKPT, its CSV and "
+        "TensorBoard logs beside it; --resume continues CKPT from its last epoch.",
+    )
+    tr.add_argument("--data", required=True, type=Path, help="KITTI-layout folder")
+    tr.add_argument("--out", required=True, type=Path, metavar="CKPT", help="checkpoint to write")
+    tr.add_argument("--epochs", type=_positive_int, default=None, help="fusion-network epochs")
+    tr.add_argument("--seed", type=_non_negative_int, default=None, help="training seed")
+    tr.add_argument("--modalities", choices=MODALITIES, default=None, help="ablation branches")
+    tr.add_argument(
+        "--fixed-nmi",
+        type=_unit_interval,
+        default=None,
+        metavar="X",
+        help="hold the loss's NMI at X (the fixed-balance ablation)",
+    )
+    tr.add_argument("--batch-size", type=_positive_int, default=None, help="RoIs per step")
+    tr.add_argument(
+        "--proposal-epochs", type=_non_negative_int, default=None, help="proposal-net epochs"
+    )
+    tr.add_argument("--resume", action="store_true", help="continue CKPT")
+    _add_progress(tr)
+    _add_json(tr)
+    tr.set_defaults(handler=run_train)
+
+    ca = commands.add_parser(
+        "calibrate",
+        help="fit the conformal calibrators on held-out frames and store them in the checkpoint",
+        description="Runs the detector uncalibrated on DIR/ImageSets/<split>.txt, matches its "
+        "detections to ground-truth cars at 3D IoU >= --match-iou and fits the coordinate, "
+        "boxwise and mondrian calibrators; writes CKPT in place unless --out is given.",
+    )
+    ca.add_argument("--data", required=True, type=Path, help="KITTI-layout folder")
+    ca.add_argument("--checkpoint", required=True, help="CKPT or 'default'")
+    ca.add_argument("--split", default="calib", help="split list (default calib)")
+    ca.add_argument("--alpha", type=_probability, default=0.1, help="miscoverage (default 0.1)")
+    ca.add_argument("--out", type=Path, default=None, metavar="CKPT2", help="write here instead")
+    ca.add_argument(
+        "--match-iou",
+        type=_unit_interval,
+        default=0.7,
+        help="3D IoU a detection needs to count (default 0.7, the evaluation's)",
+    )
+    ca.add_argument(
+        "--proposals",
+        choices=PROPOSAL_SOURCES,
+        default="merged",
+        help="proposal source (use the test-time one)",
+    )
+    ca.add_argument(
+        "--nmi-edges",
+        type=_edges,
+        default=None,
+        metavar="E1,E2,..",
+        help="interior NMI bin edges of the mondrian calibrator (default 0.25,0.5,0.75)",
+    )
+    _add_progress(ca)
+    _add_json(ca)
+    ca.set_defaults(handler=run_calibrate)
+
+    pr = commands.add_parser(
+        "predict",
+        help="write KITTI result files and bounds (.npz) for every frame of a split",
+        description="PRED/<id>.txt in KITTI's result format and PRED/<id>.npz with corners, "
+        "lower, upper (K x 8 x 3), nmi and mau (K), for every frame of the split.",
+    )
+    pr.add_argument("--data", required=True, type=Path, help="KITTI-layout folder")
+    pr.add_argument("--split", default="test", help="split list (default test)")
+    pr.add_argument("--checkpoint", default="default", help="CKPT or 'default'")
+    pr.add_argument("--calibration", choices=CALIBRATION_KINDS, default="coordinate")
+    pr.add_argument("--proposals", choices=PROPOSAL_SOURCES, default="merged")
+    pr.add_argument("--out", required=True, type=Path, metavar="PRED", help="prediction folder")
+    pr.add_argument("--overwrite", action="store_true", help="allow a non-empty PRED")
+    _add_progress(pr)
+    _add_json(pr)
+    pr.set_defaults(handler=run_predict)
+
+    be = commands.add_parser(
+        "bench",
+        help="detector latency per frame and stage for K objects on 1 and 2 threads",
+        description="Median and p90 ms per stage (proposals, lidar proposals, roi build, "
+        "network, nms, calibration, total). Without --data, synthetic frames are used.",
+    )
+    be.add_argument("--checkpoint", default="default", help="CKPT or 'default'")
+    be.add_argument("--data", type=Path, default=None, help="KITTI-layout folder (optional)")
+    be.add_argument("--split", default="test", help="split list of --data (default test)")
+    be.add_argument(
+        "--calibration",
+        choices=(*CALIBRATION_KINDS, "auto"),
+        default="auto",
+        help="calibrator to time (auto: coordinate if stored, else none)",
+    )
+    be.add_argument("--objects", type=_int_list, default=(1, 5, 10), metavar="K1,K2,..")
+    be.add_argument("--threads", type=_int_list, default=(1, 2), metavar="T1,T2,..")
+    be.add_argument("--repeats", type=_positive_int, default=20, help="timed passes per frame")
+    be.add_argument("--warmup", type=_non_negative_int, default=3, help="untimed passes")
+    be.add_argument("--frames", type=_positive_int, default=5, help="frames to time on")
+    be.add_argument("--seed", type=_non_negative_int, default=0)
+    _add_json(be)
+    be.set_defaults(handler=run_bench)
+
+    pl = commands.add_parser(
+        "plot",
+        help="the paper's Fig. 2 (mean uncertainty and NMI per epoch) from a training log",
+    )
+    pl.add_argument("--log", required=True, type=Path, metavar="CSV", help="training log CSV")
+    pl.add_argument("--out", required=True, type=Path, metavar="PNG", help="figure to write")
+    _add_json(pl)
+    pl.set_defaults(handler=run_plot)
+
+
+def _fail(command: str, exc: BaseException | str, status: int = 2) -> int:
+    print(f"mcff detector {command}: error: {exc}", file=sys.stderr)
+    return status
+
+
+def _write_json(path: Path | None, payload: dict[str, object]) -> None:
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=1, sort_keys=True, default=str) + "\n")
+    print(f"wrote {path}")
+
+
+def _check_split(data: Path, split: str, need_labels: bool) -> list[str]:
+    """Frame ids of ``DIR/ImageSets/<split>.txt``; InputError when anything is missing."""
+    from detector import kitti_io
+
+    if not data.is_dir():
+        raise InputError(f"--data {data}: no such folder")
+    if not (data / "training").is_dir():
+        raise InputError(f"--data {data}: no training/ folder (not a KITTI layout)")
+    split_file = data / "ImageSets" / f"{split}.txt"
+    if not split_file.is_file():
+        raise InputError(f"--split {split}: no split list {split_file}")
+    ids = kitti_io.read_split(data, split)
+    if not ids:
+        raise InputError(f"--split {split}: {split_file} lists no frames")
+    for frame_id in ids:
+        paths = kitti_io.frame_paths(data, frame_id)
+        needed = [paths.image, paths.velodyne, paths.calib] + ([paths.label] if need_labels else [])
+        absent = [p for p in needed if not p.is_file()]
+        if absent:
+            raise InputError(f"frame {frame_id} of {split_file}: missing {absent[0]}")
+    return ids
+
+
+def _finite_json(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """Handler of ``mcff detector train``.
+
+    A fresh run starts from ``TrainConfig()`` with the flags applied and
+    replaces an existing ``--out``. ``--resume`` continues ``--out`` with the
+    configuration stored in it (only ``--epochs`` may change), or starts
+    afresh when the file does not exist yet.
+    """
+    import dataclasses
+
+    from detector.checkpoint import CheckpointError, config_from_dict, load_checkpoint
+
+    try:
+        from detector.train import TrainConfig, check_data_dir, check_out_path, train
+    except ImportError as exc:
+        return _fail("train", f"training is not available: {exc}", status=1)
+
+    # --- check the input and build the configuration ------------------------------
+    try:
+        check_data_dir(args.data)
+        check_out_path(args.out)
+        config = TrainConfig()
+        if args.resume and args.out.is_file():
+            saved = load_checkpoint(args.out)
+            config = config_from_dict(TrainConfig, saved["configs"]["train"])
+        changes: dict[str, Any] = {}
+        for name in ("epochs", "seed", "batch_size", "proposal_epochs"):
+            if getattr(args, name) is not None:
+                changes[name] = getattr(args, name)
+        if args.modalities is not None:
+            changes["model"] = dataclasses.replace(config.model, modalities=args.modalities)
+        if args.fixed_nmi is not None:
+            changes["loss"] = dataclasses.replace(config.loss, nmi_override=args.fixed_nmi)
+        config = dataclasses.replace(config, **changes)
+    except (CheckpointError, KeyError) as exc:
+        return _fail("train", f"--resume {args.out}: {exc}")
+    except ValueError as exc:
+        return _fail("train", exc)
+
+    # --- train ------------------------------------------------------------------
+    try:
+        summary = train(
+            args.data, args.out, config, resume=args.resume, progress=not args.no_progress
+        )
+    except ValueError as exc:  # e.g. a resumed run whose configuration differs
+        return _fail("train", exc)
+    print(
+        f"trained {summary.epochs_run} epochs in {summary.seconds:.1f} s -> {summary.checkpoint} "
+        f"(log {summary.log_csv})"
+    )
+    _write_json(
+        args.json,
+        {
+            "checkpoint": str(summary.checkpoint),
+            "log_csv": str(summary.log_csv),
+            "epochs_run": summary.epochs_run,
+            "seconds": summary.seconds,
+            "final": {k: _finite_json(float(v)) for k, v in summary.final.items()},
+        },
+    )
+    return 0
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    """Handler of ``mcff detector calibrate``."""
+    import warnings
+
+    from detector.calibrate import DEFAULT_NMI_EDGES, calibrate
+    from detector.checkpoint import CheckpointError
+    from detector.conformal import SmallCalibrationSetWarning
+    from detector.detect import DetectorConfig, MCFFDetector
+
+    # --- check the input ------------------------------------------------------
+    try:
+        _check_split(args.data, args.split, need_labels=True)
+        # Loading the networks, not only the file, so that weights that do not fit
+        # their configs are bad input too.
+        MCFFDetector.from_checkpoint(args.checkpoint, DetectorConfig(calibration="none"))
+        if args.checkpoint == "default" and args.out is None:
+            raise InputError("--checkpoint default: give --out (the shipped file is not changed)")
+    except (InputError, CheckpointError) as exc:
+        return _fail("calibrate", exc)
+
+    # --- calibrate --------------------------------------------------------------
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", SmallCalibrationSetWarning)
+        try:
+            summary = calibrate(
+                args.checkpoint,
+                args.data,
+                split=args.split,
+                alpha=args.alpha,
+                out_path=args.out,
+                progress=not args.no_progress,
+                match_iou=args.match_iou,
+                nmi_edges=args.nmi_edges if args.nmi_edges is not None else DEFAULT_NMI_EDGES,
+                detector_config=DetectorConfig(proposals=args.proposals, calibration="none"),
+            )
+        except ValueError as exc:
+            return _fail("calibrate", exc, status=1)
+    for w in caught:
+        print(f"mcff detector calibrate: warning: {w.message}", file=sys.stderr)
+    print(
+        f"{summary.num_frames} frames of split {summary.split!r}: {summary.num_detections} "
+        f"detections, {summary.num_gt} cars, n = {summary.n['coordinate']} matched at 3D IoU >= "
+        f"{summary.match_iou} (at least {summary.n['min_needed']} needed for alpha "
+        f"{summary.alpha}); mondrian bins {list(summary.mondrian_bins)} at NMI edges "
+        f"{list(summary.nmi_edges)}; raw quantile coverage {summary.raw_coverage:.3f}"
+    )
+    print(f"wrote calibrators coordinate, boxwise, mondrian into {summary.checkpoint}")
+    _write_json(args.json, summary.to_dict())
+    return 0
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    """Handler of ``mcff detector predict``."""
+    import time
+
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from detector import kitti_io
+    from detector.checkpoint import CheckpointError
+    from detector.detect import DetectorConfig, MCFFDetector
+
+    # --- check the input ------------------------------------------------------
+    try:
+        ids = _check_split(args.data, args.split, need_labels=args.proposals == "oracle")
+        if args.out.exists() and not args.out.is_dir():
+            raise InputError(f"--out {args.out} is a file")
+        if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
+            raise InputError(f"--out {args.out} is not empty: pass --overwrite to write into it")
+        detector = MCFFDetector.from_checkpoint(
+            args.checkpoint,
+            DetectorConfig(proposals=args.proposals, calibration=args.calibration),
+        )
+    except (InputError, CheckpointError) as exc:
+        return _fail("predict", exc)
+
+    # --- predict ----------------------------------------------------------------
+    dataset = kitti_io.KittiDataset(args.data)
+    args.out.mkdir(parents=True, exist_ok=True)
+    counts, total_ms = [], []
+    start = time.perf_counter()
+    for frame_id in tqdm(ids, desc="predict", disable=args.no_progress):
+        frame = dataset.frame(frame_id)
+        result = detector.detect_timed(frame)
+        kitti_io.write_predictions(args.out, frame_id, result.detections, frame.calib)
+        counts.append(len(result.detections))
+        total_ms.append(result.timings.total_ms)
+    seconds = time.perf_counter() - start
+    print(
+        f"wrote {len(ids)} frames ({sum(counts)} detections, calibration "
+        f"{args.calibration!r}, proposals {args.proposals!r}) to {args.out} in {seconds:.1f} s"
+    )
+    _write_json(
+        args.json,
+        {
+            "num_frames": len(ids),
+            "num_detections": int(sum(counts)),
+            "split": args.split,
+            "calibration": args.calibration,
+            "proposals": args.proposals,
+            "checkpoint": detector.source,
+            "median_frame_ms": float(np.median(total_ms)),
+            "seconds": seconds,
+        },
+    )
+    return 0
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    """Handler of ``mcff detector bench``."""
+    from detector import kitti_io
+    from detector.bench import BenchConfig
+    from detector.bench import run_bench as bench
+    from detector.checkpoint import CheckpointError
+    from detector.detect import DetectorConfig, MCFFDetector
+
+    # --- check the input ------------------------------------------------------
+    try:
+        if args.data is not None:
+            ids = _check_split(args.data, args.split, need_labels=False)
+        config = BenchConfig(
+            objects=args.objects,
+            threads=args.threads,
+            repeats=args.repeats,
+            warmup=args.warmup,
+            max_frames=args.frames,
+            seed=args.seed,
+        )
+        detector = MCFFDetector.from_checkpoint(args.checkpoint, DetectorConfig(calibration="none"))
+        calibration = args.calibration
+        if calibration == "auto":
+            calibration = "coordinate" if "coordinate" in detector.calibrators else "none"
+        detector = detector.with_config(DetectorConfig(calibration=calibration))
+    except (InputError, CheckpointError, ValueError) as exc:
+        return _fail("bench", exc)
+
+    # --- measure ----------------------------------------------------------------
+    frames = None
+    if args.data is not None:
+        dataset = kitti_io.KittiDataset(args.data)
+        frames = [dataset.frame(i) for i in ids[: config.max_frames]]
+    where = f"{len(frames)} frames of {args.data}" if frames else "synthetic frames"
+    print(f"bench {detector.source} (calibration {calibration!r}) on {where}")
+    result = bench(detector, frames, config, progress=print)
+    print(result.table())
+    payload = result.to_dict()
+    payload.update(checkpoint=detector.source, calibration=calibration)
+    _write_json(args.json, payload)
+    return 0
+
+
+def run_plot(args: argparse.Namespace) -> int:
+    """Handler of ``mcff detector plot``."""
+    if not args.log.is_file():
+        return _fail("plot", f"--log {args.log}: no such file")
+    try:
+        from detector.training_log import plot_training_log
+    except ImportError as exc:
+        return _fail("plot", f"plotting is not available: {exc}", status=1)
+    try:
+        summary = plot_training_log(args.log, args.out)
+    except (ValueError, KeyError, OSError) as exc:
+        return _fail("plot", exc)
+    print(
+        f"{summary.epochs} epochs: Pearson r of per-epoch mean U and NMI = "
+        f"{summary.pearson_r:.3f}; wrote {args.out}"
+    )
+    _write_json(
+        args.json,
+        {
+            "pearson_r": _finite_json(float(summary.pearson_r)),
+            "epochs": summary.epochs,
+            "log": str(args.log),
+            "figure": str(args.out),
+        },
+    )
     return 0
 
 

@@ -1,0 +1,522 @@
+"""The MCFF detector at inference: one :class:`~detector.frames.Frame` in,
+:class:`~detector.frames.Detections` out.
+
+Pipeline of :meth:`MCFFDetector.detect_timed` (each stage timed, see
+:class:`StageTimings`):
+
+1. ``proposals``: the RGB proposal network on the image (a blank image gives none);
+2. ``lidar_proposals``: clusters of non-ground LiDAR points projected into the
+   image, merged with the RGB ones (:func:`detector.proposals.merge_proposals`),
+   so that a camera failure still yields objects (SPEC 2, "Proposals");
+3. ``roi``: ground removal (:func:`detector.roi.non_ground_points`, as in
+   training) and the deterministic RoI batch (``rng=None``);
+4. ``network``: :class:`~detector.model.MCFFNet` in eval mode under
+   ``torch.inference_mode`` (``z = mu_joint``, Monte-Carlo free);
+5. ``nms``: score, score threshold and greedy BEV NMS between the 3D boxes;
+6. ``calibration``: the stored conformal calibrator of the configured kind
+   widens (or narrows) the quantile corners into calibrated bounds.
+
+Score: ``score = sigmoid(score_logit) ** (1 - w) * proposal_score ** w`` with
+``w = proposal_score_weight`` (default 0.5, the geometric mean). The RoI head
+judges the crop and the frustum; the proposal score carries the evidence the
+proposal stage saw (the heatmap peak, or a LiDAR cluster's point count) that a
+fixed-size crop may lose. ``w = 0`` ranks by the network alone.
+
+Bounds: calibrated ``[lower, upper]`` are widened where needed to contain the
+mean corners (a calibrator with a negative offset may shrink an interval past
+them); widening only adds coverage, so the conformal guarantee stands. An
+infinite conformal offset (a calibration set too small for alpha) is capped at
+``max_half_width_m`` around the mean corners so that everything downstream stays
+finite; such bounds carry no information and the calibrator warned at fit time.
+Rows with any non-finite network output are dropped (counted in
+``StageTimings.dropped_nonfinite``), so the result never holds NaN.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, fields
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+import torch
+
+from detector.checkpoint import CheckpointError, config_from_dict, load_checkpoint
+from detector.conformal import (
+    BoxwiseCQR,
+    CoordinateCQR,
+    MondrianCQR,
+    load_calibrator,
+)
+from detector.frames import Detections, Frame
+from detector.iou import iou_bev
+from detector.lidar_proposals import LidarProposalConfig, lidar_proposals
+from detector.model import MCFFNet, ModelConfig
+from detector.proposal_net import ProposalNet, ProposalNetConfig
+from detector.proposals import Proposals, merge_proposals, oracle_proposals
+from detector.roi import build_roi_batch, non_ground_points
+
+ProposalSource = Literal["merged", "rgb", "lidar", "oracle"]
+PROPOSAL_SOURCES: tuple[str, ...] = ("merged", "rgb", "lidar", "oracle")
+CalibrationKind = Literal["coordinate", "boxwise", "mondrian", "none"]
+CALIBRATION_KINDS: tuple[str, ...] = ("coordinate", "boxwise", "mondrian", "none")
+CALIBRATOR_CLASSES: dict[str, type[CoordinateCQR | BoxwiseCQR | MondrianCQR]] = {
+    "coordinate": CoordinateCQR,
+    "boxwise": BoxwiseCQR,
+    "mondrian": MondrianCQR,
+}
+"""Checkpoint key in ``calibrators`` -> calibrator class."""
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """How :class:`MCFFDetector` turns a frame into detections."""
+
+    proposals: ProposalSource = "merged"
+    """``"merged"`` (RGB + LiDAR), ``"rgb"``, ``"lidar"`` or ``"oracle"`` (ground-truth
+    image boxes of the frame's labels; ablations only)."""
+    proposal_score_threshold: float = 0.3
+    """RGB heatmap peaks below this are no proposals, in [0, 1]."""
+    max_proposals: int = 20
+    """Most RGB proposals per frame, >= 1."""
+    merge_iou: float = 0.5
+    """2D IoU above which a LiDAR proposal confirms an RGB one, in [0, 1]."""
+    score_threshold: float = 0.05
+    """Detections scoring below this are dropped, in [0, 1]."""
+    nms_iou_bev: float = 0.1
+    """BEV IoU above which the lower-scored of two 3D boxes is suppressed, in [0, 1]
+    (1 disables NMS). Cars do not overlap on the road, so the default is low."""
+    proposal_score_weight: float = 0.5
+    """Exponent ``w`` of the proposal score in the detection score, in [0, 1]."""
+    calibration: CalibrationKind = "coordinate"
+    """Stored calibrator giving the bounds: ``"coordinate"``, ``"boxwise"``,
+    ``"mondrian"``, or ``"none"`` (the raw quantile corners)."""
+    max_half_width_m: float = 100.0
+    """Cap on ``|bound - mean corner|``, metres, > 0 (only reached by infinite offsets)."""
+    num_threads: int | None = None
+    """torch intra-op threads while detecting (a process-wide setting); None leaves it."""
+
+    def __post_init__(self) -> None:
+        if self.proposals not in PROPOSAL_SOURCES:
+            raise ValueError(
+                f"DetectorConfig.proposals must be one of {PROPOSAL_SOURCES}, "
+                f"got {self.proposals!r}"
+            )
+        if self.calibration not in CALIBRATION_KINDS:
+            raise ValueError(
+                f"DetectorConfig.calibration must be one of {CALIBRATION_KINDS}, "
+                f"got {self.calibration!r}"
+            )
+        for name in (
+            "proposal_score_threshold",
+            "merge_iou",
+            "score_threshold",
+            "nms_iou_bev",
+            "proposal_score_weight",
+        ):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"DetectorConfig.{name} must lie in [0, 1], got {value}")
+        if isinstance(self.max_proposals, bool) or self.max_proposals < 1:
+            raise ValueError(
+                f"DetectorConfig.max_proposals must be an int >= 1, got {self.max_proposals}"
+            )
+        if not (np.isfinite(self.max_half_width_m) and self.max_half_width_m > 0):
+            raise ValueError(
+                f"DetectorConfig.max_half_width_m must be finite and > 0, "
+                f"got {self.max_half_width_m}"
+            )
+        if self.num_threads is not None and (
+            isinstance(self.num_threads, bool) or self.num_threads < 1
+        ):
+            raise ValueError(
+                f"DetectorConfig.num_threads must be None or an int >= 1, got {self.num_threads}"
+            )
+
+
+@dataclass(frozen=True)
+class StageTimings:
+    """Wall-clock milliseconds of one :meth:`MCFFDetector.detect_timed` call, per stage.
+
+    ``total_ms`` spans the whole call (so it includes the small glue between
+    stages). ``num_proposals`` entered the network; ``dropped_nonfinite`` rows
+    were dropped for a non-finite output.
+    """
+
+    proposals_ms: float = 0.0
+    lidar_proposals_ms: float = 0.0
+    roi_ms: float = 0.0
+    network_ms: float = 0.0
+    nms_ms: float = 0.0
+    calibration_ms: float = 0.0
+    total_ms: float = 0.0
+    num_proposals: int = 0
+    dropped_nonfinite: int = 0
+
+    def as_dict(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+
+STAGES: tuple[str, ...] = (
+    "proposals",
+    "lidar_proposals",
+    "roi",
+    "network",
+    "nms",
+    "calibration",
+    "total",
+)
+"""Stage names; ``StageTimings.<stage>_ms`` holds each."""
+
+
+class TimedDetections(NamedTuple):
+    detections: Detections
+    timings: StageTimings
+
+
+class RawOutput(NamedTuple):
+    """Uncalibrated network outputs for K proposals (numpy, float64).
+
+    ``boxes`` (K, 7) camera frame; ``corners``, ``q_lo``, ``q_hi`` (K, 8, 3)
+    camera frame, metres; ``network_score`` (K,) ``sigmoid(score_logit)``;
+    ``nmi`` (K,) raw (unclipped) NMI; ``point_count`` (K,) frustum points.
+    """
+
+    boxes: np.ndarray
+    corners: np.ndarray
+    q_lo: np.ndarray
+    q_hi: np.ndarray
+    network_score: np.ndarray
+    nmi: np.ndarray
+    point_count: np.ndarray
+
+
+def nms_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Greedy NMS of (K, 7) camera boxes by their BEV IoU -> kept indices, best first.
+
+    A box is suppressed when its BEV IoU with a higher-scored kept box exceeds
+    ``iou_threshold`` (so 1 keeps everything); ties in score keep the lower index.
+    """
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    order = np.argsort(-scores, kind="stable")
+    if len(order) <= 1 or iou_threshold >= 1.0:
+        return order.astype(np.int64)
+    sorted_boxes = np.asarray(boxes, dtype=np.float64)[order]
+    overlap = iou_bev(sorted_boxes, sorted_boxes) > iou_threshold
+    alive = np.ones(len(order), dtype=bool)
+    keep = []
+    for i in range(len(order)):
+        if alive[i]:
+            keep.append(i)
+            alive &= ~overlap[i]
+    return order[np.asarray(keep, dtype=np.int64)]
+
+
+def finalise_bounds(
+    corners: np.ndarray, lower: np.ndarray, upper: np.ndarray, max_half_width_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 8, 3) bounds -> bounds containing ``corners`` and within ``max_half_width_m``.
+
+    ``lower <= corners <= upper`` after widening; then ``corners - cap <= lower``
+    and ``upper <= corners + cap``; infinities become the cap.
+    """
+    lo = np.minimum(np.maximum(lower, corners - max_half_width_m), corners)
+    hi = np.maximum(np.minimum(upper, corners + max_half_width_m), corners)
+    return lo, hi
+
+
+def _timer() -> float:
+    return time.perf_counter() * 1e3
+
+
+class MCFFDetector:
+    """The trained detector (both networks, LiDAR proposal settings, calibrators).
+
+    Build with :meth:`from_checkpoint`. ``detect`` never mutates the frame and
+    is deterministic for a given frame; ``last_timings`` holds the stage
+    timings of the latest call.
+    """
+
+    def __init__(
+        self,
+        model: MCFFNet,
+        proposal_net: ProposalNet,
+        lidar_config: LidarProposalConfig,
+        calibrators: dict[str, Any] | None = None,
+        config: DetectorConfig | None = None,
+        source: str = "<memory>",
+    ) -> None:
+        self.config = DetectorConfig() if config is None else config
+        self.source = source
+        self.model = model.eval()
+        # Batch norms folded once: the same outputs as eval mode, faster per frame.
+        self.proposal_net = proposal_net.fused()
+        self.lidar_config = lidar_config
+        self.calibrators = dict(calibrators or {})
+        self.calibrator = self._pick_calibrator(self.config.calibration)
+        self.last_timings = StageTimings()
+
+    def _pick_calibrator(self, kind: str) -> CoordinateCQR | BoxwiseCQR | MondrianCQR | None:
+        if kind == "none":
+            return None
+        if kind not in self.calibrators:
+            stored = sorted(self.calibrators) or "none"
+            raise CheckpointError(
+                f"checkpoint {self.source} has no {kind!r} calibrator (stored: {stored}); run "
+                "`mcff detector calibrate` on it, or detect with calibration='none'"
+            )
+        try:
+            calibrator = load_calibrator(self.calibrators[kind])
+        except ValueError as exc:
+            raise CheckpointError(
+                f"checkpoint {self.source}: bad {kind!r} calibrator: {exc}"
+            ) from exc
+        expected = CALIBRATOR_CLASSES[kind]
+        if not isinstance(calibrator, expected):
+            raise CheckpointError(
+                f"checkpoint {self.source}: calibrator {kind!r} is a {calibrator.kind}, "
+                f"expected {expected.kind}"
+            )
+        return calibrator
+
+    # --- construction ---------------------------------------------------------
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | os.PathLike[str] = "default", config: DetectorConfig | None = None
+    ) -> MCFFDetector:
+        """Load a checkpoint (``"default"``: the shipped one).
+
+        Raises :class:`~detector.checkpoint.CheckpointError` naming the file when it
+        is missing, corrupt, from another version, or lacks the configured calibrator.
+        """
+        payload = load_checkpoint(path)
+        where = payload["path"]
+        configs, models = payload.get("configs", {}), payload.get("models", {})
+        missing = [f"configs.{k}" for k in ("model", "proposal_net", "lidar") if k not in configs]
+        missing += [f"models.{k}" for k in ("mcff", "proposal_net") if k not in models]
+        if missing:
+            raise CheckpointError(f"checkpoint {where} lacks {', '.join(missing)}")
+        model_config = config_from_dict(ModelConfig, configs["model"])
+        proposal_config = config_from_dict(ProposalNetConfig, configs["proposal_net"])
+        lidar_config = config_from_dict(LidarProposalConfig, configs["lidar"])
+        model = MCFFNet(model_config)
+        proposal_net = ProposalNet(proposal_config)
+        try:
+            model.load_state_dict(models["mcff"])
+            proposal_net.load_state_dict(models["proposal_net"])
+        except (RuntimeError, KeyError, TypeError) as exc:
+            raise CheckpointError(
+                f"checkpoint {where}: weights do not fit the stored configs: {exc}"
+            ) from exc
+        return cls(
+            model,
+            proposal_net,
+            lidar_config,
+            calibrators=payload.get("calibrators", {}),
+            config=config,
+            source=where,
+        )
+
+    def with_config(self, config: DetectorConfig) -> MCFFDetector:
+        """The same networks and calibrators under another :class:`DetectorConfig`."""
+        out = object.__new__(MCFFDetector)
+        out.__dict__.update(self.__dict__)
+        out.config = config
+        out.calibrator = self._pick_calibrator(config.calibration)
+        out.last_timings = StageTimings()
+        return out
+
+    # --- stages -----------------------------------------------------------------
+
+    def rgb_proposals(self, frame: Frame) -> Proposals:
+        """The proposal network's boxes on ``frame.image`` (none for a blank image)."""
+        cfg = self.config
+        return self.proposal_net.propose(
+            frame.image, cfg.proposal_score_threshold, cfg.max_proposals
+        )[0]
+
+    def lidar_proposals(self, frame: Frame) -> Proposals:
+        """Image boxes of the car-sized non-ground LiDAR clusters."""
+        return lidar_proposals(frame.points, frame.calib, frame.image.shape[:2], self.lidar_config)
+
+    def raw(self, frame: Frame, boxes: Proposals | np.ndarray) -> RawOutput:
+        """Uncalibrated outputs for given (K, 4) pixel boxes (or ``Proposals``) of a frame.
+
+        Ground removal, a deterministic RoI batch and the network in eval mode
+        under ``torch.inference_mode``; K = 0 gives empty arrays.
+        """
+        image_boxes = boxes.boxes if isinstance(boxes, Proposals) else boxes
+        image_boxes = np.asarray(image_boxes, dtype=np.float64).reshape(-1, 4)
+        batch = build_roi_batch(
+            frame.image,
+            non_ground_points(frame.points, self.lidar_config),
+            frame.calib,
+            image_boxes,
+            self.model.config.camera.crop_size_px,
+            self.model.config.pointnet.num_points,
+            rng=None,
+        )
+        return self._network(batch)
+
+    def _network(self, batch: Any) -> RawOutput:
+        k = batch.size
+        if k == 0:
+            empty3 = np.zeros((0, 8, 3))
+            return RawOutput(
+                np.zeros((0, 7)), empty3, empty3, empty3, np.zeros(0), np.zeros(0), np.zeros(0)
+            )
+        self.model.eval()
+        with torch.inference_mode():
+            out = self.model(batch)
+        dec = out.decoder
+        return RawOutput(
+            boxes=dec.boxes.double().numpy(),
+            corners=dec.corners.double().numpy(),
+            q_lo=dec.q_lo.double().numpy(),
+            q_hi=dec.q_hi.double().numpy(),
+            network_score=torch.sigmoid(dec.score_logit).double().numpy(),
+            nmi=out.fusion.nmi_raw.double().numpy(),
+            point_count=batch.mask.sum(dim=1).double().numpy(),
+        )
+
+    def calibrate_bounds(
+        self, corners: np.ndarray, q_lo: np.ndarray, q_hi: np.ndarray, nmi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 8, 3) raw quantile corners -> finite calibrated bounds (module docstring)."""
+        cal = self.calibrator
+        if len(corners) == 0 or cal is None:
+            lower, upper = q_lo, q_hi
+        elif isinstance(cal, MondrianCQR):
+            lower, upper = cal.apply(q_lo, q_hi, nmi)
+        else:
+            lower, upper = cal.apply(q_lo, q_hi)
+        return finalise_bounds(corners, lower, upper, self.config.max_half_width_m)
+
+    # --- the whole frame ----------------------------------------------------------
+
+    def detect(self, frame: Frame) -> Detections:
+        """``frame`` -> calibrated :class:`Detections` (see the module docstring)."""
+        return self.detect_timed(frame).detections
+
+    def detect_timed(self, frame: Frame, proposals: Proposals | None = None) -> TimedDetections:
+        """:meth:`detect` with its :class:`StageTimings` (also kept in ``last_timings``).
+
+        ``proposals``, when given, replace the configured proposal source (both
+        proposal stages then take 0 ms); the benchmark feeds K boxes this way.
+        """
+        cfg = self.config
+        previous_threads = torch.get_num_threads()
+        if cfg.num_threads is not None and cfg.num_threads != previous_threads:
+            torch.set_num_threads(cfg.num_threads)
+        try:
+            return self._detect(frame, proposals)
+        finally:
+            if torch.get_num_threads() != previous_threads:
+                torch.set_num_threads(previous_threads)
+
+    def _detect(self, frame: Frame, given: Proposals | None) -> TimedDetections:
+        cfg = self.config
+        start = _timer()
+        t_rgb = t_lidar = 0.0
+        if given is not None:
+            proposals = given
+        elif cfg.proposals == "oracle":
+            if frame.labels is None:
+                raise ValueError(f"frame {frame.frame_id}: oracle proposals need labels")
+            proposals = oracle_proposals(frame.labels)
+        else:
+            t0 = _timer()
+            rgb = self.rgb_proposals(frame) if cfg.proposals in ("merged", "rgb") else None
+            t1 = _timer()
+            lidar = self.lidar_proposals(frame) if cfg.proposals in ("merged", "lidar") else None
+            if rgb is not None and lidar is not None:
+                proposals = merge_proposals(rgb, lidar, cfg.merge_iou)
+            else:
+                proposals = rgb if rgb is not None else lidar  # type: ignore[assignment]
+                assert proposals is not None
+            # The merge is booked to the LiDAR stage: it exists only because of it.
+            t_rgb, t_lidar = t1 - t0, _timer() - t1
+
+        t3 = _timer()
+        if len(proposals) == 0:
+            timings = StageTimings(
+                proposals_ms=t_rgb, lidar_proposals_ms=t_lidar, total_ms=_timer() - start
+            )
+            self.last_timings = timings
+            return TimedDetections(Detections.empty(), timings)
+        batch = build_roi_batch(
+            frame.image,
+            non_ground_points(frame.points, self.lidar_config),
+            frame.calib,
+            proposals.boxes,
+            self.model.config.camera.crop_size_px,
+            self.model.config.pointnet.num_points,
+            rng=None,
+        )
+        t4 = _timer()
+        raw = self._network(batch)
+        t5 = _timer()
+
+        finite = (
+            np.isfinite(raw.boxes).all(axis=1)
+            & np.isfinite(raw.q_lo).all(axis=(1, 2))
+            & np.isfinite(raw.q_hi).all(axis=(1, 2))
+            & np.isfinite(raw.corners).all(axis=(1, 2))
+            & np.isfinite(raw.network_score)
+            & np.isfinite(raw.nmi)
+        )
+        w = cfg.proposal_score_weight
+        score = raw.network_score ** (1.0 - w) * proposals.scores**w
+        candidates = np.flatnonzero(finite & (score >= cfg.score_threshold))
+        keep = candidates[nms_bev(raw.boxes[candidates], score[candidates], cfg.nms_iou_bev)]
+        t6 = _timer()
+        lower, upper = self.calibrate_bounds(
+            raw.corners[keep], raw.q_lo[keep], raw.q_hi[keep], raw.nmi[keep]
+        )
+        detections = Detections(
+            boxes=raw.boxes[keep],
+            corners=raw.corners[keep],
+            lower=lower,
+            upper=upper,
+            bbox=proposals.boxes[keep],
+            score=score[keep],
+            nmi=raw.nmi[keep],
+            mau=(upper - lower).reshape(len(keep), 24).mean(axis=1),
+        )
+        end = _timer()
+        timings = StageTimings(
+            proposals_ms=t_rgb,
+            lidar_proposals_ms=t_lidar,
+            roi_ms=t4 - t3,
+            network_ms=t5 - t4,
+            nms_ms=t6 - t5,
+            calibration_ms=end - t6,
+            total_ms=end - start,
+            num_proposals=len(proposals),
+            dropped_nonfinite=int((~finite).sum()),
+        )
+        self.last_timings = timings
+        return TimedDetections(detections, timings)
+
+
+def detect(frame: Frame, detector: MCFFDetector) -> Detections:
+    """Functional form of :meth:`MCFFDetector.detect`."""
+    return detector.detect(frame)
+
+
+__all__ = [
+    "CALIBRATION_KINDS",
+    "CALIBRATOR_CLASSES",
+    "PROPOSAL_SOURCES",
+    "STAGES",
+    "DetectorConfig",
+    "MCFFDetector",
+    "RawOutput",
+    "StageTimings",
+    "TimedDetections",
+    "detect",
+    "finalise_bounds",
+    "nms_bev",
+]

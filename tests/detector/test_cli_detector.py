@@ -1,0 +1,182 @@
+"""``mcff detector calibrate / predict / bench / plot / train``: round trips and exit codes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from detector import detect, kitti_io, model
+from detector.checkpoint import save_checkpoint
+from detector.cli import CALIBRATION_KINDS, MODALITIES, PROPOSAL_SOURCES, main
+from detector.lidar_proposals import LidarProposalConfig
+from detector.model import MCFFNet, ModelConfig
+from detector.proposal_net import ProposalNet, ProposalNetConfig
+
+
+def write_untrained(path) -> None:
+    torch.manual_seed(0)  # a test is an entry point: the initialisation is global-RNG based
+    save_checkpoint(
+        path,
+        configs={
+            "model": ModelConfig(),
+            "proposal_net": ProposalNetConfig(),
+            "lidar": LidarProposalConfig(),
+        },
+        models={
+            "mcff": MCFFNet().state_dict(),
+            "proposal_net": ProposalNet(generator=torch.Generator().manual_seed(0)).state_dict(),
+        },
+    )
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """Three sandbox frames, listed in every split (the split lists are rewritten)."""
+    from mcff_gym.sandbox import SandboxConfig, generate
+
+    root = tmp_path_factory.mktemp("sandbox") / "data"
+    generate(root, SandboxConfig(frames=3, seed=7, frames_per_episode=3), progress=False)
+    ids = sorted(p.stem for p in (root / "training" / "label_2").glob("*.txt"))
+    for split in kitti_io.SPLITS:
+        kitti_io.write_split(root, split, ids)
+    return root
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
+    write_untrained(path)
+    return path
+
+
+def test_choices_match_the_library():
+    assert PROPOSAL_SOURCES == detect.PROPOSAL_SOURCES
+    assert CALIBRATION_KINDS == detect.CALIBRATION_KINDS
+    assert MODALITIES == model.MODALITIES
+
+
+@pytest.mark.filterwarnings("ignore::detector.conformal.SmallCalibrationSetWarning")
+def test_calibrate_predict_eval_round_trip(tmp_path, data, checkpoint, capsys):
+    calibrated = tmp_path / "calibrated.pt"
+    cal_json = tmp_path / "cal.json"
+    status = main(
+        [
+            "detector", "calibrate", "--data", str(data), "--checkpoint", str(checkpoint),
+            "--out", str(calibrated), "--split", "calib", "--match-iou", "0",
+            "--proposals", "oracle", "--no-progress", "--json", str(cal_json),
+        ]
+    )  # fmt: skip
+    assert status == 0
+    cal = json.loads(cal_json.read_text())
+    assert cal["n"]["coordinate"] > 0 and cal["match_iou"] == 0.0
+
+    pred = tmp_path / "pred"
+    args = ["detector", "predict", "--data", str(data), "--split", "test"]
+    args += ["--checkpoint", str(calibrated), "--out", str(pred), "--no-progress"]
+    assert main(args) == 0
+    ids = kitti_io.read_split(data, "test")
+    for frame_id in ids:
+        labels = kitti_io.read_labels(pred / f"{frame_id}.txt")
+        bounds = kitti_io.read_bounds(pred / f"{frame_id}.npz")
+        assert len(labels) == len(bounds)
+        assert labels.score is not None and np.all(labels.score >= 0)
+        assert np.all(bounds.lower <= bounds.corners) and np.all(bounds.corners <= bounds.upper)
+        np.testing.assert_allclose(
+            bounds.mau, (bounds.upper - bounds.lower).reshape(len(bounds), 24).mean(axis=1)
+        )
+
+    # A non-empty prediction folder is refused without --overwrite.
+    assert main(args) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert main([*args, "--overwrite", "--calibration", "mondrian"]) == 0
+
+    out = tmp_path / "eval.json"
+    ev = ["detector", "eval", "--data", str(data), "--pred", str(pred), "--json", str(out)]
+    assert main(ev) == 0
+    figures = json.loads(out.read_text())
+    assert figures["num_frames"] == len(ids)
+    for key in ("MAU", "coverage_coordinate", "coverage_box", "num_matched"):
+        assert key in figures
+    # MAU over all boxes is the mean of the per-object widths written beside them.
+    maus = np.concatenate([kitti_io.read_bounds(pred / f"{i}.npz").mau for i in ids])
+    if len(maus):
+        assert figures["MAU"] == pytest.approx(float(maus.mean()))
+        assert figures["num_detections"] == len(maus)
+    assert any(k.startswith("Car_3d_unc") for k in figures)
+
+
+def test_bench_writes_every_stage(tmp_path, checkpoint, data):
+    out = tmp_path / "bench.json"
+    status = main(
+        [
+            "detector", "bench", "--checkpoint", str(checkpoint), "--data", str(data),
+            "--objects", "1,3", "--threads", "1", "--repeats", "2", "--warmup", "1",
+            "--frames", "1", "--json", str(out),
+        ]
+    )  # fmt: skip
+    assert status == 0
+    payload = json.loads(out.read_text())
+    rows = payload["latency_ms"]
+    assert {(r["objects"], r["stage"]) for r in rows} == {
+        (k, s) for k in (1, 3) for s in detect.STAGES
+    }
+    for r in rows:
+        assert 0 <= r["median_ms"] <= r["p90_ms"] and r["samples"] == 2
+    total = {r["objects"]: r["median_ms"] for r in rows if r["stage"] == "total"}
+    network = {r["objects"]: r["median_ms"] for r in rows if r["stage"] == "network"}
+    assert all(total[k] >= network[k] for k in total)
+
+
+@pytest.mark.parametrize("command", ["calibrate", "predict"])
+def test_missing_data_exits_2(tmp_path, checkpoint, command, capsys):
+    args = ["detector", command, "--data", str(tmp_path / "nowhere")]
+    args += ["--checkpoint", str(checkpoint)]
+    if command == "predict":
+        args += ["--out", str(tmp_path / "pred"), "--calibration", "none"]
+    assert main(args) == 2
+    assert "nowhere" in capsys.readouterr().err
+    assert not (tmp_path / "pred").exists()
+
+
+@pytest.mark.parametrize("command", ["calibrate", "predict", "bench"])
+def test_missing_and_corrupt_checkpoints_exit_2_naming_the_file(tmp_path, data, command, capsys):
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint at all")
+    for path in (tmp_path / "missing.pt", corrupt):
+        args = ["detector", command, "--checkpoint", str(path)]
+        if command != "bench":
+            args += ["--data", str(data)]
+        if command == "predict":
+            args += ["--out", str(tmp_path / "pred")]
+        assert main(args) == 2
+        assert str(path) in capsys.readouterr().err
+
+
+def test_uncalibrated_checkpoint_is_refused_for_calibrated_predictions(
+    tmp_path, data, checkpoint, capsys
+):
+    args = ["detector", "predict", "--data", str(data), "--checkpoint", str(checkpoint)]
+    assert main([*args, "--out", str(tmp_path / "pred")]) == 2
+    assert "calibrate" in capsys.readouterr().err
+
+
+def test_bad_choices_exit_2(tmp_path, checkpoint):
+    with pytest.raises(SystemExit) as exc:
+        main(["detector", "predict", "--data", ".", "--out", "x", "--calibration", "magic"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["detector", "calibrate", "--data", ".", "--checkpoint", "c", "--alpha", "1.5"])
+    assert exc.value.code == 2
+
+
+def test_train_and_plot_check_their_input(tmp_path, capsys):
+    out = tmp_path / "model.pt"
+    assert main(["detector", "train", "--data", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+    assert "nowhere" in capsys.readouterr().err
+    assert not out.exists()
+    png = tmp_path / "fig.png"
+    assert main(["detector", "plot", "--log", str(tmp_path / "none.csv"), "--out", str(png)]) == 2
+    assert not png.exists()
