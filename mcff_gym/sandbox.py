@@ -35,14 +35,15 @@ import numpy as np
 from gymnasium import spaces
 from tqdm import tqdm
 
-from detector.frames import KITTI_IMAGE_HEIGHT_PX, Calibration, Frame, FrameMeta
+from detector.frames import KITTI_IMAGE_HEIGHT_PX, Frame
 from detector.kitti_io import SPLITS, format_frame_id, write_frame, write_split
-from mcff_gym.camera import Camera, CameraConfig, CameraImage
+from mcff_gym.camera import CameraConfig, CameraImage
 from mcff_gym.degradation import PRESET_NAMES, Degradation, DegradationConfig
-from mcff_gym.ground_truth import GroundTruth, ground_truth
-from mcff_gym.lidar import Lidar, LidarConfig, LidarScan
-from mcff_gym.rig import RigConfig, calibration, rigid_inverse
-from mcff_gym.scene import Scene, SceneConfig
+from mcff_gym.ground_truth import GroundTruth
+from mcff_gym.lidar import LidarConfig, LidarScan
+from mcff_gym.rig import RigConfig
+from mcff_gym.scene import SceneConfig
+from mcff_gym.sensors import SensorSuite
 from mcff_gym.traffic import Traffic, TrafficConfig, TrafficState
 
 POLICIES = ("lane_keep", "random")
@@ -263,53 +264,23 @@ class CapturedFrame:
     episode: int
 
 
-class SensorSuite:
-    """Scene, camera and LiDAR of one generation run, and the frame they make.
-
-    One pybullet client for the whole run (``close`` releases it), so that a
-    dataset of many episodes does not open one per episode.
-    """
-
-    def __init__(self, config: SandboxConfig) -> None:
-        self.config = config
-        self.calib: Calibration = calibration(config.camera, config.rig)
-        self.scene = Scene(config.scene)
-        self.camera = Camera(config.camera, config.rig)
-        self.lidar = Lidar(config.lidar, config.rig)
-
-    def capture(
-        self, frame_id: str, episode: int, state: TrafficState, degradation: Degradation
-    ) -> CapturedFrame:
-        """Sync, render, label (before degradation), degrade: one frame."""
-        self.scene.sync(state)
-        image = self.camera.render(self.scene, state)
-        scan = self.lidar.scan(self.scene, state)
-        camera_from_world = rigid_inverse(image.world_from_camera)
-        truth = ground_truth(
-            state, camera_from_world, self.calib, image.vehicle_id, scan.vehicle_id
-        )
-        sensors = degradation.apply(
-            image.rgb, image.depth_m, scan.points, scan.beam, scan.vehicle_id, state.time_s
-        )
-        meta = FrameMeta(
-            weather=sensors.preset,
-            severity=float(sensors.severity),
-            seed=self.config.seed,
-            image_scale=self.config.image_scale,
-            lidar_hits=tuple(int(h) for h in truth.lidar_hits),
-        )
-        frame = Frame(
-            frame_id=frame_id,
-            image=sensors.rgb,
-            points=sensors.points,
-            calib=self.calib,
-            labels=truth.labels,
-            meta=meta,
-        )
-        return CapturedFrame(frame=frame, truth=truth, camera=image, scan=scan, episode=episode)
-
-    def close(self) -> None:
-        self.scene.close()
+def _captured(
+    sensors: SensorSuite,
+    frame_id: str,
+    episode: int,
+    state: TrafficState,
+    degradation: Degradation,
+    config: SandboxConfig,
+) -> CapturedFrame:
+    """Sync, render, label (before degradation), degrade: one frame of episode ``episode``."""
+    capture = sensors.capture(frame_id, state, degradation, seed=config.seed)
+    return CapturedFrame(
+        frame=capture.frame,
+        truth=capture.truth,
+        camera=capture.camera,
+        scan=capture.scan,
+        episode=episode,
+    )
 
 
 def iter_frames(config: SandboxConfig) -> Generator[CapturedFrame, None, None]:
@@ -325,7 +296,7 @@ def iter_frames(config: SandboxConfig) -> Generator[CapturedFrame, None, None]:
     root_seed = np.random.SeedSequence(config.seed)
     traffic = Traffic(config.traffic)
     try:
-        sensors = SensorSuite(config)
+        sensors = SensorSuite(config.scene, config.camera, config.lidar, config.rig)
     except BaseException:
         traffic.close()
         raise
@@ -353,7 +324,8 @@ def iter_frames(config: SandboxConfig) -> Generator[CapturedFrame, None, None]:
                             break
                     if state.crashed or state.time_s >= config.traffic.duration_s:
                         break
-                yield sensors.capture(format_frame_id(count), episode, state, degradation)
+                frame_id = format_frame_id(count)
+                yield _captured(sensors, frame_id, episode, state, degradation, config)
                 saved += 1
                 count += 1
             episode += 1

@@ -354,13 +354,7 @@ def test_cli_out_path_checks_exit_2(tmp_path, capsys):
     assert "--out" in capsys.readouterr().err and (full / "x").is_file()
 
 
-def test_cli_env_bench_is_not_implemented(capsys):
-    args = parse(["env", "bench"])
-    assert args.handler(args) == 1
-    assert "mcff env bench: not implemented yet (issue 5)" in capsys.readouterr().err
-
-
-def test_cli_generate_and_demo_write_datasets(tmp_path, capsys, monkeypatch):
+def test_cli_generate_writes_a_dataset(tmp_path, capsys):
     import json
 
     out, summary_path = tmp_path / "cli", tmp_path / "summary.json"
@@ -385,14 +379,3 @@ def test_cli_generate_and_demo_write_datasets(tmp_path, capsys, monkeypatch):
     summary = json.loads(summary_path.read_text())
     assert summary["frames"] == 1 and summary["out_dir"] == str(out)
     assert KittiDataset(out).ids() == ["000000"]
-
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(cli, "DEMO_FRAMES", 1)
-    demo = parse(["demo", "--no-progress"])
-    assert demo.handler(demo) == 0
-    assert demo.handler(demo) == 0  # replaces its own earlier output
-    assert "not built yet" in capsys.readouterr().out
-    foreign = tmp_path / cli.DEMO_OUT
-    (foreign / cli.DEMO_MARKER).unlink()
-    assert demo.handler(demo) == 2  # no longer recognisably its own: left alone
-    assert (foreign / "training").is_dir()

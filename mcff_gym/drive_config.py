@@ -1,0 +1,242 @@
+"""Configuration of MCFFDrive-v0: one frozen, validated object built from ``gym.make`` kwargs.
+
+``gym.make("MCFFDrive-v0", weather="fog", perception="blind")`` passes its
+keyword arguments to ``DriveConfig(**kwargs)``: a misspelt key raises
+``TypeError`` naming it, a bad value ``ValueError`` naming the field and its
+allowed range. Nested configs (``reward``, ``camera``, ``lidar``, ``rig``,
+``tracking``) also accept a plain dict of their fields.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass, field
+from typing import Any
+
+from mcff_gym.camera import CameraConfig
+from mcff_gym.degradation import PRESET_NAMES, DegradationConfig, SeveritySchedule
+from mcff_gym.lidar import LidarConfig
+from mcff_gym.reward import RewardConfig
+from mcff_gym.rig import RigConfig
+from mcff_gym.scene import SceneConfig
+from mcff_gym.tracking import TrackerConfig
+from mcff_gym.traffic import TrafficConfig
+
+PERCEPTION_MODES: tuple[str, ...] = ("mcff", "oracle", "blind")
+CALIBRATIONS: tuple[str, ...] = ("coordinate", "boxwise", "mondrian", "none")
+"""The detector's stored calibrators (``detector.detect.CALIBRATION_KINDS``)."""
+ACTION_TYPES: tuple[str, ...] = ("discrete", "continuous")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """Everything an MCFFDrive-v0 episode depends on (defaults in brackets)."""
+
+    # --- traffic (highway-env) ---
+    lanes_count: int = 3
+    """Lanes of the straight highway, in [1, 10]."""
+    vehicles_count: int = 20
+    """Other vehicles, in [0, 100]."""
+    vehicles_density: float = 1.0
+    """highway-env's density factor, > 0 (spacing scales with 1 / density)."""
+    duration_s: float = 40.0
+    """Episode length in seconds, > 0; the env truncates at ``time >= duration_s``."""
+    simulation_frequency_hz: int = 5
+    """Dynamics steps per second, a positive multiple of ``policy_frequency_hz``."""
+    policy_frequency_hz: int = 1
+    """Decisions (``step`` calls) per second, >= 1."""
+    initial_lane_id: int | None = None
+    """Lane the ego starts in (0 = leftmost), or None for a random one."""
+    action_type: str = "discrete"
+    """``"discrete"`` (highway-env's DiscreteMetaAction) or ``"continuous"`` (ContinuousAction)."""
+    # --- weather ---
+    weather: str = "clear"
+    """A ``mcff_gym.degradation.PRESET_NAMES`` preset, or ``"mix"`` (one drawn per episode)."""
+    severity: float | None = None
+    """Constant severity in [0, 1]; None draws one per episode, uniform in [0, 1]."""
+    severity_schedule: SeveritySchedule | None = None
+    """Severity over episode time (weather drifting); excludes ``severity``."""
+    # --- perception ---
+    perception: str = "mcff"
+    """``"mcff"`` (the detector), ``"oracle"`` (ground truth, zero-width bounds) or
+    ``"blind"`` (the detector, uncertainty features zeroed)."""
+    detector_checkpoint: str = "default"
+    """Checkpoint path, or ``"default"`` for the shipped one (unused by ``"oracle"``)."""
+    calibration: str = "coordinate"
+    """The checkpoint's calibrator giving the bounds: one of ``CALIBRATIONS``."""
+    detector_threads: int = 1
+    """torch threads while detecting, >= 1 (1: one core per env, as vector envs want)."""
+    online_calibration: bool = False
+    """Re-scale the bounds every step with ACI updated from the simulator's ground truth."""
+    aci_alpha: float = 0.1
+    """ACI's target box miscoverage, in (0, 1)."""
+    aci_gamma: float = 0.005
+    """ACI's step size, > 0 (Gibbs & Candes 2021)."""
+    aci_window: int = 500
+    """Latest box scores ACI keeps as its score set, >= 1 (tracks drift)."""
+    match_iou: float = 0.5
+    """3D IoU at which a detection is matched to ground truth (coverage, ACI), in (0, 1]."""
+    # --- observation ---
+    max_objects: int = 10
+    """K, the object slots of the observation, in [1, 100]."""
+    include_raw_sensors: bool = False
+    """Add ``"rgb"``, ``"lidar"`` and ``"lidar_count"`` to the observation."""
+    tracking: TrackerConfig = field(default_factory=TrackerConfig)
+    """Gates of the frame-to-frame association giving relative velocities."""
+    # --- reward and cost ---
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    """Reward weights (``mcff_gym.reward``)."""
+    ttc_threshold_s: float = 2.0
+    """Cost is 1 when the time-to-collision ahead is below this, seconds, > 0."""
+    # --- sensors ---
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """The RGB camera (416 x 128 px, KITTI's field of view)."""
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    """The LiDAR (64 x 250 rays over 90 degrees)."""
+    rig: RigConfig = field(default_factory=RigConfig)
+    """Sensor mounting on the ego."""
+
+    def __post_init__(self) -> None:
+        nested: dict[str, type] = {
+            "reward": RewardConfig,
+            "camera": CameraConfig,
+            "lidar": LidarConfig,
+            "rig": RigConfig,
+            "tracking": TrackerConfig,
+        }
+        for name, kind in nested.items():
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                value = kind(**value)
+                object.__setattr__(self, name, value)
+            if not isinstance(value, kind):
+                raise ValueError(
+                    f"DriveConfig.{name} must be a {kind.__name__} (or a dict of its fields), "
+                    f"got {type(value).__name__}"
+                )
+        for name, low, high in (
+            ("lanes_count", 1, 10),
+            ("vehicles_count", 0, 100),
+            ("max_objects", 1, 100),
+            ("detector_threads", 1, 256),
+            ("aci_window", 1, 10**7),
+            ("policy_frequency_hz", 1, 100),
+        ):
+            value = getattr(self, name)
+            if not (_is_int(value) and low <= value <= high):
+                raise ValueError(
+                    f"DriveConfig.{name} must be an integer in [{low}, {high}], got {value!r}"
+                )
+        sim = self.simulation_frequency_hz
+        if not (
+            _is_int(sim) and sim >= self.policy_frequency_hz and sim % self.policy_frequency_hz == 0
+        ):
+            raise ValueError(
+                "DriveConfig.simulation_frequency_hz must be an integer multiple of "
+                f"policy_frequency_hz={self.policy_frequency_hz}, got {sim!r}"
+            )
+        for name in ("vehicles_density", "duration_s", "ttc_threshold_s", "aci_gamma"):
+            value = getattr(self, name)
+            if not (_is_real(value) and math.isfinite(value) and value > 0):
+                raise ValueError(f"DriveConfig.{name} must be a finite number > 0, got {value!r}")
+        if not (_is_real(self.aci_alpha) and 0.0 < self.aci_alpha < 1.0):
+            raise ValueError(f"DriveConfig.aci_alpha must lie in (0, 1), got {self.aci_alpha!r}")
+        if not (_is_real(self.match_iou) and 0.0 < self.match_iou <= 1.0):
+            raise ValueError(f"DriveConfig.match_iou must lie in (0, 1], got {self.match_iou!r}")
+        lane = self.initial_lane_id
+        if lane is not None and not (_is_int(lane) and 0 <= lane < self.lanes_count):
+            raise ValueError(
+                f"DriveConfig.initial_lane_id must be None or in [0, {self.lanes_count - 1}], "
+                f"got {lane!r}"
+            )
+        for name, allowed in (
+            ("action_type", ACTION_TYPES),
+            ("weather", PRESET_NAMES),
+            ("perception", PERCEPTION_MODES),
+            ("calibration", CALIBRATIONS),
+        ):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(
+                    f"DriveConfig.{name} must be one of {list(allowed)}, got {value!r}"
+                )
+        if self.severity is not None and not (
+            _is_real(self.severity) and 0.0 <= self.severity <= 1.0
+        ):
+            raise ValueError(
+                f"DriveConfig.severity must be None or in [0, 1], got {self.severity!r}"
+            )
+        if self.severity_schedule is not None:
+            if not isinstance(self.severity_schedule, SeveritySchedule):
+                raise ValueError(
+                    "DriveConfig.severity_schedule must be a SeveritySchedule or None, "
+                    f"got {type(self.severity_schedule).__name__}"
+                )
+            if self.severity is not None:
+                raise ValueError("DriveConfig: give either severity or severity_schedule, not both")
+        for name in ("online_calibration", "include_raw_sensors"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"DriveConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        if not isinstance(self.detector_checkpoint, str) or not self.detector_checkpoint:
+            raise ValueError(
+                "DriveConfig.detector_checkpoint must be a non-empty path or 'default', "
+                f"got {self.detector_checkpoint!r}"
+            )
+        # Fails here, naming the traffic's field, rather than at the first reset.
+        self.traffic  # noqa: B018
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> DriveConfig:
+        """``DriveConfig(**kwargs)``, with the unknown keys named in a ``TypeError``."""
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(kwargs) - known)
+        if unknown:
+            raise TypeError(
+                f"unknown MCFFDrive option(s) {unknown}; known options: {sorted(known)}"
+            )
+        return cls(**kwargs)
+
+    @property
+    def traffic(self) -> TrafficConfig:
+        """The highway-env traffic these options describe."""
+        return TrafficConfig(
+            lanes_count=self.lanes_count,
+            vehicles_count=self.vehicles_count,
+            vehicles_density=float(self.vehicles_density),
+            duration_s=float(self.duration_s),
+            simulation_frequency_hz=self.simulation_frequency_hz,
+            policy_frequency_hz=self.policy_frequency_hz,
+            action_type=self.action_type,
+            initial_lane_id=self.initial_lane_id,
+        )
+
+    @property
+    def scene(self) -> SceneConfig:
+        """The pybullet road for ``lanes_count`` lanes."""
+        return SceneConfig(lanes_count=self.lanes_count)
+
+    @property
+    def max_episode_steps(self) -> int:
+        """``ceil(duration_s * policy_frequency_hz)`` decisions per episode."""
+        return int(math.ceil(self.duration_s * self.policy_frequency_hz - 1e-9))
+
+    @property
+    def max_lidar_points(self) -> int:
+        """Rows of the raw ``"lidar"`` observation: one per ray (extra returns are dropped)."""
+        return self.lidar.rays
+
+    def degradation(self, severity: float) -> DegradationConfig:
+        """The episode's degradation with a drawn ``severity`` (ignored under a schedule)."""
+        if self.severity_schedule is not None:
+            return DegradationConfig(preset=self.weather, schedule=self.severity_schedule)
+        value = self.severity if self.severity is not None else severity
+        return DegradationConfig(preset=self.weather, severity=float(value))

@@ -1,0 +1,234 @@
+"""MCFFDrive-v0 as a Gymnasium env: checkers, determinism, presets, vector envs, lifetime."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pybullet
+import pytest
+
+import mcff_gym
+from detector.checkpoint import CheckpointError, default_checkpoint_path
+from mcff_gym.camera import CameraConfig
+from mcff_gym.degradation import PRESET_NAMES
+from mcff_gym.drive_config import DriveConfig
+from mcff_gym.drive_env import TIMING_STAGES, MCFFDriveEnv
+from mcff_gym.lidar import LidarConfig
+from mcff_gym.observation import UNCERTAINTY_FEATURES
+
+SMALL = {
+    "vehicles_count": 5,
+    "camera": CameraConfig(width_px=208, height_px=64),
+    "lidar": LidarConfig(beams=16, azimuth_steps=100),
+}
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def load_soak():
+    spec = importlib.util.spec_from_file_location("soak", ROOT / "bench" / "soak.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["soak"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def rollout(env: gym.Env, seed: int, actions: list[int]) -> list[dict[str, np.ndarray]]:
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for action in actions:
+        obs, _, terminated, truncated, _ = env.step(action)
+        out.append(obs)
+        if terminated or truncated:
+            break
+    return out
+
+
+def test_registration_matches_the_config() -> None:
+    for env_id, mode in mcff_gym.ENV_IDS.items():
+        spec = gym.spec(env_id)
+        assert spec.entry_point == "mcff_gym.drive_env:MCFFDriveEnv"
+        assert spec.kwargs["perception"] == mode
+        assert spec.max_episode_steps == DriveConfig().max_episode_steps == 40
+
+
+def test_gymnasium_and_sb3_env_checkers_pass_without_warnings() -> None:
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make("MCFFDriveOracle-v0", **SMALL).unwrapped
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env)
+            sb3_check_env(env, warn=True)
+        messages = [str(w.message) for w in caught]
+        # SB3's advice for the contract's (K, 14) object set: use a custom features
+        # extractor, which agents/ provides. It is about the policy, not a fault of the env.
+        advice = [m for m in messages if "unconventional shape" in m and "objects" in m]
+        assert len(advice) <= 1
+        assert [m for m in messages if m not in advice] == []
+    finally:
+        env.close()
+
+
+def test_same_seed_and_actions_give_bitwise_identical_observations(untrained_checkpoint) -> None:
+    actions = [3, 1, 0, 4, 2]
+    for kwargs in ({"perception": "oracle"}, {"detector_checkpoint": str(untrained_checkpoint)}):
+        env = gym.make("MCFFDrive-v0", **SMALL, weather="mix", **kwargs)
+        try:
+            first = rollout(env, 7, actions)
+            rollout(env, 8, actions[:2])  # another episode in between
+            second = rollout(env, 7, actions)
+        finally:
+            env.close()
+        assert len(first) == len(second)
+        for a, b in zip(first, second, strict=True):
+            for key in a:
+                assert a[key].tobytes() == b[key].tobytes(), key
+        assert any(not np.array_equal(a["ego"], first[0]["ego"]) for a in first[1:])
+
+
+def test_step_info_fresh_arrays_and_episode_end() -> None:
+    env = MCFFDriveEnv(perception="oracle", duration_s=3.0, **SMALL)
+    try:
+        obs0, info0 = env.reset(seed=2)
+        obs1, reward, terminated, truncated, info = env.step(1)
+        for key in obs0:
+            assert not np.shares_memory(obs0[key], obs1[key]), key
+        assert not np.shares_memory(info0["gt_boxes"], info["gt_boxes"])
+        assert info["gt_boxes"].shape[1] == 7
+        assert set(TIMING_STAGES) <= set(info["timings_ms"]) and "total" in info["timings_ms"]
+        assert info["cost"] in (0.0, 1.0) and info["speed_mps"] > 0 and info["progress_m"] > 0
+        assert info["weather"] == "clear" and 0.0 <= info["severity"] <= 1.0
+        if len(info["gt_boxes"]):
+            assert info["coverage"] == 1.0  # oracle boxes are the ground truth
+        done = terminated
+        for _ in range(5):
+            if done or truncated:
+                break
+            _, _, done, truncated, info = env.step(1)
+        assert done or (truncated and info["time_s"] == pytest.approx(3.0))
+    finally:
+        env.close()
+
+
+def test_bad_input_raises_clear_errors() -> None:
+    with pytest.raises(TypeError, match="vehicle_count"):
+        gym.make("MCFFDriveOracle-v0", vehicle_count=3)
+    with pytest.raises(ValueError, match="max_objects"):
+        gym.make("MCFFDriveOracle-v0", max_objects=0)
+    with pytest.raises(ValueError, match="weather"):
+        MCFFDriveEnv(perception="oracle", weather="snow")
+    env = MCFFDriveEnv(perception="oracle", **SMALL)
+    try:
+        env.reset(seed=0)
+        for bad in (5, -1, 1.5, "IDLE"):
+            with pytest.raises(ValueError, match="action"):
+                env.step(bad)
+    finally:
+        env.close()
+    env.close()  # twice is safe
+    with pytest.raises(RuntimeError, match="closed"):
+        env.reset()
+    cont = MCFFDriveEnv(perception="oracle", action_type="continuous", **SMALL)
+    try:
+        cont.reset(seed=0)
+        cont.step(np.array([0.5, 0.0], dtype=np.float32))
+        with pytest.raises(ValueError, match="action"):
+            cont.step(np.array([2.0, 0.0], dtype=np.float32))
+    finally:
+        cont.close()
+
+
+@pytest.mark.parametrize("perception", ["oracle", "mcff", "blind"])
+def test_every_preset_gives_finite_observations_inside_the_space(
+    perception: str, untrained_checkpoint
+) -> None:
+    kwargs = {} if perception == "oracle" else {"detector_checkpoint": str(untrained_checkpoint)}
+    presets = PRESET_NAMES if perception != "blind" else ("camera_failure",)
+    for preset in presets:
+        env = MCFFDriveEnv(perception=perception, weather=preset, severity=1.0, **SMALL, **kwargs)
+        try:
+            obs, _ = env.reset(seed=3)
+            for _ in range(2):
+                assert env.observation_space.contains(obs), preset
+                assert all(np.isfinite(v).all() for v in obs.values()), preset
+                if perception == "blind":
+                    assert not obs["objects"][:, list(UNCERTAINTY_FEATURES)].any()
+                if perception == "oracle":
+                    assert not obs["objects"][:, list(UNCERTAINTY_FEATURES[:4])].any()
+                obs, *_ = env.step(1)
+        finally:
+            env.close()
+
+
+def test_online_calibration_reports_running_coverage() -> None:
+    env = MCFFDriveEnv(perception="oracle", online_calibration=True, **SMALL)
+    try:
+        env.reset(seed=4)
+        for _ in range(3):
+            *_, info = env.step(1)
+        if info["coverage"] is not None:
+            assert info["running_coverage"] == 1.0
+        assert "aci_alpha_t" in info
+    finally:
+        env.close()
+
+
+def test_raw_sensors_are_included_on_request() -> None:
+    env = MCFFDriveEnv(perception="oracle", include_raw_sensors=True, **SMALL)
+    try:
+        obs, _ = env.reset(seed=5)
+        assert obs["rgb"].shape == (64, 208, 3) and obs["rgb"].dtype == np.uint8
+        assert obs["lidar"].shape == (1600, 4) and 0 < obs["lidar_count"][0] <= 1600
+        assert not obs["lidar"][obs["lidar_count"][0] :].any()
+        assert env.observation_space.contains(obs)
+    finally:
+        env.close()
+
+
+def test_missing_default_checkpoint_fails_at_construction_without_leaks() -> None:
+    if default_checkpoint_path().is_file():
+        pytest.skip("a default checkpoint ships")
+    soak = load_soak()
+    before = soak.open_pybullet_clients()
+    with pytest.raises(CheckpointError, match=default_checkpoint_path().name):
+        gym.make("MCFFDrive-v0")
+    assert soak.open_pybullet_clients() == before
+
+
+def test_short_soak_and_reset_close_cycles_leak_nothing() -> None:
+    soak = load_soak()
+    result = soak.SoakResult()
+    kwargs = {"perception": "oracle", **SMALL}
+    soak.soak_steps(3 * len(PRESET_NAMES), result, kwargs)
+    soak.reset_close_cycles(20, result, kwargs)
+    assert result.ok, result.to_dict()
+    assert result.steps == 3 * len(PRESET_NAMES) and result.cycles == 20
+    assert pybullet.getConnectionInfo(physicsClientId=0)["isConnected"] in (0, 1)
+
+
+def test_subprocess_vector_env_with_the_string_id() -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    vec = make_vec_env(
+        "mcff_gym:MCFFDriveOracle-v0",
+        n_envs=2,
+        seed=0,
+        vec_env_cls=SubprocVecEnv,
+        env_kwargs={"vehicles_count": 3, **SMALL},
+    )
+    try:
+        obs = vec.reset()
+        assert obs["objects"].shape == (2, 10, 14)
+        obs, rewards, dones, infos = vec.step(np.array([1, 3]))
+        assert rewards.shape == (2,) and np.all(np.isfinite(rewards))
+        assert all("cost" in info for info in infos)
+    finally:
+        vec.close()
