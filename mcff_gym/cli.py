@@ -14,14 +14,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from mcff_gym.degradation import PRESET_NAMES
 
-DEMO_OUT = Path("mcff-demo-sandbox")
-"""Where ``mcff demo`` writes (relative to the working folder)."""
-DEMO_FRAMES = 20
-DEMO_MARKER = ".mcff-demo"
-"""File that marks a folder as ``mcff demo``'s own output, which it may replace."""
+DEMO_OUT = Path("mcff-demo")
+"""Where ``mcff demo`` writes by default (relative to the working folder)."""
+PERCEPTIONS = ("mcff", "oracle", "blind")
 
 
 def _positive_int(text: str) -> int:
@@ -94,13 +93,69 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     env = subparsers.add_parser("env", help="the driving environment")
     env_commands = env.add_subparsers(dest="env_command", metavar="COMMAND")
     env_commands.required = True
-    bench = env_commands.add_parser("bench", help="environment throughput (not implemented yet)")
+    bench = env_commands.add_parser(
+        "bench",
+        help="MCFFDrive-v0 steps/s beside highway-fast-v0",
+        description="Time MCFFDrive-v0 (the chosen perception, and oracle perception) beside "
+        "highway-env's highway-fast-v0 in one run, with the same seeded actions; print the "
+        "ratio and the per-stage breakdown of info['timings_ms'].",
+    )
+    bench.add_argument("--steps", type=_positive_int, default=200, help="timed steps per env")
+    bench.add_argument("--warmup", type=_seed, default=3, help="untimed steps first (default 3)")
+    bench.add_argument(
+        "--perception", choices=PERCEPTIONS, default="mcff", help="main run (default mcff)"
+    )
+    bench.add_argument(
+        "--no-oracle", action="store_true", help="skip the extra perception='oracle' run"
+    )
+    bench.add_argument(
+        "--threads", type=_positive_int, default=1, help="torch threads (default 1: one core)"
+    )
+    bench.add_argument("--seed", type=_seed, default=0, help="action and reset seed (default 0)")
+    bench.add_argument(
+        "--policy", choices=("random", "idle"), default="random", help="shared action sequence"
+    )
+    bench.add_argument(
+        "--vehicles", type=_seed, default=None, help="other vehicles in both sims (default: each's)"
+    )
+    bench.add_argument(
+        "--lanes", type=_positive_int, default=None, help="lanes in both sims (default: each's)"
+    )
+    bench.add_argument(
+        "--detector-checkpoint", default="default", metavar="CKPT", help="CKPT or 'default'"
+    )
+    bench.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
+    bench.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     bench.set_defaults(handler=run_env_bench)
 
     demo = subparsers.add_parser(
         "demo",
-        help=f"until the environment exists: a {DEMO_FRAMES}-frame sandbox into ./{DEMO_OUT}",
+        help="one MCFFDrive-v0 episode as an MP4 and a JSON summary",
+        description="Drive one MCFFDrive-v0 episode with the detector and the cautious "
+        "rule-based policy; write DIR/mcff-demo-episode-0.mp4 (the camera with ground-truth, "
+        "predicted and uncertainty boxes beside a bird's-eye panel) and DIR/summary.json.",
     )
+    demo.add_argument("--out", type=_folder, default=DEMO_OUT, help=f"folder (default {DEMO_OUT})")
+    demo.add_argument("--seed", type=_seed, default=0, help="episode seed (default 0)")
+    demo.add_argument(
+        "--weather", choices=PRESET_NAMES, default="mix", help="degradation preset (default mix)"
+    )
+    demo.add_argument(
+        "--steps", type=_positive_int, default=None, help="most steps (default: whole episode)"
+    )
+    demo.add_argument(
+        "--perception",
+        choices=PERCEPTIONS,
+        default="mcff",
+        help="mcff (default), oracle (ground truth, no checkpoint needed) or blind",
+    )
+    demo.add_argument(
+        "--detector-checkpoint", default="default", metavar="CKPT", help="CKPT or 'default'"
+    )
+    demo.add_argument(
+        "--vehicles", type=_seed, default=None, help="other vehicles (default: the env's)"
+    )
+    demo.add_argument("--fps", type=_positive_int, default=None, help="video frame rate")
     demo.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     demo.set_defaults(handler=run_demo)
 
@@ -146,40 +201,98 @@ def run_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_json(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=1, sort_keys=True) + "\n")
+
+
+def _format_stages(stages: dict[str, float]) -> str:
+    return ", ".join(f"{name} {ms:.2f}" for name, ms in stages.items())
+
+
 def run_env_bench(args: argparse.Namespace) -> int:
-    """``mcff env bench``: not built yet."""
-    print("mcff env bench: not implemented yet (issue 5)", file=sys.stderr)
-    return 1
+    """``mcff env bench``: parse, time the three envs, print, save."""
+    from mcff_gym.env_bench import BenchConfig, run_bench
+
+    command = "env bench"
+    if args.json is not None and args.json.is_dir():
+        return _usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
+    try:
+        config = BenchConfig(
+            steps=args.steps,
+            warmup=args.warmup,
+            perception=args.perception,
+            compare_oracle=not args.no_oracle,
+            threads=args.threads,
+            seed=args.seed,
+            policy=args.policy,
+            vehicles_count=args.vehicles,
+            lanes_count=args.lanes,
+            detector_checkpoint=args.detector_checkpoint,
+        )
+    except ValueError as exc:
+        return _usage_error(command, str(exc))
+    if config.perception != "oracle":
+        from mcff_gym.demo import MissingCheckpointError, check_checkpoint
+
+        try:
+            check_checkpoint(config.detector_checkpoint)
+        except MissingCheckpointError as exc:
+            print(f"mcff {command}: {exc}", file=sys.stderr)
+            return 1
+
+    result = run_bench(config, progress=not args.no_progress)
+    runs = [result.highway_fast, result.mcff] + ([result.oracle] if result.oracle else [])
+    print(f"{config.steps} steps each, torch threads {config.threads}, policy {config.policy}")
+    for run in runs:
+        name = run.env_id if run.perception is None else f"{run.env_id} ({run.perception})"
+        print(f"  {name:<30} {run.steps_per_s:8.2f} steps/s  {run.ms_per_step:8.2f} ms/step")
+        if run.stages_ms:
+            print(f"    stages ms: {_format_stages(run.stages_ms)}")
+    print(f"  ratio ({config.perception} / highway-fast-v0): {result.ratio:.3f}")
+    if result.oracle_ratio is not None:
+        print(f"  ratio (oracle / highway-fast-v0): {result.oracle_ratio:.3f}")
+    if args.json is not None:
+        _write_json(args.json, result.to_dict())
+    return 0
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    """``mcff demo``: until the environment exists, a small sandbox into ``./mcff-demo-sandbox``.
+    """``mcff demo``: one recorded episode with the cautious rule-based policy."""
+    from mcff_gym.demo import DemoConfig, MissingCheckpointError
+    from mcff_gym.demo import run_demo as drive
 
-    Replaces the folder only when it is empty or marked as an earlier demo's output.
-    """
-    from mcff_gym.sandbox import SandboxConfig, generate
-
-    out = DEMO_OUT
-    if out.exists() and not out.is_dir():
-        return _usage_error("demo", f"{str(out)!r} is a file; move it away to run the demo")
-    ours = (out / DEMO_MARKER).is_file()
-    if out.is_dir() and any(out.iterdir()) and not ours:
-        return _usage_error(
-            "demo", f"{str(out)!r} exists and is not an earlier demo's output; move it away"
+    command = "demo"
+    env_kwargs = {} if args.vehicles is None else {"vehicles_count": args.vehicles}
+    try:
+        config = DemoConfig(
+            seed=args.seed,
+            weather=args.weather,
+            steps=args.steps,
+            perception=args.perception,
+            detector_checkpoint=args.detector_checkpoint,
+            fps=args.fps,
+            env_kwargs=env_kwargs,
         )
+    except ValueError as exc:
+        return _usage_error(command, str(exc))
+
+    def make_policy(env_config: Any) -> Any:
+        # Imported here: agents sits above mcff_gym; only this command reaches up to it,
+        # until a trained default policy ships.
+        from agents.rule_policy import CautiousRulePolicy
+
+        return CautiousRulePolicy()
+
+    try:
+        summary = drive(args.out, config, make_policy, progress=not args.no_progress)
+    except MissingCheckpointError as exc:
+        print(f"mcff {command}: {exc}", file=sys.stderr)
+        return 1
     print(
-        f"mcff demo: the driving environment is not built yet (issue 5); writing a "
-        f"{DEMO_FRAMES}-frame sandbox dataset into ./{out} instead"
+        f"{summary.steps} steps, return {summary.episode_return:.2f}, "
+        f"collision {summary.collision}, mean speed {summary.mean_speed_mps:.1f} m/s, "
+        f"distance {summary.distance_m:.0f} m, weather {summary.weather}"
     )
-    summary = generate(
-        out,
-        SandboxConfig(frames=DEMO_FRAMES, seed=0, weather="mix"),
-        overwrite=ours,
-        progress=not args.no_progress,
-    )
-    (out / DEMO_MARKER).write_text("written by `mcff demo`; it may replace this folder\n")
-    print(
-        f"wrote {summary.frames} frames ({summary.objects} objects) to {summary.out_dir} "
-        f"in {summary.elapsed_s:.1f} s ({summary.frames_per_s:.2f} frames/s)"
-    )
+    print(f"video: {summary.video}\nsummary: {args.out / 'summary.json'}")
     return 0
