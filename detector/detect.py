@@ -51,7 +51,7 @@ from detector.conformal import (
 )
 from detector.frames import Detections, Frame
 from detector.iou import iou_bev
-from detector.lidar_proposals import LidarProposalConfig, lidar_proposals
+from detector.lidar_proposals import LidarProposalConfig, estimate_ground, lidar_proposals
 from detector.model import MCFFNet, ModelConfig
 from detector.proposal_net import ProposalNet, ProposalNetConfig
 from detector.proposals import Proposals, merge_proposals, oracle_proposals
@@ -337,9 +337,11 @@ class MCFFDetector:
             frame.image, cfg.proposal_score_threshold, cfg.max_proposals
         )[0]
 
-    def lidar_proposals(self, frame: Frame) -> Proposals:
+    def lidar_proposals(self, frame: Frame, ground: np.ndarray | None = None) -> Proposals:
         """Image boxes of the car-sized non-ground LiDAR clusters."""
-        return lidar_proposals(frame.points, frame.calib, frame.image.shape[:2], self.lidar_config)
+        return lidar_proposals(
+            frame.points, frame.calib, frame.image.shape[:2], self.lidar_config, ground
+        )
 
     def raw(self, frame: Frame, boxes: Proposals | np.ndarray) -> RawOutput:
         """Uncalibrated outputs for given (K, 4) pixel boxes (or ``Proposals``) of a frame.
@@ -420,6 +422,8 @@ class MCFFDetector:
         cfg = self.config
         start = _timer()
         t_rgb = t_lidar = 0.0
+        # One road-plane fit per frame, shared by the LiDAR proposals and the frustums.
+        ground = estimate_ground(frame.points, self.lidar_config)
         if given is not None:
             proposals = given
         elif cfg.proposals == "oracle":
@@ -430,7 +434,11 @@ class MCFFDetector:
             t0 = _timer()
             rgb = self.rgb_proposals(frame) if cfg.proposals in ("merged", "rgb") else None
             t1 = _timer()
-            lidar = self.lidar_proposals(frame) if cfg.proposals in ("merged", "lidar") else None
+            lidar = (
+                self.lidar_proposals(frame, ground)
+                if cfg.proposals in ("merged", "lidar")
+                else None
+            )
             if rgb is not None and lidar is not None:
                 proposals = merge_proposals(rgb, lidar, cfg.merge_iou)
             else:
@@ -448,7 +456,7 @@ class MCFFDetector:
             return TimedDetections(Detections.empty(), timings)
         batch = build_roi_batch(
             frame.image,
-            non_ground_points(frame.points, self.lidar_config),
+            non_ground_points(frame.points, self.lidar_config, ground),
             frame.calib,
             proposals.boxes,
             self.model.config.camera.crop_size_px,

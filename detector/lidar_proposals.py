@@ -327,9 +327,15 @@ def cell_components(ids: np.ndarray, nx: int, ny: int) -> np.ndarray:
     return (np.cumsum(is_root) - 1)[parent]
 
 
-def cluster_points(points: np.ndarray, config: LidarProposalConfig) -> LidarClusters:
-    """(N, >=3) LiDAR points -> the car-sized clusters of their non-ground points."""
-    ground = estimate_ground(points, config)
+def cluster_points(
+    points: np.ndarray, config: LidarProposalConfig, ground: np.ndarray | None = None
+) -> LidarClusters:
+    """(N, >=3) LiDAR points -> the car-sized clusters of their non-ground points.
+
+    ``ground`` is the road plane from :func:`estimate_ground`, estimated here when
+    not given (a caller that also needs it elsewhere passes it to fit it once).
+    """
+    ground = estimate_ground(points, config) if ground is None else ground
     x, y, z = _columns(points)
     empty = LidarClusters(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64), ground)
     height = z - (x * ground[0] + y * ground[1] + ground[2])
@@ -385,17 +391,19 @@ def lidar_proposals(
     calib: Calibration,
     image_hw: tuple[int, int],
     config: LidarProposalConfig | None = None,
+    ground: np.ndarray | None = None,
 ) -> Proposals:
     """(N, 4) LiDAR points -> image proposals ``SOURCE_LIDAR`` of their car-sized clusters.
 
     ``image_hw = (height, width)`` in pixels; boxes are clipped to ``[0, width
-    - 1] x [0, height - 1]``. An empty cloud gives no proposals.
+    - 1] x [0, height - 1]``. An empty cloud gives no proposals. ``ground`` as
+    in :func:`cluster_points`.
     """
     config = LidarProposalConfig() if config is None else config
     height, width = image_hw
     if height <= 0 or width <= 0:
         raise ValueError(f"image_hw must be positive (height, width), got {image_hw}")
-    clusters = cluster_points(points, config)
+    clusters = cluster_points(points, config, ground)
     if len(clusters.counts) == 0:
         return Proposals.empty()
     corners = calib.lidar_to_rect(extent_corners(clusters.lower, clusters.upper))

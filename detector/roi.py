@@ -152,13 +152,15 @@ def above_ground(points: np.ndarray, plane: np.ndarray, clearance_m: float) -> n
     return points[:, 2] - (a * points[:, 0] + b * points[:, 1] + c) > clearance_m
 
 
-def non_ground_points(points: np.ndarray, config: LidarProposalConfig) -> np.ndarray:
-    """(N, 4) LiDAR points -> those above the estimated road plane.
+def non_ground_points(
+    points: np.ndarray, config: LidarProposalConfig, ground: np.ndarray | None = None
+) -> np.ndarray:
+    """(N, 4) LiDAR points -> those above the road plane (``ground``, estimated when None).
 
     The frustums of training and inference both go through here, so the LiDAR
     branch sees the same point sets in both.
     """
-    plane = estimate_ground(points, config)
+    plane = estimate_ground(points, config) if ground is None else ground
     return points[above_ground(points, plane, config.ground_clearance_m)]
 
 
