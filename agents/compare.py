@@ -1,0 +1,143 @@
+"""Several ``mcff agent eval`` reports in one table and one plot: ``mcff agent compare``.
+
+Collision rate and mean speed are always shown together, since either alone is
+gamed by a constant action (always SLOWER never crashes; always FASTER is fast).
+The plot has one panel per weather preset: mean speed (x) against collision
+rate (y), each policy a point with its 95% intervals as error bars.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from agents.evaluate import METRICS
+
+TABLE_METRICS = (
+    "collision_rate",
+    "mean_speed_mps",
+    "return",
+    "cost_rate",
+    "min_ttc_s",
+    "progress_m",
+)
+"""Columns of the table after policy and preset."""
+assert set(TABLE_METRICS) == set(METRICS)
+
+_HEADERS = {
+    "collision_rate": "collision rate",
+    "mean_speed_mps": "mean speed (m/s)",
+    "return": "return",
+    "cost_rate": "cost rate",
+    "min_ttc_s": "min TTC (s)",
+    "progress_m": "progress (m)",
+}
+
+
+@dataclass(frozen=True)
+class CompareResult:
+    """The files ``compare`` wrote."""
+
+    table_path: Path
+    plot_path: Path
+
+
+def load_report(path: Path) -> dict[str, Any]:
+    """One evaluation JSON, checked for the layout ``agents.evaluate.evaluate`` writes."""
+    if not path.is_file():
+        raise FileNotFoundError(f"evaluation report {path} does not exist")
+    report = json.loads(path.read_text())
+    if not isinstance(report, dict) or "presets" not in report or "policy" not in report:
+        raise ValueError(f"{path} is not an `mcff agent eval` report (no 'policy'/'presets')")
+    return report
+
+
+def _label(report: dict[str, Any]) -> str:
+    return f"{report['policy']} ({report.get('perception', '?')})"
+
+
+def _cell(metric: dict[str, Any]) -> str:
+    value, low, high = metric["value"], metric["low"], metric["high"]
+    if low is None or high is None:
+        return f"{value:.3g}"
+    return f"{value:.3g} [{low:.3g}, {high:.3g}]"
+
+
+def markdown_table(reports: list[tuple[str, dict[str, Any]]]) -> str:
+    """A markdown table, one row per (policy, preset), cells ``value [low, high]``."""
+    header = ["policy", "preset", "episodes", *(_HEADERS[m] for m in TABLE_METRICS)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for label, report in reports:
+        for preset, entry in report["presets"].items():
+            metrics = entry["metrics"]
+            cells = [label, preset, str(len(entry.get("episodes", [])) or report["episodes"])]
+            cells += [_cell(metrics[m]) for m in TABLE_METRICS]
+            lines.append("| " + " | ".join(cells) + " |")
+    methods = "collision rate: Wilson score interval; other columns: Student t over episodes"
+    return "\n".join(lines) + f"\n\nBrackets: 95% confidence intervals ({methods}).\n"
+
+
+def _errors(metric: dict[str, Any]) -> tuple[float, float]:
+    value, low, high = metric["value"], metric["low"], metric["high"]
+    if low is None or high is None:
+        return 0.0, 0.0
+    return value - low, high - value
+
+
+def plot(reports: list[tuple[str, dict[str, Any]]], path: Path) -> None:
+    """Collision rate vs mean speed per preset, with interval error bars, to ``path`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    presets = sorted({p for _, r in reports for p in r["presets"]})
+    fig, axes = plt.subplots(
+        1, len(presets), figsize=(4.5 * len(presets), 4), squeeze=False, sharey=True
+    )
+    for ax, preset in zip(axes[0], presets, strict=True):
+        for index, (label, report) in enumerate(reports):
+            entry = report["presets"].get(preset)
+            if entry is None:
+                continue
+            speed = entry["metrics"]["mean_speed_mps"]
+            crash = entry["metrics"]["collision_rate"]
+            ax.errorbar(
+                speed["value"],
+                crash["value"],
+                xerr=[[e] for e in _errors(speed)],
+                yerr=[[e] for e in _errors(crash)],
+                fmt="o",
+                capsize=3,
+                color=f"C{index % 10}",
+                label=label,
+            )
+        ax.set_title(preset)
+        ax.set_xlabel("mean speed (m/s)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("collision rate")
+    axes[0][0].set_ylim(bottom=0.0)
+    axes[0][-1].legend(fontsize="small", loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def compare(inputs: list[Path], out_dir: Path) -> CompareResult:
+    """Write ``out_dir/compare.md`` and ``out_dir/compare.png`` from the reports ``inputs``."""
+    if not inputs:
+        raise ValueError("inputs must name at least one evaluation report")
+    reports = []
+    for path in inputs:
+        report = load_report(path)
+        reports.append((_label(report), report))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table_path = out_dir / "compare.md"
+    sources = "\n".join(f"- `{p}`" for p in inputs)
+    table_path.write_text(markdown_table(reports) + "\nFrom:\n" + sources + "\n")
+    plot_path = out_dir / "compare.png"
+    plot(reports, plot_path)
+    return CompareResult(table_path, plot_path)

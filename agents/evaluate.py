@@ -1,0 +1,438 @@
+"""Policy evaluation on MCFFDrive with 95% confidence intervals: ``mcff agent eval``.
+
+Per weather preset, ``episodes`` episodes are run with the same episode seeds
+for every policy (common random numbers, so that two policies meet the same
+traffic), and each metric is reported with a confidence interval:
+
+| metric | per episode | interval |
+|---|---|---|
+| ``collision_rate`` | 1 if the episode ended in a crash | Wilson score (binomial over episodes) |
+| ``cost_rate`` | fraction of steps with ``info["cost"] > 0`` | Student t over episodes |
+| ``mean_speed_mps`` | mean of ``info["speed_mps"]`` over steps | Student t |
+| ``return`` | sum of rewards | Student t |
+| ``min_ttc_s`` | min of ``info["ttc_s"]``, capped at ``TTC_CAP_S`` | Student t |
+| ``progress_m`` | ``info["progress_m"]`` at the episode's end | Student t |
+
+The cost rate is averaged per episode, not pooled over steps, because steps
+within an episode are strongly correlated and a binomial interval over steps
+would be far too narrow. Episodes are independent, so the t interval over
+episode means is the honest one. With one episode a t interval is undefined
+and its bounds are written as null.
+
+A policy is anything with SB3's ``predict(obs, state, episode_start,
+deterministic) -> (action, state)``. With a fixed seed the output is
+reproducible: the env is reset with seeds drawn from ``seed``, and policies are
+run deterministically.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from statistics import NormalDist
+from typing import Any, Protocol
+
+import numpy as np
+
+ENV_ID = "mcff_gym:MCFFDrive-v0"
+"""Gymnasium id with the module prefix, so that the env registers in any process."""
+
+TTC_CAP_S = 60.0
+"""Time-to-collision values above this (and inf: nothing ahead) count as this, so means exist."""
+
+DEFAULT_POLICY_PATH = Path(__file__).resolve().parent / "checkpoints" / "ppo_default.zip"
+"""The shipped default policy."""
+
+DEFAULT_POLICY_COMMAND = (
+    "mcff agent train --algo ppo --perception mcff --weather mix --timesteps 200000 --seed 0 "
+    "--out runs/ppo_default && cp runs/ppo_default/final_model.zip "
+    "agents/checkpoints/ppo_default.zip"
+)
+"""The command that produces the shipped default policy."""
+
+BUILTIN_POLICIES = ("default", "cautious-rule", "idle", "slower")
+"""Names ``load_policy`` accepts besides a path to an SB3 ``.zip``."""
+
+METRICS = ("collision_rate", "cost_rate", "mean_speed_mps", "return", "min_ttc_s", "progress_m")
+"""The reported metrics, in table order."""
+
+
+class Policy(Protocol):
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]: ...
+
+
+# --- confidence intervals ---------------------------------------------------
+
+
+def _check_confidence(confidence: float) -> None:
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion ``successes / n``.
+
+    ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)`` with ``z`` the
+    normal ``(1 + confidence)/2`` quantile (Wilson 1927). Unlike the Wald
+    interval it stays inside [0, 1] and is not degenerate at 0 or n successes.
+    """
+    _check_confidence(confidence)
+    if n < 1:
+        raise ValueError(f"n must be an integer >= 1, got {n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in [0, n={n}], got {successes}")
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)
+    p = successes / n
+    denominator = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _t_cdf_above_zero(x: float, df: float) -> float:
+    """P(0 < T < x) for Student's t with ``df`` degrees of freedom, x >= 0 (Simpson's rule)."""
+    log_norm = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    # In u = arctan(t / sqrt(df)) the integrand is smooth and bounded on [0, pi/2), even
+    # for df = 1, where a grid in t would need thousands of points to reach the tail.
+    u_max = math.atan(x / math.sqrt(df))
+    u = np.linspace(0.0, u_max, 1025)
+    t = np.sqrt(df) * np.tan(u)
+    density = np.exp(log_norm - (df + 1) / 2 * np.log1p(t * t / df))
+    integrand = density * np.sqrt(df) / np.cos(u) ** 2
+    h = u_max / 1024
+    simpson = (
+        integrand[0] + integrand[-1] + 4 * integrand[1:-1:2].sum() + 2 * integrand[2:-1:2].sum()
+    )
+    return float(h / 3 * simpson)
+
+
+def t_quantile(probability: float, df: float) -> float:
+    """Quantile of Student's t distribution, for ``probability`` in (0.5, 1), by bisection."""
+    if not 0.5 < probability < 1.0:
+        raise ValueError(f"probability must be in (0.5, 1), got {probability}")
+    if df <= 0:
+        raise ValueError(f"df must be > 0, got {df}")
+    target = probability - 0.5
+    low, high = 0.0, 1.0
+    while _t_cdf_above_zero(high, df) < target:
+        high *= 2.0
+    for _ in range(60):
+        mid = 0.5 * (low + high)
+        if _t_cdf_above_zero(mid, df) < target:
+            low = mid
+        else:
+            high = mid
+    return 0.5 * (low + high)
+
+
+def mean_interval(
+    values: Sequence[float] | np.ndarray, confidence: float = 0.95
+) -> tuple[float, float, float]:
+    """``(mean, low, high)``: Student-t interval ``mean -+ t_{(1+c)/2, n-1} s / sqrt(n)``.
+
+    With one value there is no spread to estimate and the bounds are NaN
+    (``write_json`` stores them as null).
+    """
+    _check_confidence(confidence)
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim != 1 or array.size == 0:
+        raise ValueError(f"values must be a non-empty 1-D sequence, got shape {array.shape}")
+    mean = float(array.mean())
+    if array.size == 1:
+        return mean, math.nan, math.nan
+    half = t_quantile(0.5 + confidence / 2, array.size - 1) * float(
+        array.std(ddof=1) / math.sqrt(array.size)
+    )
+    return mean, mean - half, mean + half
+
+
+# --- episodes ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeStats:
+    """What one evaluation episode measured (ground truth from the env's ``info``)."""
+
+    seed: int
+    steps: int
+    crashed: bool
+    cost_rate: float
+    """Fraction of steps with a positive ``info["cost"]``."""
+    mean_speed_mps: float
+    episode_return: float
+    min_ttc_s: float
+    """Capped at ``TTC_CAP_S``."""
+    progress_m: float
+
+
+def _to_env_action(action: Any, discrete: bool) -> Any:
+    array = np.asarray(action)
+    if discrete:
+        return int(array.reshape(-1)[0])
+    return array.astype(np.float32).reshape(-1)
+
+
+def run_episode(env: Any, policy: Policy, seed: int) -> EpisodeStats:
+    """Run one episode of ``env`` (a Gymnasium env) with ``policy``, reset with ``seed``."""
+    from gymnasium import spaces
+
+    discrete = isinstance(env.action_space, spaces.Discrete)
+    observation, _ = env.reset(seed=seed)
+    state = None
+    episode_start = np.ones((1,), dtype=bool)
+    steps = 0
+    costs = 0
+    crashed = False
+    speeds: list[float] = []
+    total = 0.0
+    min_ttc = TTC_CAP_S
+    progress = 0.0
+    done = False
+    while not done:
+        action, state = policy.predict(
+            observation, state=state, episode_start=episode_start, deterministic=True
+        )
+        episode_start = np.zeros((1,), dtype=bool)
+        observation, reward, terminated, truncated, info = env.step(
+            _to_env_action(action, discrete)
+        )
+        steps += 1
+        total += float(reward)
+        costs += int(float(info.get("cost", 0.0)) > 0.0)
+        crashed = crashed or bool(info.get("crashed", False))
+        speeds.append(float(info["speed_mps"]))
+        ttc = float(info.get("ttc_s", math.inf))
+        min_ttc = min(min_ttc, ttc if math.isfinite(ttc) else TTC_CAP_S)
+        progress = float(info.get("progress_m", progress))
+        done = bool(terminated or truncated)
+    return EpisodeStats(
+        seed=seed,
+        steps=steps,
+        crashed=crashed,
+        cost_rate=costs / steps,
+        mean_speed_mps=float(np.mean(speeds)),
+        episode_return=total,
+        min_ttc_s=max(0.0, min_ttc),
+        progress_m=progress,
+    )
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """The reset seeds of ``episodes`` evaluation episodes, the same for every preset and policy."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes}")
+    return [int(s) for s in np.random.default_rng(seed).integers(0, 2**31 - 1, size=episodes)]
+
+
+# --- summaries ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A point estimate with its confidence interval; ``method`` is "wilson" or "t"."""
+
+    value: float
+    low: float | None
+    high: float | None
+    method: str
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def summarize(episodes: Sequence[EpisodeStats], confidence: float = 0.95) -> dict[str, Estimate]:
+    """Every metric of ``METRICS`` over ``episodes`` with its interval."""
+    n = len(episodes)
+    if n == 0:
+        raise ValueError("episodes must not be empty")
+    crashes = sum(e.crashed for e in episodes)
+    low, high = wilson_interval(crashes, n, confidence)
+    out = {"collision_rate": Estimate(crashes / n, low, high, "wilson")}
+    per_episode = {
+        "cost_rate": [e.cost_rate for e in episodes],
+        "mean_speed_mps": [e.mean_speed_mps for e in episodes],
+        "return": [e.episode_return for e in episodes],
+        "min_ttc_s": [e.min_ttc_s for e in episodes],
+        "progress_m": [e.progress_m for e in episodes],
+    }
+    for name, values in per_episode.items():
+        mean, lo, hi = mean_interval(values, confidence)
+        out[name] = Estimate(mean, _finite_or_none(lo), _finite_or_none(hi), "t")
+    return out
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What ``evaluate`` runs."""
+
+    presets: tuple[str, ...] = ("clear",)
+    """Weather presets (``mcff_gym.degradation.PRESET_NAMES``), each evaluated separately."""
+    episodes: int = 50
+    """Episodes per preset, >= 1."""
+    seed: int = 0
+    """Root seed of the episode seeds, >= 0."""
+    perception: str = "mcff"
+    """``"mcff"``, ``"blind"`` or ``"oracle"``."""
+    confidence: float = 0.95
+    """Level of every interval, in (0, 1)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Further ``gym.make`` keyword arguments (e.g. ``vehicles_count``, ``action_type``)."""
+
+    def __post_init__(self) -> None:
+        from mcff_gym.degradation import PRESET_NAMES
+
+        if not self.presets:
+            raise ValueError("presets must name at least one weather preset")
+        for preset in self.presets:
+            if preset not in PRESET_NAMES:
+                raise ValueError(f"presets: {preset!r} is not one of {PRESET_NAMES}")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be an integer >= 1, got {self.episodes}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed}")
+        if self.perception not in ("mcff", "blind", "oracle"):
+            raise ValueError(
+                f"perception must be one of ('mcff', 'blind', 'oracle'), got {self.perception!r}"
+            )
+        _check_confidence(self.confidence)
+        for key in ("weather", "perception"):
+            if key in self.env_kwargs:
+                raise ValueError(f"env_kwargs must not set {key!r}: it has its own field")
+
+
+def evaluate(
+    policy: Policy,
+    config: EvalConfig,
+    label: str = "policy",
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Evaluate ``policy`` on every preset of ``config``; returns the JSON-ready report.
+
+    ``progress(preset, done, total)`` is called after each episode, if given.
+    Layout: ``{"policy", "perception", "seed", "episodes", "confidence", "intervals",
+    "env_kwargs", "presets": {preset: {"metrics": {name: Estimate}, "episodes": [...]}}}``.
+    """
+    import gymnasium as gym
+
+    seeds = episode_seeds(config.seed, config.episodes)
+    presets: dict[str, Any] = {}
+    for preset in config.presets:
+        env = gym.make(ENV_ID, perception=config.perception, weather=preset, **config.env_kwargs)
+        try:
+            stats = []
+            for index, seed in enumerate(seeds):
+                stats.append(run_episode(env, policy, seed))
+                if progress is not None:
+                    progress(preset, index + 1, len(seeds))
+        finally:
+            env.close()
+        presets[preset] = {
+            "metrics": {k: asdict(v) for k, v in summarize(stats, config.confidence).items()},
+            "episodes": [asdict(s) for s in stats],
+        }
+    return {
+        "policy": label,
+        "perception": config.perception,
+        "seed": config.seed,
+        "episodes": config.episodes,
+        "confidence": config.confidence,
+        "intervals": {"collision_rate": "wilson", "other metrics": "student t over episodes"},
+        "env_kwargs": config.env_kwargs,
+        "presets": presets,
+    }
+
+
+# --- policies by name --------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LoadedPolicy:
+    """A policy with what evaluation needs to know about it."""
+
+    policy: Policy
+    label: str
+    perception: str | None
+    """The perception it was trained with, when known (from the run's manifest)."""
+    continuous: bool
+    """Whether it emits continuous actions (the env then needs ``action_type="continuous"``)."""
+
+
+def _find_manifest(path: Path) -> dict[str, Any] | None:
+    for folder in (path.parent, path.parent.parent, path.parent.parent.parent):
+        candidate = folder / "manifest.json"
+        if candidate.is_file():
+            return dict(json.loads(candidate.read_text()))
+    return None
+
+
+def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
+    """A policy from a name in ``BUILTIN_POLICIES`` or a path to an SB3 ``.zip``.
+
+    ``algo`` ("auto", "ppo", "dqn", "sac") picks the SB3 class; "auto" reads the
+    ``manifest.json`` that ``mcff agent train`` writes beside the run (in the
+    zip's folder or up to two above) and falls back on PPO. Raises
+    ``FileNotFoundError`` naming the file when the zip (or the shipped default)
+    is missing.
+    """
+    from agents.constant_policy import ConstantPolicy
+    from agents.rule_policy import CautiousRulePolicy
+
+    if spec == "cautious-rule":
+        return LoadedPolicy(CautiousRulePolicy(), spec, None, False)
+    if spec in ("idle", "slower"):
+        return LoadedPolicy(ConstantPolicy(spec.upper()), spec, None, False)
+    if spec == "default":
+        path = DEFAULT_POLICY_PATH
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"the shipped default policy {path} is not there; train it with: "
+                f"{DEFAULT_POLICY_COMMAND}"
+            )
+    else:
+        path = Path(spec)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"policy {spec!r} is neither one of {BUILTIN_POLICIES} nor an existing file"
+            )
+    from agents.train import ALGORITHMS
+
+    manifest = _find_manifest(path)
+    if algo == "auto":
+        algo = str(manifest.get("algo", "ppo")) if manifest else "ppo"
+    if algo not in ALGORITHMS:
+        raise ValueError(f"algo must be 'auto' or one of {tuple(ALGORITHMS)}, got {algo!r}")
+    from gymnasium import spaces
+
+    model = ALGORITHMS[algo].load(str(path), device="cpu")
+    return LoadedPolicy(
+        policy=model,
+        label=str(path) if spec != "default" else "default",
+        perception=str(manifest["perception"]) if manifest and "perception" in manifest else None,
+        continuous=isinstance(model.action_space, spaces.Box),
+    )
+
+
+def write_json(report: dict[str, Any], path: Path) -> None:
+    """Write ``report`` as JSON (NaN-free: NaN and inf become null)."""
+
+    def clean(value: Any) -> Any:
+        if isinstance(value, float) and not math.isfinite(value):
+            return None
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [clean(v) for v in value]
+        return value
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(clean(report), indent=1, sort_keys=True, allow_nan=False) + "\n")

@@ -1,0 +1,174 @@
+"""A short PPO run, its saved policy, resuming, ``mcff agent eval`` reproducibility, compare."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agents import evaluate as evaluate_module
+from agents.cli import main
+from agents.compare import compare
+from agents.evaluate import EvalConfig, evaluate, load_policy, mean_interval, wilson_interval
+from agents.train import TrainConfig, latest_checkpoint, train
+
+# Oracle perception, few cars and tiny sensors: the training loop is the point, not the detector.
+ENV_KWARGS: dict[str, Any] = {
+    "vehicles_count": 4,
+    "duration_s": 6.0,
+    "camera": {"width_px": 104, "height_px": 32},
+    "lidar": {"beams": 8, "azimuth_steps": 32},
+}
+ENV_ARGS = [f"--env-arg={k}={json.dumps(v)}" for k, v in ENV_KWARGS.items()]
+
+
+def _config(out: Path, **kwargs: object) -> TrainConfig:
+    base: dict[str, object] = dict(
+        algo="ppo",
+        perception="oracle",
+        timesteps=64,
+        out_dir=out,
+        n_envs=2,
+        vec_env="dummy",
+        n_steps=32,
+        batch_size=32,
+        eval_freq=64,
+        eval_episodes=1,
+        checkpoint_freq=32,
+        progress_bar=False,
+        tensorboard=True,
+        env_kwargs=ENV_KWARGS,
+    )
+    base.update(kwargs)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("ppo_run")
+    result = train(_config(out))
+    assert result.num_timesteps == 64
+    return out
+
+
+def test_short_ppo_run_writes_its_folder(run_dir: Path) -> None:
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["algo"] == "ppo" and manifest["perception"] == "oracle"
+    assert manifest["done"] is True and manifest["num_timesteps"] == 64
+    assert (run_dir / "final_model.zip").is_file()
+    assert (run_dir / "eval" / "evaluations.npz").is_file()
+    assert any((run_dir / "tb").rglob("events.out.tfevents.*"))
+    found = latest_checkpoint(run_dir)
+    assert found is not None and found[1] == 64
+
+
+def test_saved_policy_loads_and_acts(run_dir: Path) -> None:
+    import gymnasium as gym
+
+    loaded = load_policy(str(run_dir / "final_model.zip"))
+    assert loaded.perception == "oracle" and not loaded.continuous
+    env = gym.make("mcff_gym:MCFFDrive-v0", perception="oracle", **ENV_KWARGS)
+    try:
+        obs, _ = env.reset(seed=0)
+        first, _ = loaded.policy.predict(obs, deterministic=True)
+        again, _ = loaded.policy.predict(obs, deterministic=True)
+        assert env.action_space.contains(int(first)) and int(first) == int(again)
+        obs, *_ = env.step(int(first))
+    finally:
+        env.close()
+
+
+def test_existing_run_needs_resume_and_same_arguments(run_dir: Path) -> None:
+    with pytest.raises(ValueError, match="resume"):
+        train(_config(run_dir))
+    with pytest.raises(ValueError, match="perception"):
+        train(_config(run_dir, perception="blind", resume=True))
+
+
+def test_resume_continues_from_latest_checkpoint(tmp_path: Path, run_dir: Path) -> None:
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(run_dir, out)
+    result = train(_config(out, timesteps=128, resume=True))
+    assert result.resumed_from == out / "checkpoints" / "model_64_steps.zip"
+    assert result.num_timesteps == 128
+    assert latest_checkpoint(out) == (out / "checkpoints" / "model_128_steps.zip", 128)
+
+
+def test_agent_eval_is_reproducible(tmp_path: Path, run_dir: Path) -> None:
+    def run(seed: int, name: str) -> dict:
+        argv = [
+            "agent", "eval", "--policy", str(run_dir / "final_model.zip"), "--weather", "clear",
+            "--episodes", "2", "--seed", str(seed), "--json", str(tmp_path / name),
+            "--no-progress", *ENV_ARGS,
+        ]  # fmt: skip
+        assert main(argv) == 0
+        return dict(json.loads((tmp_path / name).read_text()))
+
+    reports = [run(7, "a.json"), run(7, "b.json")]
+    assert reports[0] == reports[1]
+    clear = reports[0]["presets"]["clear"]
+    assert len(clear["episodes"]) == 2
+    assert reports[0]["perception"] == "oracle"  # from the run's manifest
+    for metric in evaluate_module.METRICS:
+        estimate = clear["metrics"][metric]
+        assert estimate["low"] is None or estimate["low"] <= estimate["value"] <= estimate["high"]
+    # A different seed gives other episodes.
+    other = run(8, "c.json")["presets"]["clear"]["episodes"]
+    assert [e["seed"] for e in other] != [e["seed"] for e in clear["episodes"]]
+
+
+def test_evaluate_rule_and_constant_policies_and_compare(tmp_path: Path) -> None:
+    paths = []
+    for name in ("cautious-rule", "slower"):
+        loaded = load_policy(name)
+        config = EvalConfig(presets=("clear",), episodes=2, seed=1, perception="oracle",
+                            env_kwargs=ENV_KWARGS)  # fmt: skip
+        report = evaluate(loaded.policy, config, label=name)
+        episodes = report["presets"]["clear"]["episodes"]
+        speeds = [e["mean_speed_mps"] for e in episodes]
+        assert report["presets"]["clear"]["metrics"]["mean_speed_mps"]["value"] == pytest.approx(
+            float(np.mean(speeds))
+        )
+        path = tmp_path / f"{name}.json"
+        evaluate_module.write_json(report, path)
+        paths.append(path)
+    result = compare(paths, tmp_path / "cmp")
+    table = result.table_path.read_text()
+    assert "cautious-rule (oracle)" in table and "slower (oracle)" in table
+    assert table.count("| clear |") == 2
+    assert result.plot_path.stat().st_size > 0
+
+
+def test_default_policy_missing_exits_1(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(evaluate_module, "DEFAULT_POLICY_PATH", tmp_path / "ppo_default.zip")
+    assert main(["agent", "eval", "--policy", "default", "--episodes", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "ppo_default.zip" in err and "mcff agent train" in err
+
+
+def test_wilson_interval_known_value() -> None:
+    # Wilson 95% for 3/10 (e.g. Newcombe 1998, Table I): 0.1078 to 0.6032.
+    low, high = wilson_interval(3, 10)
+    assert low == pytest.approx(0.1078, abs=1e-4) and high == pytest.approx(0.6032, abs=1e-4)
+    # 0 of n: lower bound exactly 0, upper z^2 / (n + z^2).
+    z2 = 1.959963984540054**2
+    assert wilson_interval(0, 20) == pytest.approx((0.0, z2 / (20 + z2)))
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(11, 10)
+
+
+@pytest.mark.parametrize(("df", "quantile"), [(1, 12.7062), (4, 2.7764), (30, 2.0423)])
+def test_t_interval_known_quantiles(df: int, quantile: float) -> None:
+    values = np.zeros(df + 1)
+    values[0] = 1.0
+    mean, low, high = mean_interval(values)
+    half = quantile * values.std(ddof=1) / np.sqrt(df + 1)
+    assert mean == pytest.approx(1.0 / (df + 1))
+    assert (low, high) == pytest.approx((mean - half, mean + half), rel=1e-4)
