@@ -18,26 +18,7 @@ from typing import Any
 
 import detector.cli
 import mcff_gym.cli
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
-    return value
+from detector.arguments import folder, non_negative_int, positive_int, usage_error
 
 
 def _env_arg(text: str) -> tuple[str, Any]:
@@ -54,11 +35,6 @@ def _env_arg(text: str) -> tuple[str, Any]:
 
 def _env_kwargs(pairs: list[tuple[str, Any]] | None) -> dict[str, Any]:
     return dict(pairs or [])
-
-
-def _usage_error(command: str, message: str) -> int:
-    print(f"mcff agent {command}: error: {message}", file=sys.stderr)
-    return 2
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -80,18 +56,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--algo", choices=("ppo", "dqn", "sac"), default="ppo")
     train.add_argument("--perception", choices=("mcff", "blind", "oracle"), default="mcff")
     train.add_argument("--weather", choices=PRESET_NAMES, default="clear")
-    train.add_argument("--timesteps", type=_positive_int, required=True, help="total env steps")
-    train.add_argument("--seed", type=_seed, default=0)
+    train.add_argument("--timesteps", type=positive_int, required=True, help="total env steps")
+    train.add_argument("--seed", type=non_negative_int, default=0)
     train.add_argument("--out", type=Path, required=True, help="the run's folder")
     train.add_argument(
-        "--n-envs", type=_positive_int, default=None, help="parallel envs (default: the cores)"
+        "--n-envs", type=positive_int, default=None, help="parallel envs (default: the cores)"
     )
     train.add_argument("--dummy-vec-env", action="store_true", help="all envs in this process")
     train.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
-    train.add_argument("--eval-freq", type=_positive_int, default=10_000, help="env steps")
-    train.add_argument("--eval-episodes", type=_positive_int, default=5)
-    train.add_argument("--checkpoint-freq", type=_positive_int, default=10_000, help="env steps")
-    train.add_argument("--n-steps", type=_positive_int, default=256, help="PPO rollout per env")
+    train.add_argument("--eval-freq", type=positive_int, default=10_000, help="env steps")
+    train.add_argument("--eval-episodes", type=positive_int, default=5)
+    train.add_argument("--checkpoint-freq", type=positive_int, default=10_000, help="env steps")
+    train.add_argument("--n-steps", type=positive_int, default=256, help="PPO rollout per env")
     train.add_argument("--env-arg", type=_env_arg, action="append", help=env_arg_help)
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     train.set_defaults(handler=run_train)
@@ -119,8 +95,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument(
         "--weather", choices=PRESET_NAMES, nargs="+", default=["clear"], help="one or more presets"
     )
-    evaluate.add_argument("--episodes", type=_positive_int, default=50, help="per preset")
-    evaluate.add_argument("--seed", type=_seed, default=0)
+    evaluate.add_argument("--episodes", type=positive_int, default=50, help="per preset")
+    evaluate.add_argument("--seed", type=non_negative_int, default=0)
     evaluate.add_argument("--json", type=Path, default=None, help="write the report here")
     evaluate.add_argument("--label", default=None, help="the policy's name in reports")
     evaluate.add_argument("--env-arg", type=_env_arg, action="append", help=env_arg_help)
@@ -160,13 +136,13 @@ def run_train(args: argparse.Namespace) -> int:
             env_kwargs=_env_kwargs(args.env_arg),
         )
     except ValueError as exc:
-        return _usage_error("train", str(exc))
+        return usage_error("agent train", str(exc))
     if args.out.exists() and not args.out.is_dir():
-        return _usage_error("train", f"argument --out: {str(args.out)!r} is a file")
+        return usage_error("agent train", f"argument --out: {str(args.out)!r} is a file")
     try:
         result = train(config)
     except ValueError as exc:
-        return _usage_error("train", str(exc))
+        return usage_error("agent train", str(exc))
     resumed = f" (resumed from {result.resumed_from})" if result.resumed_from else ""
     print(f"trained {result.num_timesteps} steps{resumed}; policy in {result.model_path}")
     return 0
@@ -181,14 +157,14 @@ def run_eval(args: argparse.Namespace) -> int:
     # Small policy networks: one thread is fastest, and the env's detector uses its own.
     torch.set_num_threads(1)
     if args.json is not None and args.json.is_dir():
-        return _usage_error("eval", f"argument --json: {str(args.json)!r} is a folder")
+        return usage_error("agent eval", f"argument --json: {str(args.json)!r} is a folder")
     try:
         loaded = load_policy(args.policy, args.algo)
     except FileNotFoundError as exc:
         print(f"mcff agent eval: {exc}", file=sys.stderr)
         return 1
     except ValueError as exc:
-        return _usage_error("eval", str(exc))
+        return usage_error("agent eval", str(exc))
     env_kwargs = _env_kwargs(args.env_arg)
     if loaded.continuous:
         env_kwargs.setdefault("action_type", "continuous")
@@ -201,7 +177,7 @@ def run_eval(args: argparse.Namespace) -> int:
             env_kwargs=env_kwargs,
         )
     except ValueError as exc:
-        return _usage_error("eval", str(exc))
+        return usage_error("agent eval", str(exc))
 
     bar = None
     if not args.no_progress:
@@ -244,8 +220,92 @@ def run_compare(args: argparse.Namespace) -> int:
         print(f"mcff agent compare: {exc}", file=sys.stderr)
         return 1
     except ValueError as exc:
-        return _usage_error("compare", str(exc))
+        return usage_error("agent compare", str(exc))
     print(f"wrote {result.table_path} and {result.plot_path}")
+    return 0
+
+
+DEMO_OUT = Path("mcff-demo")
+"""Where ``mcff demo`` writes by default (relative to the working folder)."""
+
+
+def register_demo(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``mcff demo``: it needs the env (mcff_gym) and a policy (agents), so it lives here."""
+    from mcff_gym.cli import PERCEPTIONS
+    from mcff_gym.degradation import PRESET_NAMES
+
+    demo = subparsers.add_parser(
+        "demo",
+        help="one MCFFDrive-v0 episode as an MP4 and a JSON summary",
+        description="Drive one MCFFDrive-v0 episode with the detector and the cautious "
+        "rule-based policy; write DIR/mcff-demo-episode-0.mp4 (the camera with ground-truth, "
+        "predicted and uncertainty boxes beside a bird's-eye panel) and DIR/summary.json.",
+    )
+    demo.add_argument("--out", type=folder, default=DEMO_OUT, help=f"folder (default {DEMO_OUT})")
+    demo.add_argument("--seed", type=non_negative_int, default=0, help="episode seed (default 0)")
+    demo.add_argument(
+        "--weather", choices=PRESET_NAMES, default="mix", help="degradation preset (default mix)"
+    )
+    demo.add_argument(
+        "--steps", type=positive_int, default=None, help="most steps (default: whole episode)"
+    )
+    demo.add_argument(
+        "--perception",
+        choices=PERCEPTIONS,
+        default="mcff",
+        help="mcff (default), oracle (ground truth, no checkpoint needed) or blind",
+    )
+    demo.add_argument(
+        "--detector-checkpoint", default="default", metavar="CKPT", help="CKPT or 'default'"
+    )
+    demo.add_argument(
+        "--vehicles",
+        type=non_negative_int,
+        default=None,
+        help="other vehicles (default: the env's)",
+    )
+    demo.add_argument("--fps", type=positive_int, default=None, help="video frame rate")
+    demo.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    demo.set_defaults(handler=run_demo)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """``mcff demo``: one recorded episode with the cautious rule-based policy."""
+    from mcff_gym.demo import DemoConfig, MissingCheckpointError
+    from mcff_gym.demo import run_demo as drive
+
+    command = "demo"
+    env_kwargs = {} if args.vehicles is None else {"vehicles_count": args.vehicles}
+    try:
+        config = DemoConfig(
+            seed=args.seed,
+            weather=args.weather,
+            steps=args.steps,
+            perception=args.perception,
+            detector_checkpoint=args.detector_checkpoint,
+            fps=args.fps,
+            env_kwargs=env_kwargs,
+        )
+    except ValueError as exc:
+        return usage_error(command, str(exc))
+
+    def make_policy(env_config: Any) -> Any:
+        # The cautious rule until a trained default policy ships (issue 6).
+        from agents.rule_policy import CautiousRulePolicy
+
+        return CautiousRulePolicy()
+
+    try:
+        summary = drive(args.out, config, make_policy, progress=not args.no_progress)
+    except MissingCheckpointError as exc:
+        print(f"mcff {command}: {exc}", file=sys.stderr)
+        return 1
+    print(
+        f"{summary.steps} steps, return {summary.episode_return:.2f}, "
+        f"collision {summary.collision}, mean speed {summary.mean_speed_mps:.1f} m/s, "
+        f"distance {summary.distance_m:.0f} m, weather {summary.weather}"
+    )
+    print(f"video: {summary.video}\nsummary: {args.out / 'summary.json'}")
     return 0
 
 
@@ -255,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     mcff_gym.cli.register(subparsers)
+    register_demo(subparsers)
     detector.cli.register(subparsers)
     register(subparsers)
     return parser

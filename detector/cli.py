@@ -36,6 +36,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from detector.arguments import (
+    float_list,
+    non_negative_int,
+    positive_int,
+    positive_int_list,
+    probability,
+    unit_interval,
+    usage_error,
+)
+
 
 class InputError(Exception):
     """Bad command-line input, reported with exit status 2."""
@@ -190,63 +200,8 @@ def run_eval(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- #
 
 
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {text!r}") from None
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"must lie in (0, 1), got {value}")
-    return value
-
-
-def _unit_interval(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {value}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"must be comma-separated integers, got {text!r}"
-        ) from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"must be integers >= 1, got {text!r}")
-    return values
-
-
 def _edges(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
+    values = float_list(text)
     if any(not 0.0 < v < 1.0 for v in values) or any(
         b <= a for a, b in zip(values, values[1:], strict=False)
     ):
@@ -280,19 +235,19 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     )
     tr.add_argument("--data", required=True, type=Path, help="KITTI-layout folder")
     tr.add_argument("--out", required=True, type=Path, metavar="CKPT", help="checkpoint to write")
-    tr.add_argument("--epochs", type=_positive_int, default=None, help="fusion-network epochs")
-    tr.add_argument("--seed", type=_non_negative_int, default=None, help="training seed")
+    tr.add_argument("--epochs", type=positive_int, default=None, help="fusion-network epochs")
+    tr.add_argument("--seed", type=non_negative_int, default=None, help="training seed")
     tr.add_argument("--modalities", choices=MODALITIES, default=None, help="ablation branches")
     tr.add_argument(
         "--fixed-nmi",
-        type=_unit_interval,
+        type=unit_interval,
         default=None,
         metavar="X",
         help="hold the loss's NMI at X (the fixed-balance ablation)",
     )
-    tr.add_argument("--batch-size", type=_positive_int, default=None, help="RoIs per step")
+    tr.add_argument("--batch-size", type=positive_int, default=None, help="RoIs per step")
     tr.add_argument(
-        "--proposal-epochs", type=_non_negative_int, default=None, help="proposal-net epochs"
+        "--proposal-epochs", type=non_negative_int, default=None, help="proposal-net epochs"
     )
     tr.add_argument("--resume", action="store_true", help="continue CKPT")
     _add_progress(tr)
@@ -309,11 +264,11 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     ca.add_argument("--data", required=True, type=Path, help="KITTI-layout folder")
     ca.add_argument("--checkpoint", required=True, help="CKPT or 'default'")
     ca.add_argument("--split", default="calib", help="split list (default calib)")
-    ca.add_argument("--alpha", type=_probability, default=0.1, help="miscoverage (default 0.1)")
+    ca.add_argument("--alpha", type=probability, default=0.1, help="miscoverage (default 0.1)")
     ca.add_argument("--out", type=Path, default=None, metavar="CKPT2", help="write here instead")
     ca.add_argument(
         "--match-iou",
-        type=_unit_interval,
+        type=unit_interval,
         default=0.7,
         help="3D IoU a detection needs to count (default 0.7, the evaluation's)",
     )
@@ -366,12 +321,12 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         default="auto",
         help="calibrator to time (auto: coordinate if stored, else none)",
     )
-    be.add_argument("--objects", type=_int_list, default=(1, 5, 10), metavar="K1,K2,..")
-    be.add_argument("--threads", type=_int_list, default=(1, 2), metavar="T1,T2,..")
-    be.add_argument("--repeats", type=_positive_int, default=20, help="timed passes per frame")
-    be.add_argument("--warmup", type=_non_negative_int, default=3, help="untimed passes")
-    be.add_argument("--frames", type=_positive_int, default=5, help="frames to time on")
-    be.add_argument("--seed", type=_non_negative_int, default=0)
+    be.add_argument("--objects", type=positive_int_list, default=(1, 5, 10), metavar="K1,K2,..")
+    be.add_argument("--threads", type=positive_int_list, default=(1, 2), metavar="T1,T2,..")
+    be.add_argument("--repeats", type=positive_int, default=20, help="timed passes per frame")
+    be.add_argument("--warmup", type=non_negative_int, default=3, help="untimed passes")
+    be.add_argument("--frames", type=positive_int, default=5, help="frames to time on")
+    be.add_argument("--seed", type=non_negative_int, default=0)
     _add_json(be)
     be.set_defaults(handler=run_bench)
 
@@ -383,11 +338,6 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     pl.add_argument("--out", required=True, type=Path, metavar="PNG", help="figure to write")
     _add_json(pl)
     pl.set_defaults(handler=run_plot)
-
-
-def _fail(command: str, exc: BaseException | str, status: int = 2) -> int:
-    print(f"mcff detector {command}: error: {exc}", file=sys.stderr)
-    return status
 
 
 def _write_json(path: Path | None, payload: dict[str, object]) -> None:
@@ -440,7 +390,7 @@ def run_train(args: argparse.Namespace) -> int:
     try:
         from detector.train import TrainConfig, check_data_dir, check_out_path, train
     except ImportError as exc:
-        return _fail("train", f"training is not available: {exc}", status=1)
+        return usage_error("detector train", f"training is not available: {exc}", status=1)
 
     # --- check the input and build the configuration ------------------------------
     try:
@@ -460,9 +410,9 @@ def run_train(args: argparse.Namespace) -> int:
             changes["loss"] = dataclasses.replace(config.loss, nmi_override=args.fixed_nmi)
         config = dataclasses.replace(config, **changes)
     except (CheckpointError, KeyError) as exc:
-        return _fail("train", f"--resume {args.out}: {exc}")
+        return usage_error("detector train", f"--resume {args.out}: {exc}")
     except ValueError as exc:
-        return _fail("train", exc)
+        return usage_error("detector train", exc)
 
     # --- train ------------------------------------------------------------------
     try:
@@ -470,7 +420,7 @@ def run_train(args: argparse.Namespace) -> int:
             args.data, args.out, config, resume=args.resume, progress=not args.no_progress
         )
     except ValueError as exc:  # e.g. a resumed run whose configuration differs
-        return _fail("train", exc)
+        return usage_error("detector train", exc)
     print(
         f"trained {summary.epochs_run} epochs in {summary.seconds:.1f} s -> {summary.checkpoint} "
         f"(log {summary.log_csv})"
@@ -506,7 +456,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         if args.checkpoint == "default" and args.out is None:
             raise InputError("--checkpoint default: give --out (the shipped file is not changed)")
     except (InputError, CheckpointError) as exc:
-        return _fail("calibrate", exc)
+        return usage_error("detector calibrate", exc)
 
     # --- calibrate --------------------------------------------------------------
     with warnings.catch_warnings(record=True) as caught:
@@ -524,7 +474,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 detector_config=DetectorConfig(proposals=args.proposals, calibration="none"),
             )
         except ValueError as exc:
-            return _fail("calibrate", exc, status=1)
+            return usage_error("detector calibrate", exc, status=1)
     for w in caught:
         print(f"mcff detector calibrate: warning: {w.message}", file=sys.stderr)
     print(
@@ -562,7 +512,7 @@ def run_predict(args: argparse.Namespace) -> int:
             DetectorConfig(proposals=args.proposals, calibration=args.calibration),
         )
     except (InputError, CheckpointError) as exc:
-        return _fail("predict", exc)
+        return usage_error("detector predict", exc)
 
     # --- predict ----------------------------------------------------------------
     dataset = kitti_io.KittiDataset(args.data)
@@ -622,7 +572,7 @@ def run_bench(args: argparse.Namespace) -> int:
             calibration = "coordinate" if "coordinate" in detector.calibrators else "none"
         detector = detector.with_config(DetectorConfig(calibration=calibration))
     except (InputError, CheckpointError, ValueError) as exc:
-        return _fail("bench", exc)
+        return usage_error("detector bench", exc)
 
     # --- measure ----------------------------------------------------------------
     frames = None
@@ -642,15 +592,15 @@ def run_bench(args: argparse.Namespace) -> int:
 def run_plot(args: argparse.Namespace) -> int:
     """Handler of ``mcff detector plot``."""
     if not args.log.is_file():
-        return _fail("plot", f"--log {args.log}: no such file")
+        return usage_error("detector plot", f"--log {args.log}: no such file")
     try:
         from detector.training_log import plot_training_log
     except ImportError as exc:
-        return _fail("plot", f"plotting is not available: {exc}", status=1)
+        return usage_error("detector plot", f"plotting is not available: {exc}", status=1)
     try:
         summary = plot_training_log(args.log, args.out)
     except (ValueError, KeyError, OSError) as exc:
-        return _fail("plot", exc)
+        return usage_error("detector plot", exc)
     print(
         f"{summary.epochs} epochs: Pearson r of per-epoch mean U and NMI = "
         f"{summary.pearson_r:.3f}; wrote {args.out}"

@@ -1,4 +1,4 @@
-"""``mcff`` subcommands of the simulation package: ``sandbox``, ``env`` and ``demo``.
+"""``mcff`` subcommands of the simulation package: ``sandbox`` and ``env``.
 
 ``register(subparsers)`` adds the groups to the top-level parser that
 ``agents/cli.py`` builds; every leaf parser sets ``handler``, a handler
@@ -14,49 +14,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
+from detector.arguments import float_list, folder, non_negative_int, positive_int, usage_error
 from mcff_gym.degradation import PRESET_NAMES
 
-DEMO_OUT = Path("mcff-demo")
-"""Where ``mcff demo`` writes by default (relative to the working folder)."""
 PERCEPTIONS = ("mcff", "oracle", "blind")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
-    return value
-
-
-def _folder(text: str) -> Path:
-    path = Path(text)
-    if path.exists() and not path.is_dir():
-        raise argparse.ArgumentTypeError(f"{text!r} is a file, not a folder")
-    return path
-
-
-def _usage_error(command: str, message: str) -> int:
-    print(f"mcff {command}: error: {message}", file=sys.stderr)
-    return 2
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``sandbox generate``, ``env bench`` and ``demo`` to ``mcff``'s subparsers."""
+    """Add ``sandbox generate`` and ``env bench`` to ``mcff``'s subparsers."""
     sandbox = subparsers.add_parser("sandbox", help="synthetic KITTI-layout datasets")
     sandbox_commands = sandbox.add_subparsers(dest="sandbox_command", metavar="COMMAND")
     sandbox_commands.required = True
@@ -66,9 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Write a KITTI-layout synthetic dataset (image_2, velodyne, calib, "
         "label_2, meta, ImageSets) from the traffic simulation.",
     )
-    generate.add_argument("--out", required=True, type=_folder, help="output folder")
-    generate.add_argument("--frames", required=True, type=_positive_int, help="frames to write")
-    generate.add_argument("--seed", type=_seed, default=0, help="root seed (default 0)")
+    generate.add_argument("--out", required=True, type=folder, help="output folder")
+    generate.add_argument("--frames", required=True, type=positive_int, help="frames to write")
+    generate.add_argument("--seed", type=non_negative_int, default=0, help="root seed (default 0)")
     generate.add_argument(
         "--weather",
         choices=PRESET_NAMES,
@@ -100,8 +66,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "highway-env's highway-fast-v0 in one run, with the same seeded actions; print the "
         "ratio and the per-stage breakdown of info['timings_ms'].",
     )
-    bench.add_argument("--steps", type=_positive_int, default=200, help="timed steps per env")
-    bench.add_argument("--warmup", type=_seed, default=3, help="untimed steps first (default 3)")
+    bench.add_argument("--steps", type=positive_int, default=200, help="timed steps per env")
+    bench.add_argument(
+        "--warmup", type=non_negative_int, default=3, help="untimed steps first (default 3)"
+    )
     bench.add_argument(
         "--perception", choices=PERCEPTIONS, default="mcff", help="main run (default mcff)"
     )
@@ -109,17 +77,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--no-oracle", action="store_true", help="skip the extra perception='oracle' run"
     )
     bench.add_argument(
-        "--threads", type=_positive_int, default=1, help="torch threads (default 1: one core)"
+        "--threads", type=positive_int, default=1, help="torch threads (default 1: one core)"
     )
-    bench.add_argument("--seed", type=_seed, default=0, help="action and reset seed (default 0)")
+    bench.add_argument(
+        "--seed", type=non_negative_int, default=0, help="action and reset seed (default 0)"
+    )
     bench.add_argument(
         "--policy", choices=("random", "idle"), default="random", help="shared action sequence"
     )
     bench.add_argument(
-        "--vehicles", type=_seed, default=None, help="other vehicles in both sims (default: each's)"
+        "--vehicles",
+        type=non_negative_int,
+        default=None,
+        help="other vehicles in both sims (default: each's)",
     )
     bench.add_argument(
-        "--lanes", type=_positive_int, default=None, help="lanes in both sims (default: each's)"
+        "--lanes", type=positive_int, default=None, help="lanes in both sims (default: each's)"
     )
     bench.add_argument(
         "--detector-checkpoint", default="default", metavar="CKPT", help="CKPT or 'default'"
@@ -128,45 +101,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     bench.set_defaults(handler=run_env_bench)
 
-    demo = subparsers.add_parser(
-        "demo",
-        help="one MCFFDrive-v0 episode as an MP4 and a JSON summary",
-        description="Drive one MCFFDrive-v0 episode with the detector and the cautious "
-        "rule-based policy; write DIR/mcff-demo-episode-0.mp4 (the camera with ground-truth, "
-        "predicted and uncertainty boxes beside a bird's-eye panel) and DIR/summary.json.",
-    )
-    demo.add_argument("--out", type=_folder, default=DEMO_OUT, help=f"folder (default {DEMO_OUT})")
-    demo.add_argument("--seed", type=_seed, default=0, help="episode seed (default 0)")
-    demo.add_argument(
-        "--weather", choices=PRESET_NAMES, default="mix", help="degradation preset (default mix)"
-    )
-    demo.add_argument(
-        "--steps", type=_positive_int, default=None, help="most steps (default: whole episode)"
-    )
-    demo.add_argument(
-        "--perception",
-        choices=PERCEPTIONS,
-        default="mcff",
-        help="mcff (default), oracle (ground truth, no checkpoint needed) or blind",
-    )
-    demo.add_argument(
-        "--detector-checkpoint", default="default", metavar="CKPT", help="CKPT or 'default'"
-    )
-    demo.add_argument(
-        "--vehicles", type=_seed, default=None, help="other vehicles (default: the env's)"
-    )
-    demo.add_argument("--fps", type=_positive_int, default=None, help="video frame rate")
-    demo.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    demo.set_defaults(handler=run_demo)
-
 
 def _fractions(text: str) -> tuple[float, float, float]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected three numbers like 0.7,0.15,0.15, got {text!r}"
-        ) from None
+    values = float_list(text)
     if len(values) != 3:
         raise argparse.ArgumentTypeError(f"expected three fractions TRAIN,CALIB,TEST, got {text!r}")
     return values  # type: ignore[return-value]
@@ -178,17 +115,17 @@ def run_generate(args: argparse.Namespace) -> int:
 
     command = "sandbox generate"
     if args.json is not None and args.json.is_dir():
-        return _usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
+        return usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
     try:
         config = SandboxConfig(
             frames=args.frames, seed=args.seed, weather=args.weather, split_fractions=args.splits
         )
     except ValueError as exc:
-        return _usage_error(command, str(exc))
+        return usage_error(command, str(exc))
     try:
         check_out_dir(args.out, args.overwrite)
     except ValueError as exc:
-        return _usage_error(command, f"argument --out: {exc}")
+        return usage_error(command, f"argument --out: {exc}")
 
     summary = generate(args.out, config, overwrite=args.overwrite, progress=not args.no_progress)
     print(
@@ -216,7 +153,7 @@ def run_env_bench(args: argparse.Namespace) -> int:
 
     command = "env bench"
     if args.json is not None and args.json.is_dir():
-        return _usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
+        return usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
     try:
         config = BenchConfig(
             steps=args.steps,
@@ -231,7 +168,7 @@ def run_env_bench(args: argparse.Namespace) -> int:
             detector_checkpoint=args.detector_checkpoint,
         )
     except ValueError as exc:
-        return _usage_error(command, str(exc))
+        return usage_error(command, str(exc))
     if config.perception != "oracle":
         from mcff_gym.demo import MissingCheckpointError, check_checkpoint
 
@@ -254,45 +191,4 @@ def run_env_bench(args: argparse.Namespace) -> int:
         print(f"  ratio (oracle / highway-fast-v0): {result.oracle_ratio:.3f}")
     if args.json is not None:
         _write_json(args.json, result.to_dict())
-    return 0
-
-
-def run_demo(args: argparse.Namespace) -> int:
-    """``mcff demo``: one recorded episode with the cautious rule-based policy."""
-    from mcff_gym.demo import DemoConfig, MissingCheckpointError
-    from mcff_gym.demo import run_demo as drive
-
-    command = "demo"
-    env_kwargs = {} if args.vehicles is None else {"vehicles_count": args.vehicles}
-    try:
-        config = DemoConfig(
-            seed=args.seed,
-            weather=args.weather,
-            steps=args.steps,
-            perception=args.perception,
-            detector_checkpoint=args.detector_checkpoint,
-            fps=args.fps,
-            env_kwargs=env_kwargs,
-        )
-    except ValueError as exc:
-        return _usage_error(command, str(exc))
-
-    def make_policy(env_config: Any) -> Any:
-        # Imported here: agents sits above mcff_gym; only this command reaches up to it,
-        # until a trained default policy ships.
-        from agents.rule_policy import CautiousRulePolicy
-
-        return CautiousRulePolicy()
-
-    try:
-        summary = drive(args.out, config, make_policy, progress=not args.no_progress)
-    except MissingCheckpointError as exc:
-        print(f"mcff {command}: {exc}", file=sys.stderr)
-        return 1
-    print(
-        f"{summary.steps} steps, return {summary.episode_return:.2f}, "
-        f"collision {summary.collision}, mean speed {summary.mean_speed_mps:.1f} m/s, "
-        f"distance {summary.distance_m:.0f} m, weather {summary.weather}"
-    )
-    print(f"video: {summary.video}\nsummary: {args.out / 'summary.json'}")
     return 0

@@ -1,0 +1,88 @@
+"""Argument types and error reporting shared by every ``mcff`` command group.
+
+Each type is an argparse ``type=`` callable that raises
+``argparse.ArgumentTypeError`` with the allowed range, so a bad value exits
+with status 2 and a message naming the flag before any work starts. The
+groups in ``detector``, ``mcff_gym`` and ``agents`` all import from here (the
+bottom of the import chain).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _number(text: str, kind: type, what: str) -> float:
+    try:
+        return kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    value = int(_number(text, int, "an integer >= 1"))
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """An integer >= 0 (seeds, counts that may be zero)."""
+    value = int(_number(text, int, "an integer >= 0"))
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
+    return value
+
+
+def probability(text: str) -> float:
+    """A number in the open interval (0, 1), e.g. a miscoverage alpha."""
+    value = _number(text, float, "a number in (0, 1)")
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 1), got {value}")
+    return value
+
+
+def unit_interval(text: str) -> float:
+    """A number in the closed interval [0, 1]."""
+    value = _number(text, float, "a number in [0, 1]")
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {value}")
+    return value
+
+
+def positive_int_list(text: str) -> tuple[int, ...]:
+    """Comma-separated integers >= 1, e.g. ``1,5,10``."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be comma-separated integers, got {text!r}"
+        ) from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"must be integers >= 1, got {text!r}")
+    return values
+
+
+def float_list(text: str) -> tuple[float, ...]:
+    """Comma-separated numbers, e.g. ``0.7,0.15,0.15``."""
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
+
+
+def folder(text: str) -> Path:
+    """A path that is a folder or does not exist yet (never an existing file)."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a file, not a folder")
+    return path
+
+
+def usage_error(command: str, message: str | BaseException, status: int = 2) -> int:
+    """Print ``mcff COMMAND: error: MESSAGE`` to stderr and return ``status``."""
+    print(f"mcff {command}: error: {message}", file=sys.stderr)
+    return status
