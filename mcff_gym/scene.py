@@ -44,6 +44,7 @@ _CABIN_TINT_RGB = np.array([0.12, 0.14, 0.17])
 _WHEEL_RGB = (0.04, 0.04, 0.04, 1.0)
 _MARKING_HEIGHT_M = 0.01
 _ROAD_THICKNESS_M = 0.02
+_HIDDEN_VISUAL_DEPTH_M = 100.0
 _GROUND_DROP_M = 0.01
 _GROUND_HALF_SIZE_M = 5000.0
 
@@ -290,8 +291,17 @@ class Scene:
             collisionFramePosition=(0.0, 0.0, -0.5),
             physicsClientId=client,
         )
+        # A body without a visual shape is drawn with its collision shape in white;
+        # this slab's top coincides with the asphalt's and would win the depth test
+        # once the treadmill moves. A tiny visual far below keeps it out of the image.
+        hidden = pybullet.createVisualShape(
+            pybullet.GEOM_BOX,
+            halfExtents=(0.01, 0.01, 0.01),
+            visualFramePosition=(0.0, 0.0, -_HIDDEN_VISUAL_DEPTH_M),
+            physicsClientId=client,
+        )
         self._road_uids = [
-            pybullet.createMultiBody(0.0, ground, -1, (0.0, 0.0, 0.0), physicsClientId=client)
+            pybullet.createMultiBody(0.0, ground, hidden, (0.0, 0.0, 0.0), physicsClientId=client)
         ]
         boxes, rgb = road_boxes(self.config)
         rgba = np.column_stack([rgb, np.ones(len(rgb))])

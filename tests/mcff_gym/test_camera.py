@@ -239,3 +239,24 @@ def test_depth_on_road_matches_the_ground_plane(rendered):
     depth = -wfc[2, 3] / dz  # z_world = 0 (asphalt top) along rays with unit camera z
     np.testing.assert_allclose(image.depth_m[rows, cols], depth, rtol=0.01, atol=0.02)
     assert math.isclose(wfc[2, 3], 1.65)
+
+
+@pytest.mark.parametrize("ego_x_m", [0.0, 37.0, 812.5])
+def test_road_and_verge_keep_their_colours_wherever_the_treadmill_is(ego_x_m):
+    # Regression: the LiDAR's collision-only ground slab, drawn white by TinyRenderer,
+    # won the depth test against the asphalt and the verge once the road had moved.
+    config = CameraConfig()
+    with Scene() as scene:
+        state = make_state([(ego_x_m, 0.0, 0.0)], [(4.5, 1.8, 1.5)])
+        scene.sync(state)
+        rgb = Camera(config, RigConfig()).render(scene, state).rgb.astype(float) / 255.0
+    cfg = scene.config
+    # The bottom centre of the image is asphalt right ahead of the ego, the bottom
+    # corners the verge beside the road: neither may be the white of a bare shape.
+    road = rgb[-3:, config.width_px // 2 - 2 : config.width_px // 2 + 2].reshape(-1, 3).mean(0)
+    verge = rgb[-3:, :3].reshape(-1, 3).mean(0)
+    assert np.all(road < 0.6), road
+    assert np.all(verge < 0.7), verge
+    assert abs(road[0] - road[2]) < 0.1  # grey asphalt, not a tinted surface
+    assert verge[1] > verge[2]  # the green verge (ground_rgb) rather than white
+    assert cfg.ground_rgb[1] > cfg.ground_rgb[2]
