@@ -9,7 +9,10 @@ is always a valid cuboid (as Frustum PointNets do), in the frustum's rotated
 frame (see :mod:`detector.roi`):
 
 - bottom-face centre = frustum point centroid + a residual (metres),
-- size = KITTI's mean car size times ``exp`` of a bounded residual,
+- size = KITTI's mean car size plus a residual (metres), floored at
+  ``min_size_m``; linear rather than ``exp`` on purpose: the decoder is
+  trained on sampled latents and run on their mean, and a convex output map
+  would turn the sampling noise into a size bias at inference (Jensen),
 - yaw from an unnormalised (cos, sin) pair (continuous, no bin boundary),
 
 then rotated back into the rectified camera frame. The quantile corners are
@@ -79,8 +82,10 @@ class DecoderConfig:
     """Width of the two hidden layers, in [8, 4096]."""
     centre_scale_m: tuple[float, float, float] = (1.0, 1.0, 2.0)
     """Scale of the centre residual per rotated-frame axis (x, y, z), metres, > 0."""
-    size_log_bound: float = 0.7
-    """Bound on |log(size / mean size)|, in (0, 3]."""
+    size_scale_m: float = 1.0
+    """Scale of the size residual, metres, > 0."""
+    min_size_m: float = 0.3
+    """Floor of every box dimension, metres, > 0."""
     initial_half_width_m: float = 0.5
     """Quantile offset at initialisation, metres, > 0."""
 
@@ -91,10 +96,9 @@ class DecoderConfig:
             raise ValueError(
                 f"DecoderConfig.centre_scale_m must be three values > 0, got {self.centre_scale_m}"
             )
-        if not 0 < self.size_log_bound <= 3:
-            raise ValueError(
-                f"DecoderConfig.size_log_bound must lie in (0, 3], got {self.size_log_bound}"
-            )
+        for name in ("size_scale_m", "min_size_m"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"DecoderConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.initial_half_width_m <= 0:
             raise ValueError(
                 f"DecoderConfig.initial_half_width_m must be > 0, got {self.initial_half_width_m}"
@@ -151,8 +155,8 @@ class BoxDecoder(nn.Module):
     ) -> DecoderOutput:
         out = self.mlp(torch.cat([z, geometry], dim=1))  # (B, 57)
         centre = centroid + out[:, 0:3] * self.centre_scale  # (B, 3) rotated frame, bottom face
-        bound = self.config.size_log_bound
-        size = self.mean_size * torch.exp(bound * torch.tanh(out[:, 3:6] / bound))  # (B, 3) h w l
+        size = self.mean_size + self.config.size_scale_m * out[:, 3:6]  # (B, 3) h w l
+        size = size.clamp(min=self.config.min_size_m)
         yaw_local = torch.atan2(out[:, 7], out[:, 6])  # (B,)
         local = torch.cat([size, centre, yaw_local[:, None]], dim=1)  # (B, 7) rotated frame
         corners = rotate_y(box_corners(local), angle)  # (B, 8, 3) camera frame

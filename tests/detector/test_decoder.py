@@ -60,3 +60,33 @@ def test_bad_config_names_the_field():
         DecoderConfig(hidden=0)
     with pytest.raises(ValueError, match="centre_scale_m"):
         DecoderConfig(centre_scale_m=(1.0, -1.0, 1.0))
+
+
+def test_size_is_unbiased_under_symmetric_output_noise():
+    # Training decodes sampled latents, inference their mean: the size map must be
+    # linear in the network output, or zero-mean noise biases the inferred size.
+    decoder = BoxDecoder()
+    base = torch.zeros(1, 57)
+    base[0, 3:6] = torch.tensor([0.1, -0.05, 0.4])
+    base[0, 6] = 1.0
+    noise = torch.zeros(20000, 57)
+    noise[:, 3:6] = torch.randn(20000, 3, generator=torch.Generator().manual_seed(0)) * 0.3
+
+    class Fixed(torch.nn.Module):
+        def __init__(self, out: torch.Tensor) -> None:
+            super().__init__()
+            self.out = out
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.out
+
+    def decode(out: torch.Tensor) -> torch.Tensor:
+        decoder.mlp = Fixed(out)
+        b = out.shape[0]
+        return decoder(
+            torch.ones(b, 4), torch.zeros(b, 9), torch.full((b, 3), 10.0), torch.zeros(b)
+        ).boxes
+
+    torch.testing.assert_close(
+        decode(base + noise)[:, :3].mean(0), decode(base)[0, :3], atol=0.01, rtol=0
+    )
