@@ -6,7 +6,6 @@ import warnings
 
 import numpy as np
 import pytest
-import torch
 
 from detector import kitti_io
 from detector.bench import synthetic_frame
@@ -16,7 +15,7 @@ from detector.calibrate import (
     calibrate,
     fit_calibrators,
 )
-from detector.checkpoint import load_checkpoint, save_checkpoint
+from detector.checkpoint import load_checkpoint
 from detector.conformal import (
     BoxwiseCQR,
     CoordinateCQR,
@@ -25,27 +24,8 @@ from detector.conformal import (
     load_calibrator,
 )
 from detector.detect import DetectorConfig, MCFFDetector
-from detector.lidar_proposals import LidarProposalConfig
-from detector.model import MCFFNet, ModelConfig
-from detector.proposal_net import ProposalNet, ProposalNetConfig
 
 ALPHA = 0.1
-
-
-def write_untrained(path) -> None:
-    torch.manual_seed(0)  # a test is an entry point: the initialisation is global-RNG based
-    save_checkpoint(
-        path,
-        configs={
-            "model": ModelConfig(),
-            "proposal_net": ProposalNetConfig(),
-            "lidar": LidarProposalConfig(),
-        },
-        models={
-            "mcff": MCFFNet().state_dict(),
-            "proposal_net": ProposalNet(generator=torch.Generator().manual_seed(0)).state_dict(),
-        },
-    )
 
 
 def synthetic_set(n: int, rng: np.random.Generator) -> CalibrationSet:
@@ -118,9 +98,11 @@ def dataset(tmp_path_factory):
     return root
 
 
-def test_calibrate_writes_a_checkpoint_with_all_three_calibrators(tmp_path, dataset):
+def test_calibrate_writes_a_checkpoint_with_all_three_calibrators(
+    tmp_path, dataset, write_untrained_checkpoint
+):
     path = tmp_path / "model.pt"
-    write_untrained(path)
+    write_untrained_checkpoint(path)
     before = load_checkpoint(path)
     oracle = DetectorConfig(proposals="oracle", nms_iou_bev=1.0, score_threshold=0.0)
     with warnings.catch_warnings():
@@ -145,9 +127,9 @@ def test_calibrate_writes_a_checkpoint_with_all_three_calibrators(tmp_path, data
         assert np.all(np.isfinite(det.lower)) and np.all(det.lower <= det.corners)
 
 
-def test_calibrate_to_another_file_leaves_the_input(tmp_path, dataset):
+def test_calibrate_to_another_file_leaves_the_input(tmp_path, dataset, write_untrained_checkpoint):
     path, out = tmp_path / "model.pt", tmp_path / "calibrated.pt"
-    write_untrained(path)
+    write_untrained_checkpoint(path)
     oracle = DetectorConfig(proposals="oracle", nms_iou_bev=1.0, score_threshold=0.0)
     with pytest.warns(SmallCalibrationSetWarning):
         # 14 objects over 4 NMI bins: some bins are too small for alpha = 0.1.

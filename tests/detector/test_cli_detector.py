@@ -6,30 +6,9 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from detector import detect, kitti_io, model
-from detector.checkpoint import save_checkpoint
 from detector.cli import CALIBRATION_KINDS, MODALITIES, PROPOSAL_SOURCES, main
-from detector.lidar_proposals import LidarProposalConfig
-from detector.model import MCFFNet, ModelConfig
-from detector.proposal_net import ProposalNet, ProposalNetConfig
-
-
-def write_untrained(path) -> None:
-    torch.manual_seed(0)  # a test is an entry point: the initialisation is global-RNG based
-    save_checkpoint(
-        path,
-        configs={
-            "model": ModelConfig(),
-            "proposal_net": ProposalNetConfig(),
-            "lidar": LidarProposalConfig(),
-        },
-        models={
-            "mcff": MCFFNet().state_dict(),
-            "proposal_net": ProposalNet(generator=torch.Generator().manual_seed(0)).state_dict(),
-        },
-    )
 
 
 @pytest.fixture(scope="module")
@@ -46,9 +25,9 @@ def data(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def checkpoint(tmp_path_factory, write_untrained_checkpoint):
     path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
-    write_untrained(path)
+    write_untrained_checkpoint(path)
     return path
 
 

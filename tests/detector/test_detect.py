@@ -7,36 +7,17 @@ import pytest
 import torch
 
 from detector.bench import synthetic_frame
-from detector.checkpoint import CheckpointError, save_checkpoint
+from detector.checkpoint import CheckpointError
 from detector.detect import DetectorConfig, MCFFDetector, finalise_bounds, nms_bev
 from detector.frames import Detections, Frame
 from detector.geometry import boxes_to_corners
-from detector.lidar_proposals import LidarProposalConfig
-from detector.model import MCFFNet, ModelConfig
-from detector.proposal_net import ProposalNet, ProposalNetConfig
 from detector.proposals import Proposals
 
 
-def write_untrained(path) -> None:
-    torch.manual_seed(0)  # a test is an entry point: the initialisation is global-RNG based
-    save_checkpoint(
-        path,
-        configs={
-            "model": ModelConfig(),
-            "proposal_net": ProposalNetConfig(),
-            "lidar": LidarProposalConfig(),
-        },
-        models={
-            "mcff": MCFFNet().state_dict(),
-            "proposal_net": ProposalNet(generator=torch.Generator().manual_seed(0)).state_dict(),
-        },
-    )
-
-
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def checkpoint(tmp_path_factory, write_untrained_checkpoint):
     path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
-    write_untrained(path)
+    write_untrained_checkpoint(path)
     return path
 
 

@@ -6,15 +6,9 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 import detector.checkpoint
 from agents.cli import build_parser
-from detector.checkpoint import save_checkpoint
-from detector.conformal import CoordinateCQR
-from detector.lidar_proposals import LidarProposalConfig
-from detector.model import MCFFNet, ModelConfig
-from detector.proposal_net import ProposalNet, ProposalNetConfig
 from mcff_gym.demo import DemoConfig, MissingCheckpointError, check_checkpoint
 
 SUMMARY_KEYS = {
@@ -31,29 +25,9 @@ SUMMARY_KEYS = {
 }
 
 
-def _write_untrained(path) -> None:
-    torch.manual_seed(0)  # a test is an entry point: module initialisation uses the global RNG
-    rng = np.random.default_rng(0)
-    y = rng.normal(size=(50, 24))
-    calibrator = CoordinateCQR(alpha=0.1).fit(y - 1.0, y + 1.0, y + rng.normal(size=y.shape))
-    save_checkpoint(
-        path,
-        configs={
-            "model": ModelConfig(),
-            "proposal_net": ProposalNetConfig(),
-            "lidar": LidarProposalConfig(),
-        },
-        models={
-            "mcff": MCFFNet().state_dict(),
-            "proposal_net": ProposalNet(generator=torch.Generator().manual_seed(0)).state_dict(),
-        },
-        calibrators={"coordinate": calibrator.state_dict()},
-    )
-
-
-def test_demo_writes_video_and_summary(tmp_path, capsys) -> None:
+def test_demo_writes_video_and_summary(tmp_path, capsys, write_untrained_checkpoint) -> None:
     checkpoint = tmp_path / "untrained.pt"
-    _write_untrained(checkpoint)
+    write_untrained_checkpoint(checkpoint, calibrators=("coordinate",))
     out = tmp_path / "demo"
     argv = ["demo", "--out", str(out), "--steps", "3", "--seed", "1", "--weather", "fog"]
     argv += ["--vehicles", "3", "--detector-checkpoint", str(checkpoint), "--no-progress"]

@@ -12,8 +12,9 @@ import numpy as np
 import pybullet
 import pytest
 
+import detector.checkpoint
 import mcff_gym
-from detector.checkpoint import CheckpointError, default_checkpoint_path
+from detector.checkpoint import CheckpointError
 from mcff_gym.camera import CameraConfig
 from mcff_gym.degradation import PRESET_NAMES
 from mcff_gym.drive_config import DriveConfig
@@ -192,12 +193,14 @@ def test_raw_sensors_are_included_on_request() -> None:
         env.close()
 
 
-def test_missing_default_checkpoint_fails_at_construction_without_leaks() -> None:
-    if default_checkpoint_path().is_file():
-        pytest.skip("a default checkpoint ships")
+def test_missing_default_checkpoint_fails_at_construction_without_leaks(
+    tmp_path, monkeypatch
+) -> None:
+    missing = tmp_path / "mcff_default.pt"
+    monkeypatch.setattr(detector.checkpoint, "default_checkpoint_path", lambda: missing)
     soak = load_soak()
     before = soak.open_pybullet_clients()
-    with pytest.raises(CheckpointError, match=default_checkpoint_path().name):
+    with pytest.raises(CheckpointError, match=str(missing)):
         gym.make("MCFFDrive-v0")
     assert soak.open_pybullet_clients() == before
 

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from detector.checkpoint import CheckpointError, default_checkpoint_path
+import detector.checkpoint
+from detector.checkpoint import CheckpointError
 from detector.conformal import aci_error_bound
 from detector.frames import Detections, Frame, ObjectLabels
 from detector.geometry import boxes_to_corners
@@ -116,10 +117,12 @@ def test_aci_tracks_the_target_miscoverage_while_noise_drifts() -> None:
     assert perception._aci is None
 
 
-def test_missing_default_checkpoint_fails_at_construction_naming_the_file() -> None:
-    if default_checkpoint_path().is_file():
-        pytest.skip("a default checkpoint ships")
-    with pytest.raises(CheckpointError, match=str(default_checkpoint_path().name)):
+def test_missing_default_checkpoint_fails_at_construction_naming_the_file(
+    tmp_path, monkeypatch
+) -> None:
+    missing = tmp_path / "mcff_default.pt"
+    monkeypatch.setattr(detector.checkpoint, "default_checkpoint_path", lambda: missing)
+    with pytest.raises(CheckpointError, match=str(missing)):
         Perception(DriveConfig(perception="mcff", detector_checkpoint="default"))
 
 
