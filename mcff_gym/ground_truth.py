@@ -245,33 +245,30 @@ def rasterise_polygons(polygons: np.ndarray, rows: np.ndarray, cols: np.ndarray)
 
     ``rows`` (R,) and ``cols`` (C,) are the window's pixel indices; a pixel's
     centre is ``(u, v) = (col, row)``. Returns an (R, C) bool mask, True where
-    a centre lies inside or on some polygon. Each polygon is tested on its own
-    bounding box only; zero-area polygons (faces seen edge-on) cover nothing.
+    a centre lies inside or on some polygon; zero-area polygons (faces seen
+    edge-on) cover nothing. Vectorised over polygons (one pass per edge).
     """
     out = np.zeros((len(rows), len(cols)), dtype=bool)
     if len(rows) == 0 or len(cols) == 0:
         return out
-    r0, c0 = int(rows[0]), int(cols[0])
     edge = np.roll(polygons, -1, axis=1) - polygons  # (F, K, 2)
     area2 = np.sum(polygons[..., 0] * np.roll(polygons[..., 1], -1, axis=1), axis=1) - np.sum(
         polygons[..., 1] * np.roll(polygons[..., 0], -1, axis=1), axis=1
     )
-    lo = np.floor(polygons.min(axis=1)).astype(np.int64)  # (F, 2) u, v
-    hi = np.ceil(polygons.max(axis=1)).astype(np.int64)
-    for i in np.flatnonzero(np.abs(area2) > 1e-9):
-        c_lo, c_hi = max(lo[i, 0], c0), min(hi[i, 0], int(cols[-1]))
-        r_lo, r_hi = max(lo[i, 1], r0), min(hi[i, 1], int(rows[-1]))
-        if c_lo > c_hi or r_lo > r_hi:
-            continue
-        u = np.arange(c_lo, c_hi + 1, dtype=np.float64)[None, :]
-        v = np.arange(r_lo, r_hi + 1, dtype=np.float64)[:, None]
-        orient = np.sign(area2[i])
-        inside = np.ones((r_hi - r_lo + 1, c_hi - c_lo + 1), dtype=bool)
-        # Tolerance in px^2 so centres exactly on a shared edge count for both faces.
-        for (pu, pv), (eu, ev) in zip(polygons[i], edge[i], strict=True):
-            inside &= orient * (eu * (v - pv) - ev * (u - pu)) >= -1e-9
-        out[r_lo - r0 : r_hi - r0 + 1, c_lo - c0 : c_hi - c0 + 1] |= inside
-    return out
+    faces = np.flatnonzero(np.abs(area2) > 1e-9)
+    if len(faces) == 0:
+        return out
+    polygons, edge, orient = polygons[faces], edge[faces], np.sign(area2[faces])
+    u = cols.astype(np.float64)[None, None, :]  # (1, 1, C)
+    v = rows.astype(np.float64)[None, :, None]  # (1, R, 1)
+    # Every face at once, one edge at a time: (F, R, C) half-plane tests. The
+    # tolerance in px^2 lets centres exactly on a shared edge count for both faces.
+    inside = np.ones((len(faces), len(rows), len(cols)), dtype=bool)
+    for k in range(polygons.shape[1]):
+        pu, pv = polygons[:, k, 0, None, None], polygons[:, k, 1, None, None]
+        eu, ev = edge[:, k, 0, None, None], edge[:, k, 1, None, None]
+        inside &= orient[:, None, None] * (eu * (v - pv) - ev * (u - pu)) >= -1e-9
+    return inside.any(axis=0)
 
 
 def truncation(extent: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
