@@ -268,7 +268,7 @@ def rasterise_polygons(polygons: np.ndarray, rows: np.ndarray, cols: np.ndarray)
         pu, pv = polygons[:, k, 0, None, None], polygons[:, k, 1, None, None]
         eu, ev = edge[:, k, 0, None, None], edge[:, k, 1, None, None]
         inside &= orient[:, None, None] * (eu * (v - pv) - ev * (u - pu)) >= -1e-9
-    return inside.any(axis=0)
+    return np.any(inside, axis=0, keepdims=False)
 
 
 def truncation(extent: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
