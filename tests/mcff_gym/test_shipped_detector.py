@@ -1,0 +1,38 @@
+"""The detector checkpoint shipped in the package loads and finds cars in sandbox frames."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from detector.checkpoint import default_checkpoint_path, load_checkpoint
+from detector.detect import DetectorConfig, MCFFDetector
+from detector.iou import iou_2d
+from mcff_gym.sandbox import SandboxConfig, iter_frames
+
+
+def test_the_default_checkpoint_ships_small_and_calibrated():
+    path = default_checkpoint_path()
+    assert path.is_file(), f"no shipped checkpoint at {path}"
+    assert path.stat().st_size < 10 * 2**20
+    payload = load_checkpoint("default")
+    assert {"coordinate", "boxwise", "mondrian"} <= set(payload["calibrators"])
+    assert "command" in payload["meta"] or "calibration" in payload["meta"]
+
+
+def test_the_default_checkpoint_detects_cars_in_generated_frames():
+    detector = MCFFDetector.from_checkpoint("default", DetectorConfig(num_threads=1))
+    # Clear weather, a fresh seed (never a training seed): cars near enough to label.
+    frames = [c.frame for c in iter_frames(SandboxConfig(frames=4, seed=777, weather="clear"))]
+    matched = gt_total = 0
+    for frame in frames:
+        det = detector.detect(frame)
+        assert np.isfinite(det.corners).all() and np.isfinite(det.lower).all()
+        assert (det.lower <= det.corners).all() and (det.corners <= det.upper).all()
+        assert frame.labels is not None
+        near = frame.labels.select((frame.labels.bbox[:, 3] - frame.labels.bbox[:, 1]) >= 15)
+        gt_total += len(near)
+        if len(det) and len(near):
+            matched += int((iou_2d(near.bbox, det.bbox).max(axis=1) >= 0.5).sum())
+    assert gt_total > 0
+    # An untrained network finds essentially none of them; the shipped one most.
+    assert matched >= 0.5 * gt_total, (matched, gt_total)
