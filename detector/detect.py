@@ -50,9 +50,9 @@ from detector.conformal import (
     load_calibrator,
 )
 from detector.frames import Detections, Frame
-from detector.iou import iou_bev
 from detector.lidar_proposals import LidarProposalConfig, estimate_ground, lidar_proposals
 from detector.model import MCFFNet, ModelConfig
+from detector.nms import nms_bev
 from detector.proposal_net import ProposalNet, ProposalNetConfig
 from detector.proposals import Proposals, merge_proposals, oracle_proposals
 from detector.roi import build_roi_batch, non_ground_points
@@ -190,27 +190,6 @@ class RawOutput(NamedTuple):
     network_score: np.ndarray
     nmi: np.ndarray
     point_count: np.ndarray
-
-
-def nms_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Greedy NMS of (K, 7) camera boxes by their BEV IoU -> kept indices, best first.
-
-    A box is suppressed when its BEV IoU with a higher-scored kept box exceeds
-    ``iou_threshold`` (so 1 keeps everything); ties in score keep the lower index.
-    """
-    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
-    order = np.argsort(-scores, kind="stable")
-    if len(order) <= 1 or iou_threshold >= 1.0:
-        return order.astype(np.int64)
-    sorted_boxes = np.asarray(boxes, dtype=np.float64)[order]
-    overlap = iou_bev(sorted_boxes, sorted_boxes) > iou_threshold
-    alive = np.ones(len(order), dtype=bool)
-    keep = []
-    for i in range(len(order)):
-        if alive[i]:
-            keep.append(i)
-            alive &= ~overlap[i]
-    return order[np.asarray(keep, dtype=np.int64)]
 
 
 def finalise_bounds(
@@ -526,5 +505,4 @@ __all__ = [
     "TimedDetections",
     "detect",
     "finalise_bounds",
-    "nms_bev",
 ]

@@ -97,30 +97,6 @@ def _check_iou_threshold(iou_threshold: float) -> None:
         raise ValueError(f"iou_threshold must lie in [0, 1], got {iou_threshold}")
 
 
-def nms_2d(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Greedy non-maximum suppression of (K, 4) image boxes with (K,) scores.
-
-    Returns the kept row indices (int64), highest score first. A box is
-    suppressed when its IoU with a higher-scored kept box exceeds
-    ``iou_threshold`` (ties in score keep the lower index). The IoU matrix is
-    computed once; the loop runs over kept boxes only.
-    """
-    _check_iou_threshold(iou_threshold)
-    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    if len(boxes) != len(scores):
-        raise ValueError(f"boxes ({len(boxes)}) and scores ({len(scores)}) differ in length")
-    order = np.argsort(-scores, kind="stable")
-    overlap = iou_2d(boxes[order], boxes[order]) > iou_threshold
-    alive = np.ones(len(order), dtype=bool)
-    keep = []
-    for i in range(len(order)):
-        if alive[i]:
-            keep.append(i)
-            alive &= ~overlap[i]
-    return order[np.asarray(keep, dtype=np.int64)]
-
-
 def merge_proposals(rgb: Proposals, lidar: Proposals, iou_threshold: float = 0.5) -> Proposals:
     """Union of RGB and LiDAR proposals, RGB boxes first.
 

@@ -8,7 +8,7 @@ import torch
 
 from detector.bench import synthetic_frame
 from detector.checkpoint import CheckpointError
-from detector.detect import DetectorConfig, MCFFDetector, finalise_bounds, nms_bev
+from detector.detect import DetectorConfig, MCFFDetector, finalise_bounds
 from detector.frames import Detections, Frame
 from detector.geometry import boxes_to_corners
 from detector.proposals import Proposals
@@ -106,17 +106,6 @@ def test_oracle_without_labels_is_an_error(detector, frame):
     oracle = detector.with_config(DetectorConfig(proposals="oracle", calibration="none"))
     with pytest.raises(ValueError, match="labels"):
         oracle.detect(Frame("x", frame.image, frame.points, frame.calib))
-
-
-def test_nms_bev_closed_forms():
-    box = np.array([1.5, 1.6, 3.9, 0.0, 1.6, 20.0, 0.0])
-    twin = box + np.array([0, 0, 0, 0.1, 0, 0, 0])  # BEV IoU ~ 0.94
-    far = box + np.array([0, 0, 0, 10.0, 0, 0, 0])
-    boxes = np.stack([box, twin, far])
-    scores = np.array([0.5, 0.9, 0.7])
-    np.testing.assert_array_equal(nms_bev(boxes, scores, 0.5), [1, 2])
-    np.testing.assert_array_equal(nms_bev(boxes, scores, 1.0), [1, 2, 0])
-    assert len(nms_bev(np.zeros((0, 7)), np.zeros(0), 0.1)) == 0
 
 
 def test_finalise_bounds_contains_the_mean_and_caps_infinities():
