@@ -176,6 +176,42 @@ class TrafficState:
     def __len__(self) -> int:
         return len(self.ids)
 
+    @classmethod
+    def placed(
+        cls,
+        poses: np.ndarray,
+        sizes: np.ndarray,
+        ids: np.ndarray | None = None,
+        colors: np.ndarray | None = None,
+        speeds_mps: np.ndarray | None = None,
+    ) -> TrafficState:
+        """A hand-placed, motionless scene (ego first), e.g. to render a chosen layout.
+
+        ``poses`` (N, 3) world ``x, y`` (m) and yaw (rad); ``sizes`` (N, 3)
+        ``length, width, height`` (m); ``ids`` default ``0 .. N-1``; ``colors``
+        (N, 3) in [0, 1], default mid grey; ``speeds_mps`` default 0; lane 0.
+        """
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        sizes = np.asarray(sizes, dtype=np.float64).reshape(-1, 3)
+        n = len(poses)
+        if len(sizes) != n:
+            raise ValueError(f"TrafficState.placed: {n} poses but {len(sizes)} sizes")
+        if np.any(sizes <= 0.0):
+            raise ValueError("TrafficState.placed: sizes must be positive")
+        return cls(
+            ids=np.arange(n, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64),
+            position_m=poses[:, :2].copy(),
+            heading_rad=poses[:, 2].copy(),
+            speed_mps=np.zeros(n) if speeds_mps is None else np.asarray(speeds_mps, dtype=float),
+            length_m=sizes[:, 0].copy(),
+            width_m=sizes[:, 1].copy(),
+            height_m=sizes[:, 2].copy(),
+            color_rgb=np.full((n, 3), 0.5) if colors is None else np.asarray(colors, dtype=float),
+            lane_index=np.zeros(n, dtype=np.int64),
+            crashed=False,
+            time_s=0.0,
+        )
+
     @property
     def ego_pose(self) -> np.ndarray:
         """(3,) the ego's ``x, y, yaw`` (metres, radians)."""

@@ -29,22 +29,10 @@ from mcff_gym.vehicle_shape import car_parts
 
 
 def make_state(poses, sizes, ids=None, colors=None) -> TrafficState:
-    """Ego first: poses (N, 3) x, y, yaw; sizes (N, 3) l, w, h."""
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    sizes = np.asarray(sizes, dtype=np.float64).reshape(-1, 3)
-    n = len(poses)
-    return TrafficState(
-        ids=np.arange(n, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64),
-        position_m=poses[:, :2],
-        heading_rad=poses[:, 2],
-        speed_mps=np.zeros(n),
-        length_m=sizes[:, 0],
-        width_m=sizes[:, 1],
-        height_m=sizes[:, 2],
-        color_rgb=np.full((n, 3), 0.6) if colors is None else np.asarray(colors, dtype=float),
-        lane_index=np.zeros(n, dtype=np.int64),
-        crashed=False,
-        time_s=0.0,
+    """Ego first: poses (N, 3) x, y, yaw; sizes (N, 3) l, w, h; light grey by default."""
+    n = len(np.asarray(poses).reshape(-1, 3))
+    return TrafficState.placed(
+        poses, sizes, ids, np.full((n, 3), 0.6) if colors is None else colors
     )
 
 

@@ -14,25 +14,6 @@ from mcff_gym.traffic import TrafficState
 from mcff_gym.vehicle_shape import bounding_box, car_parts
 
 
-def make_state(poses, sizes, ids=None) -> TrafficState:
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    sizes = np.asarray(sizes, dtype=np.float64).reshape(-1, 3)
-    n = len(poses)
-    return TrafficState(
-        ids=np.arange(n, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64),
-        position_m=poses[:, :2],
-        heading_rad=poses[:, 2],
-        speed_mps=np.zeros(n),
-        length_m=sizes[:, 0],
-        width_m=sizes[:, 1],
-        height_m=sizes[:, 2],
-        color_rgb=np.full((n, 3), 0.5),
-        lane_index=np.zeros(n, dtype=np.int64),
-        crashed=False,
-        time_s=0.0,
-    )
-
-
 @pytest.mark.parametrize(
     ("field", "value"),
     [
@@ -97,7 +78,7 @@ def test_empty_road_every_ray_hits_the_plane_or_nothing_across_chunks():
     cfg = LidarConfig(azimuth_steps=300, elevation_max_deg=5.0, range_m=30.0)
     assert cfg.rays > RAY_BATCH_SIZE
     rig = RigConfig()
-    state = make_state([(50.0, -4.0, 0.3)], [(4.0, 1.7, 1.5)])
+    state = TrafficState.placed([(50.0, -4.0, 0.3)], [(4.0, 1.7, 1.5)])
     with Scene() as scene:
         scene.sync(state)
         scan = Lidar(cfg, rig).scan(scene, state)
@@ -121,7 +102,7 @@ def test_empty_road_every_ray_hits_the_plane_or_nothing_across_chunks():
 
 def test_rays_that_reach_nothing_give_no_points():
     cfg = LidarConfig(beams=4, elevation_max_deg=10.0, elevation_min_deg=1.0)
-    state = make_state([(0.0, 0.0, 0.0)], [(4.0, 1.7, 1.5)])
+    state = TrafficState.placed([(0.0, 0.0, 0.0)], [(4.0, 1.7, 1.5)])
     with Scene() as scene:
         scene.sync(state)
         scan = Lidar(cfg).scan(scene, state)
@@ -134,7 +115,7 @@ def test_vehicle_hits_lie_in_the_box_and_span_it(car_pose):
     car_size = (4.4, 1.8, 1.55)
     rig = RigConfig()
     cfg = LidarConfig.dense(azimuth_steps=2048)
-    state = make_state([ego_pose, car_pose], [(4.0, 1.7, 1.5), car_size], ids=[0, 3])
+    state = TrafficState.placed([ego_pose, car_pose], [(4.0, 1.7, 1.5), car_size], ids=[0, 3])
     with Scene() as scene:
         scene.sync(state)
         scan = Lidar(cfg, rig).scan(scene, state)
@@ -161,7 +142,7 @@ def test_vehicle_hits_lie_in_the_box_and_span_it(car_pose):
 
 def test_car_is_hit_in_front_and_points_are_within_range():
     ego_pose = (0.0, 0.0, 0.0)
-    state = make_state([ego_pose, (12.0, 0.0, 0.0)], [(4.0, 1.7, 1.5), (4.0, 1.8, 1.5)])
+    state = TrafficState.placed([ego_pose, (12.0, 0.0, 0.0)], [(4.0, 1.7, 1.5), (4.0, 1.8, 1.5)])
     cfg = LidarConfig()
     with Scene() as scene:
         scene.sync(state)

@@ -13,25 +13,6 @@ from mcff_gym.traffic import TrafficState
 from mcff_gym.vehicle_shape import PART_NAMES, bounding_box, car_parts
 
 
-def make_state(poses, sizes, ids=None, colors=None) -> TrafficState:
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    sizes = np.asarray(sizes, dtype=np.float64).reshape(-1, 3)
-    n = len(poses)
-    return TrafficState(
-        ids=np.arange(n, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64),
-        position_m=poses[:, :2],
-        heading_rad=poses[:, 2],
-        speed_mps=np.zeros(n),
-        length_m=sizes[:, 0],
-        width_m=sizes[:, 1],
-        height_m=sizes[:, 2],
-        color_rgb=np.full((n, 3), 0.5) if colors is None else np.asarray(colors, dtype=float),
-        lane_index=np.zeros(n, dtype=np.int64),
-        crashed=False,
-        time_s=0.0,
-    )
-
-
 def random_state(rng: np.random.Generator, n: int, first_id: int = 0) -> TrafficState:
     poses = np.column_stack(
         [rng.uniform(0, 200, n), rng.uniform(-10, 2, n), rng.uniform(-np.pi, np.pi, n)]
@@ -39,7 +20,9 @@ def random_state(rng: np.random.Generator, n: int, first_id: int = 0) -> Traffic
     sizes = np.column_stack(
         [rng.uniform(3.5, 5, n), rng.uniform(1.5, 2, n), rng.uniform(1.4, 1.8, n)]
     )
-    return make_state(poses, sizes, ids=first_id + np.arange(n), colors=rng.uniform(0, 1, (n, 3)))
+    return TrafficState.placed(
+        poses, sizes, ids=first_id + np.arange(n), colors=rng.uniform(0, 1, (n, 3))
+    )
 
 
 def rss_mib() -> float:
@@ -140,7 +123,7 @@ def test_sync_creates_moves_and_removes_bodies():
         )
         # Vehicle 3 leaves: its body goes, the others stay put.
         keep = np.array([0, 1, 2, 4, 5])
-        smaller = make_state(
+        smaller = TrafficState.placed(
             np.column_stack([state.position_m, state.heading_rad])[keep],
             np.column_stack([state.length_m, state.width_m, state.height_m])[keep],
             ids=state.ids[keep],
@@ -157,7 +140,9 @@ def test_sync_creates_moves_and_removes_bodies():
 
 
 def test_ray_hits_the_synced_car_at_its_pose():
-    state = make_state([(0.0, 0.0, 0.0), (20.0, 0.0, 0.0)], [(4.0, 1.7, 1.5), (4.0, 1.8, 1.5)])
+    state = TrafficState.placed(
+        [(0.0, 0.0, 0.0), (20.0, 0.0, 0.0)], [(4.0, 1.7, 1.5), (4.0, 1.8, 1.5)]
+    )
     with Scene() as scene:
         scene.sync(state)
         (hit,) = pybullet.rayTestBatch(
@@ -171,11 +156,11 @@ def test_two_scenes_are_independent():
     a, b = Scene(), Scene()
     try:
         assert a.client_id != b.client_id
-        car_ahead = make_state(
+        car_ahead = TrafficState.placed(
             [(0.0, 0.0, 0.0), (20.0, 0.0, 0.0)], [(4.0, 1.7, 1.5), (4.0, 1.8, 1.5)]
         )
         a.sync(car_ahead)
-        b.sync(make_state([(0.0, 0.0, 0.0)], [(4.0, 1.7, 1.5)]))
+        b.sync(TrafficState.placed([(0.0, 0.0, 0.0)], [(4.0, 1.7, 1.5)]))
         ray = ([[0.0, 0.0, 0.5]], [[50.0, 0.0, 0.5]])
         (hit_a,) = pybullet.rayTestBatch(*ray, physicsClientId=a.client_id)
         (hit_b,) = pybullet.rayTestBatch(*ray, physicsClientId=b.client_id)
@@ -232,7 +217,7 @@ def test_many_episodes_in_one_scene_do_not_grow_memory():
         for step in range(1, 150):
             rows = np.r_[0, step : step + 20]
             scene.sync(
-                make_state(
+                TrafficState.placed(
                     np.column_stack([pool.position_m, pool.heading_rad])[rows],
                     np.column_stack([pool.length_m, pool.width_m, pool.height_m])[rows],
                     ids=pool.ids[rows],

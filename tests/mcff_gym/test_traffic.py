@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from highway_env.road.lane import StraightLane
 
-from mcff_gym.traffic import LANE_WIDTH_M, Traffic, TrafficConfig, lane_center_y_m
+from mcff_gym.traffic import LANE_WIDTH_M, Traffic, TrafficConfig, TrafficState, lane_center_y_m
 
 LANE_LEFT, IDLE, LANE_RIGHT = 0, 1, 2
 
@@ -160,3 +160,17 @@ def test_bad_actions_and_order_of_calls():
     with pytest.raises(TypeError, match="Generator"):
         traffic.reset(0)  # type: ignore[arg-type]
     assert traffic.action_labels is not None and traffic.action_labels[LANE_LEFT] == "LANE_LEFT"
+
+
+def test_placed_state_keeps_the_given_layout_and_rejects_bad_sizes() -> None:
+    poses = [[0.0, 0.0, 0.0], [12.0, -4.0, 0.1]]
+    state = TrafficState.placed(poses, [[4.5, 1.8, 1.5], [4.0, 1.7, 1.4]], ids=[0, 7])
+    np.testing.assert_array_equal(state.ego_pose, [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(state.ids, [0, 7])
+    np.testing.assert_allclose(state.heading_rad, [0.0, 0.1])
+    np.testing.assert_allclose(state.length_m, [4.5, 4.0])
+    assert len(state) == 2 and not state.crashed and (state.speed_mps == 0).all()
+    with pytest.raises(ValueError, match="sizes"):
+        TrafficState.placed(poses, [[4.5, 1.8, 1.5]])
+    with pytest.raises(ValueError, match="positive"):
+        TrafficState.placed(poses, [[4.5, 1.8, 1.5], [4.0, 0.0, 1.4]])
