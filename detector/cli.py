@@ -334,7 +334,13 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         "plot",
         help="the paper's Fig. 2 (mean uncertainty and NMI per epoch) from a training log",
     )
-    pl.add_argument("--log", required=True, type=Path, metavar="CSV", help="training log CSV")
+    pl.add_argument(
+        "--log",
+        required=True,
+        type=Path,
+        metavar="CSV|CKPT",
+        help="training log CSV, or a checkpoint (.pt or 'default') whose stored history to plot",
+    )
     pl.add_argument("--out", required=True, type=Path, metavar="PNG", help="figure to write")
     _add_json(pl)
     pl.set_defaults(handler=run_plot)
@@ -591,7 +597,7 @@ def run_bench(args: argparse.Namespace) -> int:
 
 def run_plot(args: argparse.Namespace) -> int:
     """Handler of ``mcff detector plot``."""
-    if not args.log.is_file():
+    if str(args.log) != "default" and not args.log.is_file():
         return usage_error("detector plot", f"--log {args.log}: no such file")
     try:
         from detector.training_log import plot_training_log

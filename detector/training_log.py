@@ -7,7 +7,8 @@ rewritten whole and atomically after each epoch from the history stored in
 the checkpoint, so the two never disagree, even after an interrupted run is
 resumed.
 
-:func:`plot_training_log` draws the paper's Fig. 2 from a CSV: the epoch mean
+:func:`plot_training_log` draws the paper's Fig. 2 from a CSV (or the history
+stored in a checkpoint, e.g. the shipped one's): the epoch mean
 of the interval width ``U`` (metres, left axis) and of the clipped NMI (right
 axis), and reports the Pearson correlation of the two per-epoch series (the
 paper finds them inversely correlated).
@@ -120,6 +121,27 @@ def read_log(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     return rows
 
 
+def read_history(source: str | os.PathLike[str]) -> list[dict[str, float]]:
+    """Per-epoch rows of a run: its CSV log, or the history inside its checkpoint.
+
+    A ``.pt`` path or ``"default"`` (the shipped checkpoint, whose CSV is not
+    shipped) reads ``training.history`` from the checkpoint; anything else is
+    read as a CSV by :func:`read_log`.
+    """
+    if str(source) != "default" and Path(source).suffix != ".pt":
+        return read_log(source)
+    from detector.checkpoint import load_checkpoint
+
+    history = load_checkpoint(source).get("training", {}).get("history")
+    if not history:
+        raise ValueError(f"checkpoint {source} stores no training history")
+    rows = [dict(row) for row in history]
+    for needed in ("epoch", "u_mean", "nmi_mean"):
+        if any(needed not in row for row in rows):
+            raise ValueError(f"training history of {source} has no column {needed!r}")
+    return rows
+
+
 class TensorBoardLog:
     """Epoch scalars into ``folder`` with ``torch.utils.tensorboard`` (imported lazily).
 
@@ -189,18 +211,19 @@ def pearson_r(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def plot_training_log(
-    csv_path: str | os.PathLike[str], out_png: str | os.PathLike[str]
+    source: str | os.PathLike[str], out_png: str | os.PathLike[str]
 ) -> FigureSummary:
     """Draw the paper's Fig. 2 (mean U and mean NMI per epoch, two y-axes) into a PNG.
 
-    Uses matplotlib's Agg canvas directly (no global backend switch, no display).
+    ``source`` is a training CSV or a checkpoint (:func:`read_history`). Uses
+    matplotlib's Agg canvas directly (no global backend switch, no display).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    rows = read_log(csv_path)
+    rows = read_history(source)
     if not rows:
-        raise ValueError(f"training log {csv_path} has no epochs")
+        raise ValueError(f"training log {source} has no epochs")
     epochs = np.array([r["epoch"] for r in rows], dtype=np.int64)
     u = np.array([r["u_mean"] for r in rows])
     nmi = np.array([r["nmi_mean"] for r in rows])

@@ -17,6 +17,7 @@ from detector.training_log import (
     log_paths,
     pearson_r,
     plot_training_log,
+    read_history,
     read_log,
     write_log,
 )
@@ -98,6 +99,38 @@ def test_plot_writes_a_png_and_reports_r(tmp_path: Path) -> None:
     blue = np.abs(pixels - [31, 119, 180]).sum(axis=1) < 30
     red = np.abs(pixels - [214, 39, 40]).sum(axis=1) < 30
     assert blue.sum() > 50 and red.sum() > 50
+
+
+def test_a_checkpoints_history_plots_like_its_csv(
+    tmp_path: Path, write_untrained_checkpoint
+) -> None:
+    import torch
+
+    from detector.checkpoint import load_checkpoint, save_checkpoint
+
+    rows = make_rows([2.0, 1.5, 1.2], [0.3, 0.4, 0.45])
+    bare = load_checkpoint(write_untrained_checkpoint(tmp_path / "bare.pt"))
+    with pytest.raises(ValueError, match="no training history"):
+        read_history(tmp_path / "bare.pt")
+    ckpt = save_checkpoint(
+        tmp_path / "run.pt",
+        configs=bare["configs"],
+        models={
+            k: {n: torch.as_tensor(v) for n, v in m.items()} for k, m in bare["models"].items()
+        },
+        training={"history": rows},
+    )
+    csv = write_log(tmp_path / "run_log.csv", rows)
+    assert read_history(ckpt) == read_log(csv)
+    from_ckpt = plot_training_log(ckpt, tmp_path / "a.png")
+    from_csv = plot_training_log(csv, tmp_path / "b.png")
+    assert from_ckpt == from_csv and from_ckpt.epochs == 3
+
+
+def test_the_shipped_checkpoint_carries_its_fig2_history() -> None:
+    rows = read_history("default")
+    assert len(rows) >= 2
+    assert all(np.isfinite([r["u_mean"], r["nmi_mean"]]).all() for r in rows)
 
 
 def test_plot_of_an_empty_log_raises(tmp_path: Path) -> None:
