@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# The detector study of docs/detector.md: data, the four trainings (fusion,
+# lidar, camera, fixed NMI), calibration, prediction and evaluation on the
+# clear and mix test sets, and Fig. 2. Every figure in the tables is read from
+# the JSON this writes under $ROOT/eval. One core per training: ~2 h in all.
+#   bench/detector_study.sh [ROOT=/work] [RUN ...]   (RUN: shipped fusion lidar camera fixednmi)
+# 'shipped' evaluates the packaged default checkpoint without training it.
+set -euo pipefail
+ROOT=${1:-/work}; shift || true
+RUNS=${*:-shipped fusion lidar camera fixednmi}
+DATA=$ROOT/data; OUT=$ROOT/runs; EVAL=$ROOT/eval; PRED=$ROOT/pred
+mkdir -p "$OUT" "$EVAL" "$PRED"
+export OMP_NUM_THREADS=1
+
+gen() {  # folder frames seed weather [splits]
+  [ -f "$DATA/$1/ImageSets/test.txt" ] && return 0
+  mcff sandbox generate --out "$DATA/$1" --frames "$2" --seed "$3" --weather "$4" \
+    ${5:+--splits $5} --no-progress --json "$DATA/$1.json"
+}
+gen train_mix 1500 1 mix
+gen test_clear 300 1001 clear 0,0,1
+gen test_mix 300 1002 mix 0,0,1
+
+for run in $RUNS; do
+  if [ "$run" = shipped ]; then
+    # The packaged checkpoint as it is: no training, its stored calibrators and history.
+    for test in clear mix; do
+      for cal in coordinate boxwise mondrian; do
+        p=$PRED/shipped_${test}_$cal
+        mcff detector predict --data "$DATA/test_$test" --checkpoint default \
+          --calibration $cal --out "$p" --overwrite --no-progress
+        mcff detector eval --data "$DATA/test_$test" --pred "$p" --json "$EVAL/shipped_${test}_$cal.json" > /dev/null
+      done
+    done
+    mcff detector plot --log default --out "$EVAL/shipped_fig2.png" --json "$EVAL/shipped_fig2.json"
+    continue
+  fi
+  case $run in
+    fusion) extra=() ;;
+    lidar) extra=(--modalities lidar) ;;
+    camera) extra=(--modalities camera) ;;
+    fixednmi) extra=(--fixed-nmi 0.5) ;;
+    *) echo "unknown run $run" >&2; exit 2 ;;
+  esac
+  ckpt=$OUT/mcff_$run.pt
+  [ -f "$OUT/mcff_${run}_train.json" ] || mcff detector train --data "$DATA/train_mix" --out "$ckpt" \
+    --epochs 8 --proposal-epochs 8 --seed 0 "${extra[@]}" --no-progress --json "$OUT/mcff_${run}_train.json"
+  # NMI_EDGES sets the mondrian calibrator's interior bin edges (default
+  # 0.25,0.5,0.75); the shipped checkpoint used NMI_EDGES=0.7132,0.7173.
+  mcff detector calibrate --data "$DATA/train_mix" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
+    ${NMI_EDGES:+--nmi-edges $NMI_EDGES} --no-progress --json "$EVAL/${run}_calibrate.json"
+  for test in clear mix; do
+    for cal in coordinate boxwise mondrian; do
+      p=$PRED/${run}_${test}_$cal
+      mcff detector predict --data "$DATA/test_$test" --checkpoint "$OUT/mcff_${run}_cal.pt" \
+        --calibration $cal --out "$p" --overwrite --no-progress
+      mcff detector eval --data "$DATA/test_$test" --pred "$p" --json "$EVAL/${run}_${test}_$cal.json" > /dev/null
+    done
+  done
+  mcff detector plot --log "$OUT/mcff_${run}_log.csv" --out "$EVAL/${run}_fig2.png" --json "$EVAL/${run}_fig2.json"
+done

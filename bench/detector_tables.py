@@ -1,0 +1,108 @@
+"""Markdown tables of docs/detector.md from the JSON that bench/detector_study.sh writes.
+
+    python bench/detector_tables.py --eval /work/eval [--runs fusion,lidar,camera,fixednmi]
+
+Reads ``EVAL/<run>_<test>_<calibration>.json`` (``mcff detector eval``) and
+``EVAL/<run>_fig2.json`` (``mcff detector plot``); a missing file is a row of
+dashes, never a number from elsewhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+DIFFICULTIES = ("easy", "moderate", "hard")
+RUN_NAMES = {
+    "shipped": "fusion, NMI-weighted: the shipped checkpoint",
+    "fusion": "fusion, NMI-weighted: retrained here",
+    "fixednmi": "fusion, NMI fixed at 0.5",
+    "lidar": "LiDAR only",
+    "camera": "camera only",
+}
+
+
+def load(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def ap(figures: dict[str, Any] | None, metric: str, recall: str = "R40") -> str:
+    if figures is None:
+        return " - | - | - "
+    return " | ".join(f"{figures[f'Car_{metric}/{d}_{recall}']:.2f}" for d in DIFFICULTIES)
+
+
+def number(figures: dict[str, Any] | None, key: str, fmt: str = ".3f") -> str:
+    if figures is None or figures.get(key) is None:
+        return "-"
+    return format(figures[key], fmt)
+
+
+def accuracy_table(eval_dir: Path, runs: list[str], test: str) -> str:
+    rows = [
+        "| model | AP3D R40 e / m / h | AP_BEV R40 | AP2D R40 | AP3D R11 "
+        "| AP3D with bounds (R40) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        f = load(eval_dir / f"{run}_{test}_coordinate.json")
+        cells = [ap(f, "3d"), ap(f, "bev"), ap(f, "2d"), ap(f, "3d", "R11"), ap(f, "3d_unc")]
+        rows.append(
+            f"| {RUN_NAMES.get(run, run)} | "
+            + " | ".join(c.replace(" | ", " / ") for c in cells)
+            + " |"
+        )
+    return "\n".join(rows)
+
+
+def uncertainty_table(eval_dir: Path, runs: list[str], test: str) -> str:
+    rows = [
+        "| model | calibration | MAU (m) | coverage per coordinate | box-wise "
+        "| widths x / y / z (m) | matched |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        for cal in ("coordinate", "boxwise", "mondrian"):
+            f = load(eval_dir / f"{run}_{test}_{cal}.json")
+            widths = " / ".join(number(f, f"width_{a}_m", ".2f") for a in "xyz")
+            rows.append(
+                f"| {RUN_NAMES.get(run, run)} | {cal} | {number(f, 'MAU')} | "
+                f"{number(f, 'coverage_coordinate')} | {number(f, 'coverage_box')} | {widths} | "
+                f"{number(f, 'num_matched', '.0f')} |"
+            )
+    return "\n".join(rows)
+
+
+def fig2_table(eval_dir: Path, runs: list[str]) -> str:
+    rows = ["| model | Pearson r (per-epoch U, NMI) | epochs |", "|---|---|---|"]
+    for run in runs:
+        f = load(eval_dir / f"{run}_fig2.json")
+        rows.append(
+            f"| {RUN_NAMES.get(run, run)} | {number(f, 'pearson_r')} "
+            f"| {number(f, 'epochs', '.0f')} |"
+        )
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--eval", type=Path, required=True, help="folder of the study's JSON")
+    parser.add_argument("--runs", default="shipped,fusion,lidar,camera,fixednmi", help="comma-separated")
+    args = parser.parse_args(argv)
+    if not args.eval.is_dir():
+        parser.error(f"--eval {args.eval} is not a folder")
+    runs = [r for r in args.runs.split(",") if r]
+    for test in ("clear", "mix"):
+        print(f"### Test set `test_{test}`: accuracy (coordinate calibration)\n")
+        print(accuracy_table(args.eval, runs, test) + "\n")
+        print(f"### Test set `test_{test}`: bounds\n")
+        print(uncertainty_table(args.eval, runs, test) + "\n")
+    print("### Fig. 2\n")
+    print(fig2_table(args.eval, runs))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
