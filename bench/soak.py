@@ -64,6 +64,7 @@ class SoakResult:
     steps: int = 0
     episodes: int = 0
     steps_per_preset: dict[str, int] = field(default_factory=dict)
+    rss_after_preset_mib: dict[str, float] = field(default_factory=dict)
     nonfinite_observations: int = 0
     out_of_space_observations: int = 0
     exceptions: list[str] = field(default_factory=list)
@@ -135,6 +136,8 @@ def soak_steps(
             env.close()
         result.steps += done_steps
         result.steps_per_preset[preset] = done_steps
+        # After each env's close: a leak grows this series, allocator slack levels off.
+        result.rss_after_preset_mib[preset] = rss_mib()
     result.rss_end_mib = rss_mib()
 
 
