@@ -89,7 +89,9 @@ def fig2_table(eval_dir: Path, runs: list[str]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--eval", type=Path, required=True, help="folder of the study's JSON")
-    parser.add_argument("--runs", default="shipped,fusion,lidar,camera,fixednmi", help="comma-separated")
+    parser.add_argument(
+        "--runs", default="shipped,fusion,lidar,camera,fixednmi", help="comma-separated"
+    )
     args = parser.parse_args(argv)
     if not args.eval.is_dir():
         parser.error(f"--eval {args.eval} is not a folder")
