@@ -235,3 +235,44 @@ def test_subprocess_vector_env_with_the_string_id() -> None:
         assert all("cost" in info for info in infos)
     finally:
         vec.close()
+
+
+def test_gymnasium_async_vector_env_with_the_string_id() -> None:
+    from gymnasium.vector import AsyncVectorEnv
+
+    def make() -> gym.Env:
+        return gym.make("mcff_gym:MCFFDriveOracle-v0", **SMALL)
+
+    vec = AsyncVectorEnv([make, make])
+    try:
+        obs, _ = vec.reset(seed=[0, 1])
+        assert obs["objects"].shape == (2, 10, 14)
+        obs, rewards, terminated, truncated, infos = vec.step(np.array([1, 3]))
+        assert rewards.shape == (2,) and np.all(np.isfinite(rewards))
+        assert vec.observation_space.contains(obs)
+        assert "cost" in infos
+    finally:
+        vec.close()
+    vec.close()  # twice is safe
+
+
+def test_dummy_vector_env_workers_own_their_clients() -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    vec = make_vec_env(
+        "MCFFDriveOracle-v0",
+        n_envs=2,
+        seed=0,
+        vec_env_cls=DummyVecEnv,
+        env_kwargs={"vehicles_count": 3, **SMALL},
+    )
+    try:
+        clients = {env.unwrapped.sensors.scene.client_id for env in vec.envs}
+        assert len(clients) == 2
+        vec.reset()
+        _, rewards, _, infos = vec.step(np.array([1, 1]))
+        assert rewards.shape == (2,) and all("cost" in info for info in infos)
+    finally:
+        vec.close()
+    assert all(pybullet.getConnectionInfo(physicsClientId=c)["isConnected"] == 0 for c in clients)
