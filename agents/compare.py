@@ -4,11 +4,17 @@ Collision rate and mean speed are always shown together, since either alone is
 gamed by a constant action (always SLOWER never crashes; always FASTER is fast).
 The plot has one panel per weather preset: mean speed (x) against collision
 rate (y), each policy a point with its 95% intervals as error bars.
+
+Reports run with the same ``--seed`` and episode count share their episode
+seeds (``agents.evaluate.episode_seeds``), so two policies met the same
+traffic: for such pairs the table adds the paired crash counts and McNemar's
+exact test, which is much sharper than comparing two independent intervals.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -79,6 +85,77 @@ def markdown_table(reports: list[tuple[str, dict[str, Any]]]) -> str:
     return "\n".join(lines) + f"\n\nBrackets: 95% confidence intervals ({methods}).\n"
 
 
+def mcnemar_exact_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant counts of a paired binary outcome.
+
+    Under the null each discordant pair is a fair coin: ``p = min(1, 2 P(X <= min))``
+    with ``X ~ Binomial(only_a + only_b, 1/2)``; 1.0 when there is no discordant pair.
+    """
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"discordant counts must be >= 0, got {only_a}, {only_b}")
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def paired_collisions(reports: list[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Per preset, every pair of reports whose episodes have the same seeds, in order.
+
+    Each row: ``a``, ``b`` (labels), ``preset``, ``episodes``, ``both``,
+    ``only_a``, ``only_b`` (episodes where both / only one crashed) and ``p``
+    (:func:`mcnemar_exact_p`). Pairs with different episode seeds are skipped.
+    """
+    rows = []
+    for i, (label_a, report_a) in enumerate(reports):
+        for label_b, report_b in reports[i + 1 :]:
+            for preset, entry_a in report_a["presets"].items():
+                entry_b = report_b["presets"].get(preset)
+                if entry_b is None:
+                    continue
+                eps_a, eps_b = entry_a.get("episodes", []), entry_b.get("episodes", [])
+                if not eps_a or [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
+                    continue
+                crash = [
+                    (bool(x["crashed"]), bool(y["crashed"]))
+                    for x, y in zip(eps_a, eps_b, strict=True)
+                ]
+                only_a = sum(x and not y for x, y in crash)
+                only_b = sum(y and not x for x, y in crash)
+                rows.append(
+                    {
+                        "a": label_a,
+                        "b": label_b,
+                        "preset": preset,
+                        "episodes": len(crash),
+                        "both": sum(x and y for x, y in crash),
+                        "only_a": only_a,
+                        "only_b": only_b,
+                        "p": mcnemar_exact_p(only_a, only_b),
+                    }
+                )
+    return rows
+
+
+def paired_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown of :func:`paired_collisions` rows ('' when there are none)."""
+    if not rows:
+        return ""
+    lines = [
+        "Paired collisions (same episode seeds; McNemar's exact test):",
+        "",
+        "| A | B | preset | episodes | both crashed | only A | only B | p |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['a']} | {r['b']} | {r['preset']} | {r['episodes']} | {r['both']} "
+            f"| {r['only_a']} | {r['only_b']} | {r['p']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _errors(metric: dict[str, Any]) -> tuple[float, float]:
     value, low, high = metric["value"], metric["low"], metric["high"]
     if low is None or high is None:
@@ -137,7 +214,10 @@ def compare(inputs: list[Path], out_dir: Path) -> CompareResult:
     out_dir.mkdir(parents=True, exist_ok=True)
     table_path = out_dir / "compare.md"
     sources = "\n".join(f"- `{p}`" for p in inputs)
-    table_path.write_text(markdown_table(reports) + "\nFrom:\n" + sources + "\n")
+    paired = paired_table(paired_collisions(reports))
+    table_path.write_text(
+        markdown_table(reports) + (f"\n{paired}" if paired else "") + "\nFrom:\n" + sources + "\n"
+    )
     plot_path = out_dir / "compare.png"
     plot(reports, plot_path)
     return CompareResult(table_path, plot_path)

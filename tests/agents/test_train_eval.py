@@ -140,7 +140,10 @@ def test_evaluate_rule_and_constant_policies_and_compare(tmp_path: Path) -> None
     result = compare(paths, tmp_path / "cmp")
     table = result.table_path.read_text()
     assert "cautious-rule (oracle)" in table and "slower (oracle)" in table
-    assert table.count("| clear |") == 2
+    main_table, paired = table.split("Paired collisions")
+    assert main_table.count("| clear |") == 2
+    # Same seed, same episodes: the two policies are paired, once.
+    assert paired.count("| cautious-rule (oracle) | slower (oracle) | clear | 2 |") == 1
     assert result.plot_path.stat().st_size > 0
 
 

@@ -1,0 +1,42 @@
+"""Paired crash counts and McNemar's exact test of ``mcff agent compare``."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pytest
+
+from agents.compare import mcnemar_exact_p, paired_collisions, paired_table
+
+
+def report(crashes: list[bool], seeds: list[int]) -> dict[str, Any]:
+    episodes = [{"seed": s, "crashed": c} for s, c in zip(seeds, crashes, strict=True)]
+    return {"policy": "p", "presets": {"mix": {"episodes": episodes, "metrics": {}}}}
+
+
+def test_mcnemar_closed_forms() -> None:
+    # 2 vs 10 discordant pairs: 2 * (C(12,0) + C(12,1) + C(12,2)) / 2^12.
+    assert mcnemar_exact_p(2, 10) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    assert mcnemar_exact_p(10, 2) == mcnemar_exact_p(2, 10)
+    assert mcnemar_exact_p(0, 0) == 1.0
+    assert mcnemar_exact_p(3, 3) == 1.0  # capped, never above 1
+    assert mcnemar_exact_p(0, 8) == pytest.approx(2 / 256)
+    assert math.isclose(mcnemar_exact_p(0, 1), 1.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        mcnemar_exact_p(-1, 2)
+
+
+def test_pairs_count_discordant_crashes_on_shared_seeds_only() -> None:
+    seeds = [11, 12, 13, 14, 15]
+    a = report([True, False, False, True, False], seeds)
+    b = report([True, True, True, False, False], seeds)
+    other = report([True, True, True, True, True], [1, 2, 3, 4, 5])
+    rows = paired_collisions([("A", a), ("B", b), ("C", other)])
+    assert len(rows) == 1  # C met other traffic: never paired
+    row = rows[0]
+    assert (row["a"], row["b"], row["episodes"]) == ("A", "B", 5)
+    assert (row["both"], row["only_a"], row["only_b"]) == (1, 1, 2)
+    assert row["p"] == pytest.approx(mcnemar_exact_p(1, 2))
+    assert "| A | B | mix | 5 | 1 | 1 | 2 |" in paired_table(rows)
+    assert paired_table([]) == ""
