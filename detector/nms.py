@@ -9,6 +9,12 @@ import numpy as np
 from detector.iou import iou_2d, iou_bev
 
 
+def check_iou_threshold(iou_threshold: float) -> None:
+    """Raise ValueError unless ``iou_threshold`` lies in [0, 1]."""
+    if not 0.0 <= iou_threshold <= 1.0:
+        raise ValueError(f"iou_threshold must lie in [0, 1], got {iou_threshold}")
+
+
 def greedy_nms(
     boxes: np.ndarray,
     scores: np.ndarray,
@@ -22,8 +28,7 @@ def greedy_nms(
     keep the lower index. The IoU matrix is computed once; the loop runs over
     kept boxes only.
     """
-    if not 0.0 <= iou_threshold <= 1.0:
-        raise ValueError(f"iou_threshold must lie in [0, 1], got {iou_threshold}")
+    check_iou_threshold(iou_threshold)
     scores = np.asarray(scores, dtype=np.float64).reshape(-1)
     boxes = np.asarray(boxes, dtype=np.float64)
     if len(boxes) != len(scores):

@@ -16,6 +16,7 @@ import numpy as np
 
 from detector.frames import ObjectLabels
 from detector.iou import iou_2d
+from detector.nms import check_iou_threshold
 
 SOURCE_RGB = 0
 """Proposal from the RGB proposal network alone."""
@@ -92,11 +93,6 @@ class Proposals:
         )
 
 
-def _check_iou_threshold(iou_threshold: float) -> None:
-    if not 0.0 <= iou_threshold <= 1.0:
-        raise ValueError(f"iou_threshold must lie in [0, 1], got {iou_threshold}")
-
-
 def merge_proposals(rgb: Proposals, lidar: Proposals, iou_threshold: float = 0.5) -> Proposals:
     """Union of RGB and LiDAR proposals, RGB boxes first.
 
@@ -108,7 +104,7 @@ def merge_proposals(rgb: Proposals, lidar: Proposals, iou_threshold: float = 0.5
     ``SOURCE_LIDAR`` with their own (LiDAR-derived) scores, so that a camera
     blackout still yields the objects the LiDAR sees.
     """
-    _check_iou_threshold(iou_threshold)
+    check_iou_threshold(iou_threshold)
     if len(rgb) == 0 or len(lidar) == 0:
         return Proposals.concatenate([rgb, lidar])
     iou = iou_2d(lidar.boxes, rgb.boxes)  # (L, R)
