@@ -597,7 +597,9 @@ def run_bench(args: argparse.Namespace) -> int:
 
 def run_plot(args: argparse.Namespace) -> int:
     """Handler of ``mcff detector plot``."""
-    if str(args.log) != "default" and not args.log.is_file():
+    from detector.checkpoint import resolve_checkpoint
+
+    if not resolve_checkpoint(args.log).is_file():
         return usage_error("detector plot", f"--log {args.log}: no such file")
     try:
         from detector.training_log import plot_training_log

@@ -97,6 +97,15 @@ def write_log(path: str | os.PathLike[str], rows: Sequence[Mapping[str, float]])
     return path
 
 
+PLOT_COLUMNS: tuple[str, ...] = ("epoch", "u_mean", "nmi_mean")
+"""Columns Fig. 2 needs, in a CSV or a checkpoint's history."""
+
+
+def is_checkpoint_source(source: str | os.PathLike[str]) -> bool:
+    """Whether a run's log ``source`` names a checkpoint (``"default"`` or a ``.pt``) or a CSV."""
+    return str(source) == "default" or Path(source).suffix == ".pt"
+
+
 def read_log(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     """A training CSV -> one dict per epoch (``epoch`` an int, the rest floats).
 
@@ -108,7 +117,7 @@ def read_log(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     with path.open(newline="") as handle:
         reader = csv.DictReader(handle)
         columns = reader.fieldnames or []
-        for needed in ("epoch", "u_mean", "nmi_mean"):
+        for needed in PLOT_COLUMNS:
             if needed not in columns:
                 raise ValueError(f"training log {path} has no column {needed!r}")
         rows: list[dict[str, float]] = []
@@ -128,7 +137,7 @@ def read_history(source: str | os.PathLike[str]) -> list[dict[str, float]]:
     shipped) reads ``training.history`` from the checkpoint; anything else is
     read as a CSV by :func:`read_log`.
     """
-    if str(source) != "default" and Path(source).suffix != ".pt":
+    if not is_checkpoint_source(source):
         return read_log(source)
     from detector.checkpoint import load_checkpoint
 
@@ -136,7 +145,7 @@ def read_history(source: str | os.PathLike[str]) -> list[dict[str, float]]:
     if not history:
         raise ValueError(f"checkpoint {source} stores no training history")
     rows = [dict(row) for row in history]
-    for needed in ("epoch", "u_mean", "nmi_mean"):
+    for needed in PLOT_COLUMNS:
         if any(needed not in row for row in rows):
             raise ValueError(f"training history of {source} has no column {needed!r}")
     return rows
