@@ -13,6 +13,7 @@ exact test, which is much sharper than comparing two independent intervals.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import dataclass
@@ -100,6 +101,31 @@ def mcnemar_exact_p(only_a: int, only_b: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
+def _paired_row(
+    label_a: str,
+    label_b: str,
+    preset: str,
+    eps_a: list[dict[str, Any]],
+    eps_b: list[dict[str, Any]],
+) -> dict[str, Any] | None:
+    """One :func:`paired_collisions` row, or None when the episode seeds differ."""
+    if not eps_a or [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
+        return None
+    crash = [(bool(x["crashed"]), bool(y["crashed"])) for x, y in zip(eps_a, eps_b, strict=True)]
+    only_a = sum(x and not y for x, y in crash)
+    only_b = sum(y and not x for x, y in crash)
+    return {
+        "a": label_a,
+        "b": label_b,
+        "preset": preset,
+        "episodes": len(crash),
+        "both": sum(x and y for x, y in crash),
+        "only_a": only_a,
+        "only_b": only_b,
+        "p": mcnemar_exact_p(only_a, only_b),
+    }
+
+
 def paired_collisions(reports: list[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
     """Per preset, every pair of reports whose episodes have the same seeds, in order.
 
@@ -108,33 +134,14 @@ def paired_collisions(reports: list[tuple[str, dict[str, Any]]]) -> list[dict[st
     (:func:`mcnemar_exact_p`). Pairs with different episode seeds are skipped.
     """
     rows = []
-    for i, (label_a, report_a) in enumerate(reports):
-        for label_b, report_b in reports[i + 1 :]:
-            for preset, entry_a in report_a["presets"].items():
-                entry_b = report_b["presets"].get(preset)
-                if entry_b is None:
-                    continue
-                eps_a, eps_b = entry_a.get("episodes", []), entry_b.get("episodes", [])
-                if not eps_a or [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
-                    continue
-                crash = [
-                    (bool(x["crashed"]), bool(y["crashed"]))
-                    for x, y in zip(eps_a, eps_b, strict=True)
-                ]
-                only_a = sum(x and not y for x, y in crash)
-                only_b = sum(y and not x for x, y in crash)
-                rows.append(
-                    {
-                        "a": label_a,
-                        "b": label_b,
-                        "preset": preset,
-                        "episodes": len(crash),
-                        "both": sum(x and y for x, y in crash),
-                        "only_a": only_a,
-                        "only_b": only_b,
-                        "p": mcnemar_exact_p(only_a, only_b),
-                    }
-                )
+    for (label_a, report_a), (label_b, report_b) in itertools.combinations(reports, 2):
+        for preset, entry_a in report_a["presets"].items():
+            entry_b = report_b["presets"].get(preset, {})
+            row = _paired_row(
+                label_a, label_b, preset, entry_a.get("episodes", []), entry_b.get("episodes", [])
+            )
+            if row is not None:
+                rows.append(row)
     return rows
 
 
