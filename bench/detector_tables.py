@@ -29,9 +29,17 @@ def load(path: Path) -> dict[str, Any] | None:
 
 
 def ap(figures: dict[str, Any] | None, metric: str, recall: str = "R40") -> str:
+    """``easy / moderate / hard`` AP of one metric, or dashes without the file."""
     if figures is None:
-        return " - | - | - "
-    return " | ".join(f"{figures[f'Car_{metric}/{d}_{recall}']:.2f}" for d in DIFFICULTIES)
+        return "- / - / -"
+    return " / ".join(f"{figures[f'Car_{metric}/{d}_{recall}']:.2f}" for d in DIFFICULTIES)
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    """A markdown table."""
+    lines = ["| " + " | ".join(cells) + " |" for cells in (header, *rows)]
+    lines.insert(1, "|" + "---|" * len(header))
+    return "\n".join(lines)
 
 
 def number(figures: dict[str, Any] | None, key: str, fmt: str = ".3f") -> str:
@@ -41,49 +49,39 @@ def number(figures: dict[str, Any] | None, key: str, fmt: str = ".3f") -> str:
 
 
 def accuracy_table(eval_dir: Path, runs: list[str], test: str) -> str:
-    rows = [
-        "| model | AP3D R40 e / m / h | AP_BEV R40 | AP2D R40 | AP3D R11 "
-        "| AP3D with bounds (R40) |",
-        "|---|---|---|---|---|---|",
-    ]
+    header = ["model", "AP3D R40 e / m / h", "AP_BEV R40", "AP2D R40", "AP3D R11"]
+    header.append("AP3D with bounds (R40)")
+    rows = []
     for run in runs:
         f = load(eval_dir / f"{run}_{test}_coordinate.json")
-        cells = [ap(f, "3d"), ap(f, "bev"), ap(f, "2d"), ap(f, "3d", "R11"), ap(f, "3d_unc")]
         rows.append(
-            f"| {RUN_NAMES.get(run, run)} | "
-            + " | ".join(c.replace(" | ", " / ") for c in cells)
-            + " |"
+            [RUN_NAMES.get(run, run), ap(f, "3d"), ap(f, "bev"), ap(f, "2d")]
+            + [ap(f, "3d", "R11"), ap(f, "3d_unc")]
         )
-    return "\n".join(rows)
+    return table(header, rows)
 
 
 def uncertainty_table(eval_dir: Path, runs: list[str], test: str) -> str:
-    rows = [
-        "| model | calibration | MAU (m) | coverage per coordinate | box-wise "
-        "| widths x / y / z (m) | matched |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    header = ["model", "calibration", "MAU (m)", "coverage per coordinate", "box-wise"]
+    header += ["widths x / y / z (m)", "matched"]
+    rows = []
     for run in runs:
         for cal in ("coordinate", "boxwise", "mondrian"):
             f = load(eval_dir / f"{run}_{test}_{cal}.json")
             widths = " / ".join(number(f, f"width_{a}_m", ".2f") for a in "xyz")
             rows.append(
-                f"| {RUN_NAMES.get(run, run)} | {cal} | {number(f, 'MAU')} | "
-                f"{number(f, 'coverage_coordinate')} | {number(f, 'coverage_box')} | {widths} | "
-                f"{number(f, 'num_matched', '.0f')} |"
+                [RUN_NAMES.get(run, run), cal, number(f, "MAU"), number(f, "coverage_coordinate")]
+                + [number(f, "coverage_box"), widths, number(f, "num_matched", ".0f")]
             )
-    return "\n".join(rows)
+    return table(header, rows)
 
 
 def fig2_table(eval_dir: Path, runs: list[str]) -> str:
-    rows = ["| model | Pearson r (per-epoch U, NMI) | epochs |", "|---|---|---|"]
+    rows = []
     for run in runs:
         f = load(eval_dir / f"{run}_fig2.json")
-        rows.append(
-            f"| {RUN_NAMES.get(run, run)} | {number(f, 'pearson_r')} "
-            f"| {number(f, 'epochs', '.0f')} |"
-        )
-    return "\n".join(rows)
+        rows.append([RUN_NAMES.get(run, run), number(f, "pearson_r"), number(f, "epochs", ".0f")])
+    return table(["model", "Pearson r (per-epoch U, NMI)", "epochs"], rows)
 
 
 def main(argv: list[str] | None = None) -> int:
