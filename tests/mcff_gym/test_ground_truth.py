@@ -46,19 +46,9 @@ def make_state(
 ) -> TrafficState:
     """Row 0 is the ego at the origin; the others at ``positions`` (world frame)."""
     n = len(positions) + 1
-    pos = np.array([(0.0, 0.0), *positions], dtype=np.float64).reshape(n, 2)
-    return TrafficState(
-        ids=np.arange(10, 10 + n, dtype=np.int64),
-        position_m=pos,
-        heading_rad=np.array([0.0, *headings]),
-        speed_mps=np.full(n, 20.0),
-        length_m=np.full(n, size[0]),
-        width_m=np.full(n, size[1]),
-        height_m=np.full(n, size[2]),
-        color_rgb=np.full((n, 3), 0.5),
-        lane_index=np.zeros(n, dtype=np.int64),
-        crashed=False,
-        time_s=0.0,
+    poses = np.column_stack([np.array([(0.0, 0.0), *positions]).reshape(n, 2), [0.0, *headings]])
+    return TrafficState.placed(
+        poses, np.tile(size, (n, 1)), ids=np.arange(10, 10 + n), speeds_mps=np.full(n, 20.0)
     )
 
 
