@@ -1,4 +1,4 @@
-"""A spinning LiDAR on the ego's roof, cast with pybullet's batched ray tests.
+"""A spinning LiDAR on the ego's roof, cast against the scene's geometry.
 
 Rays form a grid of ``beams`` elevations (ring 0 the highest, like KITTI's
 HDL-64E: +2 to -24.8 degrees) by ``azimuth_steps`` azimuths spread evenly
@@ -11,6 +11,12 @@ default LiDAR covers 90 degrees (just wider than the camera's 81.4) with 250
 steps of 0.36 degrees: 64 x 250 = 16,000 rays, one pybullet batch, which keeps
 the env's per-step cost within issue 5's target. ``LidarConfig.dense()`` is a
 full 360-degree sweep for the sandbox.
+
+Two casters see the same geometry (the ground and every vehicle's
+``car_parts`` boxes) and give the same hits (tested ray for ray):
+``"analytic"`` (the default) intersects the boxes in closed form
+(``mcff_gym.raycast``), about 10x faster; ``"pybullet"`` asks the scene's
+pybullet client with ``rayTestBatch``, the reference.
 
 Intensity is synthetic: ``reflectivity(class) * |cos(incidence)| *
 exp(-range_attenuation_per_m * r)`` in [0, 1], with one reflectivity for the
@@ -28,7 +34,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet
 
+from mcff_gym.raycast import cast_rays, yaw_rotations
 from mcff_gym.rig import RigConfig, world_from_lidar
+from mcff_gym.vehicle_shape import car_parts
 
 if TYPE_CHECKING:
     from mcff_gym.scene import Scene
@@ -38,6 +46,9 @@ RAY_BATCH_SIZE = int(getattr(pybullet, "MAX_RAY_INTERSECTION_BATCH_SIZE", 16384)
 """Rays per ``rayTestBatch`` call. pybullet rejects more than its cap (16384) and,
 at exactly the cap, drops the last ray's result (pybullet 3.2.7), so chunks
 stay one below it."""
+
+CASTERS = ("analytic", "pybullet")
+"""Values of ``LidarConfig.caster``."""
 
 _UID = itemgetter(0)
 _FRACTION = itemgetter(2)
@@ -62,6 +73,8 @@ class LidarConfig:
     """Azimuth of the coverage's centre, counter-clockwise from the LiDAR's +x."""
     range_m: float = 80.0
     """Maximum range, > 0."""
+    caster: str = "analytic"
+    """How rays are cast: ``"analytic"`` (slab tests) or ``"pybullet"`` (``rayTestBatch``)."""
     num_threads: int = 1
     """pybullet ``rayTestBatch`` threads: 1 single core (the env's default), 0 all cores."""
     ground_reflectivity: float = 0.3
@@ -86,6 +99,8 @@ class LidarConfig:
                 "LidarConfig.elevation_min_deg must lie in "
                 f"[-90, elevation_max_deg={self.elevation_max_deg}], got {self.elevation_min_deg}"
             )
+        if self.caster not in CASTERS:
+            raise ValueError(f"LidarConfig.caster must be one of {CASTERS}, got {self.caster!r}")
         if not 0.0 < self.horizontal_fov_deg <= 360.0:
             raise ValueError(
                 "LidarConfig.horizontal_fov_deg must lie in (0, 360], "
@@ -201,10 +216,70 @@ class Lidar:
         return transform, ray_from, ray_to
 
     def scan(self, scene: Scene, state: TrafficState) -> LidarScan:
-        """One sweep from the ego pose of ``state``."""
+        """One sweep from the ego pose of ``state`` (``scene`` synced to it for ``"pybullet"``)."""
         cfg = self.config
         pose = np.array([state.position_m[0, 0], state.position_m[0, 1], state.heading_rad[0]])
-        transform, ray_from, ray_to = self.rays_world(pose)
+        if cfg.caster == "analytic":
+            transform = world_from_lidar(pose, self.rig)
+            vehicle_all, range_all, normals = self._cast_analytic(state, transform)
+        else:
+            transform, ray_from, ray_to = self.rays_world(pose)
+            vehicle_all, range_all, normals = self._cast_pybullet(scene, ray_from, ray_to)
+        hit = np.flatnonzero(vehicle_all > -2)
+        vehicle_id = vehicle_all[hit]
+        range_m = range_all[hit]
+        xyz = self.directions[hit] * range_m[:, None]
+
+        is_vehicle = vehicle_id >= 0
+        world_dirs_z = self.directions[hit] @ transform[2, :3]
+        cos_incidence = world_dirs_z.copy()
+        if is_vehicle.any():
+            vehicle_dirs = self.directions[hit[is_vehicle]] @ transform[:3, :3].T
+            cos_incidence[is_vehicle] = np.einsum("ij,ij->i", vehicle_dirs, normals)
+        reflectivity = np.where(is_vehicle, cfg.vehicle_reflectivity, cfg.ground_reflectivity)
+        intensity = synthetic_intensity(cos_incidence, range_m, reflectivity, cfg)
+        points = np.empty((len(hit), 4), dtype=np.float32)
+        points[:, :3] = xyz
+        points[:, 3] = intensity
+        return LidarScan(
+            points=points,
+            vehicle_id=vehicle_id,
+            beam=self.beams[hit],
+            world_from_lidar=transform,
+        )
+
+    def _cast_analytic(
+        self, state: TrafficState, transform: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(vehicle (R,), range_m (R,), normals (V, 3))`` by closed-form casts.
+
+        ``vehicle`` is a ``TrafficState.ids`` value, -1 for the ground, -2 for
+        a miss; ``normals`` the world normals of the V vehicle hits, in ray order.
+        """
+        parts = car_parts(state.length_m[1:], state.width_m[1:], state.height_m[1:])
+        yaw = np.asarray(state.heading_rad[1:], dtype=np.float64)
+        # The scene places each body at (x, y, 0) turned by its heading.
+        centres = np.einsum("nij,npj->npi", yaw_rotations(yaw), parts[..., 0, :])
+        centres[..., :2] += np.asarray(state.position_m[1:], dtype=np.float64)[:, None, :]
+        hits = cast_rays(
+            transform[:3, 3],
+            self.directions @ transform[:3, :3].T,
+            self.config.range_m,
+            centres,
+            parts[..., 1, :],
+            yaw,
+        )
+        others = np.asarray(state.ids[1:], dtype=np.int32)
+        vehicle = np.where(
+            hits.target >= 0, others[np.maximum(hits.target, 0)] if len(others) else -1, hits.target
+        ).astype(np.int32)
+        return vehicle, hits.distance_m, hits.normal[hits.target >= 0]
+
+    def _cast_pybullet(
+        self, scene: Scene, ray_from: np.ndarray, ray_to: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As ``_cast_analytic``, by pybullet's ``rayTestBatch`` on the synced scene."""
+        cfg = self.config
         client = scene.client_id
         vehicle_parts, fraction_parts, normal_parts = [], [], []
         for start in range(0, len(ray_to), RAY_BATCH_SIZE):
@@ -230,28 +305,6 @@ class Lidar:
                 )
             )
         vehicle_all = np.concatenate(vehicle_parts)
-        fraction = np.concatenate(fraction_parts)
         assert len(vehicle_all) == len(self.directions), "pybullet returned fewer results"
-        hit = np.flatnonzero(vehicle_all > -2)
-        vehicle_id = vehicle_all[hit]
-        range_m = fraction[hit] * cfg.range_m
-        xyz = self.directions[hit] * range_m[:, None]
-
-        is_vehicle = vehicle_id >= 0
-        world_dirs_z = self.directions[hit] @ transform[2, :3]
-        cos_incidence = world_dirs_z.copy()
-        if is_vehicle.any():
-            vehicle_dirs = self.directions[hit[is_vehicle]] @ transform[:3, :3].T
-            normals = np.concatenate(normal_parts)
-            cos_incidence[is_vehicle] = np.einsum("ij,ij->i", vehicle_dirs, normals)
-        reflectivity = np.where(is_vehicle, cfg.vehicle_reflectivity, cfg.ground_reflectivity)
-        intensity = synthetic_intensity(cos_incidence, range_m, reflectivity, cfg)
-        points = np.empty((len(hit), 4), dtype=np.float32)
-        points[:, :3] = xyz
-        points[:, 3] = intensity
-        return LidarScan(
-            points=points,
-            vehicle_id=vehicle_id,
-            beam=self.beams[hit],
-            world_from_lidar=transform,
-        )
+        range_all = np.concatenate(fraction_parts) * cfg.range_m
+        return vehicle_all, range_all, np.concatenate(normal_parts)

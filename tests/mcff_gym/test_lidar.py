@@ -1,13 +1,25 @@
-"""LiDAR: ray pattern, and scans against the analytic geometry of the scene."""
+"""LiDAR: ray pattern, and scans against the analytic geometry of the scene.
+
+Every scan test runs with both casters; the last ones compare them ray for ray.
+"""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mcff_gym.lidar import RAY_BATCH_SIZE, Lidar, LidarConfig, ray_beams, ray_directions
+from mcff_gym.lidar import (
+    CASTERS,
+    RAY_BATCH_SIZE,
+    Lidar,
+    LidarConfig,
+    ray_beams,
+    ray_directions,
+)
 from mcff_gym.rig import RigConfig, rigid_inverse, world_from_ego
 from mcff_gym.scene import Scene
 from mcff_gym.traffic import TrafficState
@@ -28,6 +40,7 @@ from mcff_gym.vehicle_shape import bounding_box, car_parts
         ("num_threads", -1),
         ("vehicle_reflectivity", 1.5),
         ("range_attenuation_per_m", -0.1),
+        ("caster", "embree"),
     ],
 )
 def test_bad_config_names_the_field(field, value):
@@ -73,9 +86,14 @@ def _ground_hits_expected(cfg: LidarConfig, height: float) -> int:
     return int(np.sum(down & (height / -np.where(down, dirs[:, 2], -1.0) <= cfg.range_m)))
 
 
-def test_empty_road_every_ray_hits_the_plane_or_nothing_across_chunks():
+@pytest.fixture(params=CASTERS)
+def caster(request) -> str:
+    return request.param
+
+
+def test_empty_road_every_ray_hits_the_plane_or_nothing_across_chunks(caster):
     # 64 x 300 = 19,200 rays: two pybullet batches.
-    cfg = LidarConfig(azimuth_steps=300, elevation_max_deg=5.0, range_m=30.0)
+    cfg = LidarConfig(azimuth_steps=300, elevation_max_deg=5.0, range_m=30.0, caster=caster)
     assert cfg.rays > RAY_BATCH_SIZE
     rig = RigConfig()
     state = TrafficState.placed([(50.0, -4.0, 0.3)], [(4.0, 1.7, 1.5)])
@@ -100,8 +118,8 @@ def test_empty_road_every_ray_hits_the_plane_or_nothing_across_chunks():
     assert scan.points.dtype == np.float32 and scan.beam.dtype == np.int16
 
 
-def test_rays_that_reach_nothing_give_no_points():
-    cfg = LidarConfig(beams=4, elevation_max_deg=10.0, elevation_min_deg=1.0)
+def test_rays_that_reach_nothing_give_no_points(caster):
+    cfg = LidarConfig(beams=4, elevation_max_deg=10.0, elevation_min_deg=1.0, caster=caster)
     state = TrafficState.placed([(0.0, 0.0, 0.0)], [(4.0, 1.7, 1.5)])
     with Scene() as scene:
         scene.sync(state)
@@ -110,11 +128,11 @@ def test_rays_that_reach_nothing_give_no_points():
 
 
 @pytest.mark.parametrize("car_pose", [(214.0, -2.0, 0.3), (205.0, -8.0, -1.2), (190.0, 1.0, 2.8)])
-def test_vehicle_hits_lie_in_the_box_and_span_it(car_pose):
+def test_vehicle_hits_lie_in_the_box_and_span_it(car_pose, caster):
     ego_pose = (200.0, -4.0, 0.1)
     car_size = (4.4, 1.8, 1.55)
     rig = RigConfig()
-    cfg = LidarConfig.dense(azimuth_steps=2048)
+    cfg = LidarConfig.dense(azimuth_steps=2048, caster=caster)
     state = TrafficState.placed([ego_pose, car_pose], [(4.0, 1.7, 1.5), car_size], ids=[0, 3])
     with Scene() as scene:
         scene.sync(state)
@@ -140,10 +158,10 @@ def test_vehicle_hits_lie_in_the_box_and_span_it(car_pose):
     assert np.all((scan.points[on_car, 3] >= 0) & (scan.points[on_car, 3] <= 0.7 + 1e-6))
 
 
-def test_car_is_hit_in_front_and_points_are_within_range():
+def test_car_is_hit_in_front_and_points_are_within_range(caster):
     ego_pose = (0.0, 0.0, 0.0)
     state = TrafficState.placed([ego_pose, (12.0, 0.0, 0.0)], [(4.0, 1.7, 1.5), (4.0, 1.8, 1.5)])
-    cfg = LidarConfig()
+    cfg = LidarConfig(caster=caster)
     with Scene() as scene:
         scene.sync(state)
         scan = Lidar(cfg).scan(scene, state)
@@ -151,3 +169,44 @@ def test_car_is_hit_in_front_and_points_are_within_range():
     # The rear face is at x = 12 - 2 = 10 m; the LiDAR sits at x = 0.
     assert np.min(scan.points[on_car, 0]) == pytest.approx(10.0, abs=1e-3)
     assert np.all(np.linalg.norm(scan.points[:, :3], axis=1) <= cfg.range_m + 1e-3)
+
+
+def _traffic_states(seed: int, steps: int) -> list[TrafficState]:
+    from mcff_gym.traffic import Traffic, TrafficConfig
+
+    traffic = Traffic(TrafficConfig(vehicles_count=30))
+    states = [traffic.reset(np.random.default_rng(seed))]
+    for k in range(steps):
+        states.append(traffic.step(k % 5))
+    traffic.close()
+    return states
+
+
+def test_analytic_caster_matches_pybullet_ray_for_ray():
+    # Same geometry, two casters. Bullet's GJK ray test has a tolerance on
+    # boxes (and rounds their edges by its collision margin), so a few % of
+    # the car hits differ by up to a few mm, a handful of grazing rays differ
+    # in what they hit, and the normals at edges differ; the ground agrees exactly.
+    cfg = LidarConfig.dense(azimuth_steps=512)
+    analytic = Lidar(cfg)
+    reference = Lidar(dataclasses.replace(cfg, caster="pybullet"))
+    rays = same_target = 0
+    ground_gap, car_gap = [], []
+    with Scene() as scene:
+        for state in _traffic_states(seed=4, steps=6):
+            scene.sync(state)
+            pose = np.array([state.position_m[0, 0], state.position_m[0, 1], state.heading_rad[0]])
+            transform, ray_from, ray_to = analytic.rays_world(pose)
+            va, ra, _ = analytic._cast_analytic(state, transform)
+            vb, rb, _ = reference._cast_pybullet(scene, ray_from, ray_to)
+            rays += len(va)
+            same_target += int(np.sum(va == vb))
+            agree = va == vb
+            ground_gap.append(np.abs(ra - rb)[agree & (va == -1)])
+            car_gap.append(np.abs(ra - rb)[agree & (va >= 0)])
+    ground, car = np.concatenate(ground_gap), np.concatenate(car_gap)
+    assert len(car) > 2000  # the scenes do contain cars
+    assert same_target / rays > 0.9995
+    assert ground.max() < 1e-6
+    assert np.percentile(car, 90) < 1e-6
+    assert np.percentile(car, 99.9) < 0.03
