@@ -3,14 +3,17 @@
 # lidar, camera, fixed NMI), calibration, prediction and evaluation on the
 # clear and mix test sets, and Fig. 2. Every figure in the tables is read from
 # the JSON this writes under $ROOT/eval. One core per training: ~2 h in all.
-#   bench/detector_study.sh [ROOT=/work] [RUN ...]   (RUN: shipped fusion lidar camera fixednmi)
+#   [SEED=S] bench/detector_study.sh [ROOT=/work] [RUN ...]   (RUN: shipped fusion lidar camera fixednmi)
 # 'shipped' evaluates the packaged default checkpoint without training it.
+# SEED (default 0) is the training seed, on the same data; for SEED != 0 the
+# files are named <run>_s<SEED>, so runs of several seeds sit side by side.
 set -euo pipefail
 ROOT=${1:-/work}; shift || true
 RUNS=${*:-shipped fusion lidar camera fixednmi}
 DATA=$ROOT/data; OUT=$ROOT/runs; EVAL=$ROOT/eval; PRED=$ROOT/pred
 mkdir -p "$OUT" "$EVAL" "$PRED"
 export OMP_NUM_THREADS=1
+SEED=${SEED:-0}
 
 gen() {  # folder frames seed weather [splits]
   [ -f "$DATA/$1/ImageSets/test.txt" ] && return 0
@@ -42,9 +45,10 @@ for run in $RUNS; do
     fixednmi) extra=(--fixed-nmi 0.5) ;;
     *) echo "unknown run $run" >&2; exit 2 ;;
   esac
+  [ "$SEED" = 0 ] || run=${run}_s$SEED
   ckpt=$OUT/mcff_$run.pt
   [ -f "$OUT/mcff_${run}_train.json" ] || mcff detector train --data "$DATA/train_mix" --out "$ckpt" \
-    --epochs 8 --proposal-epochs 8 --seed 0 "${extra[@]}" --no-progress --json "$OUT/mcff_${run}_train.json"
+    --epochs 8 --proposal-epochs 8 --seed "$SEED" "${extra[@]}" --no-progress --json "$OUT/mcff_${run}_train.json"
   # NMI_EDGES sets the mondrian calibrator's interior bin edges (default
   # 0.25,0.5,0.75); the shipped checkpoint used NMI_EDGES=0.7132,0.7173.
   mcff detector calibrate --data "$DATA/train_mix" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
