@@ -240,35 +240,63 @@ def project_polygons(hom: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np
     return uv, any_valid
 
 
-def rasterise_polygons(polygons: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Union of (F, K, 2) convex pixel polygons at the pixel centres of a window.
+def _row_intervals(
+    polygons: np.ndarray, rows: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel-centre columns each (F, K, 2) convex polygon covers on each row.
 
-    ``rows`` (R,) and ``cols`` (C,) are the window's pixel indices; a pixel's
-    centre is ``(u, v) = (col, row)``. Returns an (R, C) bool mask, True where
-    a centre lies inside or on some polygon; zero-area polygons (faces seen
-    edge-on) cover nothing. Vectorised over polygons (one pass per edge).
+    Returns ``(face, row, first, last)`` (each (M,)): polygon index, index
+    into ``rows``, and the first and last covered column (integers as
+    float64, unclipped), for the M non-empty (polygon, row) pairs.
+    Zero-area polygons (faces seen edge-on) cover nothing.
+
+    On row v, edge k keeps the centres with ``a u + b >= -1e-9`` (its
+    half-plane; the tolerance in px^2 lets centres exactly on a shared edge
+    count for both faces), a half-line of u; their intersection is one interval.
     """
-    out = np.zeros((len(rows), len(cols)), dtype=bool)
-    if len(rows) == 0 or len(cols) == 0:
-        return out
+    polygons = np.asarray(polygons, dtype=np.float64)
     edge = np.roll(polygons, -1, axis=1) - polygons  # (F, K, 2)
     area2 = np.sum(polygons[..., 0] * np.roll(polygons[..., 1], -1, axis=1), axis=1) - np.sum(
         polygons[..., 1] * np.roll(polygons[..., 0], -1, axis=1), axis=1
     )
     faces = np.flatnonzero(np.abs(area2) > 1e-9)
-    if len(faces) == 0:
-        return out
     polygons, edge, orient = polygons[faces], edge[faces], np.sign(area2[faces])
-    u = cols.astype(np.float64)[None, None, :]  # (1, 1, C)
-    v = rows.astype(np.float64)[None, :, None]  # (1, R, 1)
-    # Every face at once, one edge at a time: (F, R, C) half-plane tests. The
-    # tolerance in px^2 lets centres exactly on a shared edge count for both faces.
-    inside = np.ones((len(faces), len(rows), len(cols)), dtype=bool)
-    for k in range(polygons.shape[1]):
-        pu, pv = polygons[:, k, 0, None, None], polygons[:, k, 1, None, None]
-        eu, ev = edge[:, k, 0, None, None], edge[:, k, 1, None, None]
-        inside &= orient[:, None, None] * (eu * (v - pv) - ev * (u - pu)) >= -1e-9
-    return np.any(inside, axis=0, keepdims=False)
+    v = np.asarray(rows, dtype=np.float64)[None, :, None]  # (1, R, 1)
+    a = -(orient[:, None] * edge[..., 1])[:, None, :]  # (F, 1, K)
+    b = orient[:, None, None] * (
+        edge[:, None, :, 0] * (v - polygons[:, None, :, 1])
+        + edge[:, None, :, 1] * polygons[:, None, :, 0]
+    )  # (F, R, K)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = (-1e-9 - b) / a
+    first = np.ceil(np.where(a > 0, bound, -np.inf).max(axis=2))  # (F, R)
+    last = np.floor(np.where(a < 0, bound, np.inf).min(axis=2))
+    # A horizontal edge (a = 0) keeps the whole row or none of it.
+    blocked = np.any((a == 0) & (b < -1e-9), axis=2)
+    face, row = np.nonzero(~blocked & (first <= last))
+    return faces[face], row, first[face, row], last[face, row]
+
+
+def rasterise_polygons(polygons: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Union of (F, K, 2) convex pixel polygons at the pixel centres of a window.
+
+    ``rows`` (R,) and ``cols`` (C,) are the window's consecutive pixel indices;
+    a pixel's centre is ``(u, v) = (col, row)``. Returns an (R, C) bool mask,
+    True where a centre lies inside or on some polygon; zero-area polygons
+    (faces seen edge-on) cover nothing. Scanline: one interval per polygon
+    and row (``_row_intervals``), merged through a difference array.
+    """
+    out = np.zeros((len(rows), len(cols)), dtype=bool)
+    if len(rows) == 0 or len(cols) == 0 or len(polygons) == 0:
+        return out
+    _, row, first, last = _row_intervals(polygons, rows)
+    c0, c1 = int(cols[0]), int(cols[-1])
+    first, last = np.maximum(first, c0), np.minimum(last, c1)
+    keep = first <= last
+    diff = np.zeros((len(rows), len(cols) + 1), dtype=np.int32)
+    np.add.at(diff, (row[keep], first[keep].astype(np.int64) - c0), 1)
+    np.add.at(diff, (row[keep], last[keep].astype(np.int64) - c0 + 1), -1)
+    return np.cumsum(diff[:, :-1], axis=1) > 0
 
 
 def truncation(extent: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:

@@ -189,6 +189,56 @@ def test_rasterising_a_rectangle_counts_the_pixel_centres_inside():
     np.testing.assert_array_equal(out, expected)
 
 
+def half_plane_raster(polygons: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Reference for ``rasterise_polygons``: every centre against every edge, (F, R, C) at once."""
+    edge = np.roll(polygons, -1, axis=1) - polygons
+    area2 = np.sum(polygons[..., 0] * np.roll(polygons[..., 1], -1, axis=1), axis=1) - np.sum(
+        polygons[..., 1] * np.roll(polygons[..., 0], -1, axis=1), axis=1
+    )
+    faces = np.flatnonzero(np.abs(area2) > 1e-9)
+    out = np.zeros((len(rows), len(cols)), dtype=bool)
+    if len(faces) == 0:
+        return out
+    polygons, edge, orient = polygons[faces], edge[faces], np.sign(area2[faces])
+    u = cols.astype(np.float64)[None, None, :]
+    v = rows.astype(np.float64)[None, :, None]
+    inside = np.ones((len(faces), len(rows), len(cols)), dtype=bool)
+    for k in range(polygons.shape[1]):
+        pu, pv = polygons[:, k, 0, None, None], polygons[:, k, 1, None, None]
+        eu, ev = edge[:, k, 0, None, None], edge[:, k, 1, None, None]
+        inside &= orient[:, None, None] * (eu * (v - pv) - ev * (u - pu)) >= -1e-9
+    return np.any(inside, axis=0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    faces=st.integers(1, 40),
+    snap=st.booleans(),
+)
+def test_scanline_raster_equals_the_half_plane_test(seed, faces, snap):
+    # Random convex quads (sorted angles on an ellipse), some thin to
+    # degenerate, some with vertices snapped to integer and half-integer pixel
+    # positions, where centres fall exactly on edges.
+    rng = np.random.default_rng(seed)
+    polygons = []
+    for _ in range(faces):
+        angles = np.sort(rng.uniform(0.0, 2 * np.pi, size=4))
+        axes = rng.uniform(0.0, 20.0, size=2) * rng.choice([1.0, 1.0, 1e-12], size=2)
+        turn = rng.uniform(0.0, np.pi)
+        ellipse = np.column_stack([axes[0] * np.cos(angles), axes[1] * np.sin(angles)])
+        rotation = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+        pts = ellipse @ rotation.T + rng.uniform(-5.0, 45.0, size=2)
+        if snap:
+            pts = np.round(pts * 2.0) / 2.0
+        polygons.append(pts)
+    polygons_arr = np.array(polygons)
+    rows, cols = np.arange(-2, 37), np.arange(3, 51)
+    np.testing.assert_array_equal(
+        rasterise_polygons(polygons_arr, rows, cols), half_plane_raster(polygons_arr, rows, cols)
+    )
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     x=st.floats(-6.0, 6.0),
