@@ -348,7 +348,9 @@ class MCFFDetector:
             return RawOutput(
                 np.zeros((0, 7)), empty3, empty3, empty3, np.zeros(0), np.zeros(0), np.zeros(0)
             )
-        self.model.eval()
+        # eval() walks every submodule (~3 ms a frame): only when someone switched it back.
+        if self.model.training:
+            self.model.eval()
         with torch.inference_mode():
             out = self.model(batch)
         dec = out.decoder
