@@ -1,16 +1,20 @@
 """Markdown tables of docs/detector.md from the JSON that bench/detector_study.sh writes.
 
     python bench/detector_tables.py --eval /work/eval [--runs fusion,lidar,camera,fixednmi]
+        [--seeds 0,1,2]
 
 Reads ``EVAL/<run>_<test>_<calibration>.json`` (``mcff detector eval``) and
 ``EVAL/<run>_fig2.json`` (``mcff detector plot``); a missing file is a row of
-dashes, never a number from elsewhere.
+dashes, never a number from elsewhere. With ``--seeds``, a last table puts
+the training seeds of each run side by side (``SEED=S bench/detector_study.sh``
+names seed S's files ``<run>_s<S>_...``; seed 0's carry no suffix).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 from pathlib import Path
 from typing import Any
 
@@ -84,16 +88,64 @@ def fig2_table(eval_dir: Path, runs: list[str]) -> str:
     return table(["model", "Pearson r (per-epoch U, NMI)", "epochs"], rows)
 
 
+def seeded(run: str, seed: int) -> str:
+    """The file stem of one training seed of a run (seed 0 has no suffix)."""
+    return run if seed == 0 else f"{run}_s{seed}"
+
+
+def spread(values: list[float], fmt: str) -> str:
+    """``v1 / v2 / v3 (mean +- sd)`` of the values found; dashes for the missing."""
+    shown = " / ".join(format(v, fmt) for v in values) or "-"
+    if len(values) < 2:
+        return shown
+    return f"{shown} (mean {statistics.mean(values):{fmt}} +- {statistics.stdev(values):{fmt}})"
+
+
+def seeds_table(eval_dir: Path, runs: list[str], seeds: list[int], test: str) -> str:
+    """Per run, its seeds' moderate AP3D, MAU and coverages side by side."""
+    header = [
+        "model",
+        "seeds found",
+        "moderate AP3D R40",
+        "MAU (m), coordinate",
+        "coverage per coordinate",
+        "box-wise coverage, boxwise",
+    ]
+    rows = []
+    for run in runs:
+        found, ap3d, mau, cover, boxwise = [], [], [], [], []
+        for seed in seeds:
+            f = load(eval_dir / f"{seeded(run, seed)}_{test}_coordinate.json")
+            b = load(eval_dir / f"{seeded(run, seed)}_{test}_boxwise.json")
+            if f is None or b is None:
+                continue
+            found.append(str(seed))
+            ap3d.append(f["Car_3d/moderate_R40"])
+            mau.append(f["MAU"])
+            cover.append(f["coverage_coordinate"])
+            boxwise.append(b["coverage_box"])
+        rows.append(
+            [RUN_NAMES.get(run, run), ",".join(found) or "-", spread(ap3d, ".2f")]
+            + [spread(mau, ".3f"), spread(cover, ".3f"), spread(boxwise, ".3f")]
+        )
+    return table(header, rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--eval", type=Path, required=True, help="folder of the study's JSON")
     parser.add_argument(
         "--runs", default="shipped,fusion,lidar,camera,fixednmi", help="comma-separated"
     )
+    parser.add_argument("--seeds", default="", help="training seeds to compare, e.g. 0,1,2")
     args = parser.parse_args(argv)
     if not args.eval.is_dir():
         parser.error(f"--eval {args.eval} is not a folder")
     runs = [r for r in args.runs.split(",") if r]
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x]
+    except ValueError:
+        parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
     for test in ("clear", "mix"):
         print(f"### Test set `test_{test}`: accuracy (coordinate calibration)\n")
         print(accuracy_table(args.eval, runs, test) + "\n")
@@ -101,6 +153,11 @@ def main(argv: list[str] | None = None) -> int:
         print(uncertainty_table(args.eval, runs, test) + "\n")
     print("### Fig. 2\n")
     print(fig2_table(args.eval, runs))
+    if seeds:
+        trained = [r for r in runs if r != "shipped"]
+        for test in ("clear", "mix"):
+            print(f"\n### Test set `test_{test}`: training seeds {args.seeds}\n")
+            print(seeds_table(args.eval, trained, seeds, test))
     return 0
 
 

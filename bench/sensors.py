@@ -6,7 +6,9 @@ On one traffic scene (highway-env traffic synced into a pybullet Scene) this
 measures camera frames/s through ``Camera.render`` beside raw
 ``getCameraImage`` calls with the same matrices and lighting, and LiDAR
 rays/s through ``Lidar.scan`` beside raw ``rayTestBatch`` calls on the same
-rays, and prints the overhead ratios (target: under 15%). The two sides
+rays with the ``"pybullet"`` caster, and prints the overhead ratios (target:
+under 15%); it also times the default ``"analytic"`` caster on the same scan
+against the same raw calls (its speed-up). The two sides
 alternate in blocks and each reports its fastest block, so that other load on
 the machine hits both alike.
 """
@@ -14,6 +16,7 @@ the machine hits both alike.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import time
@@ -67,7 +70,8 @@ def main() -> None:
     scene.sync(state)
     rig = RigConfig()
     camera = Camera(CameraConfig(), rig)
-    lidar = Lidar(LidarConfig(), rig)
+    lidar = Lidar(dataclasses.replace(LidarConfig(), caster="pybullet"), rig)
+    analytic = Lidar(LidarConfig(caster="analytic"), rig)
     client = scene.client_id
     pose = state.ego_pose
 
@@ -113,6 +117,9 @@ def main() -> None:
     lidar_ours, lidar_raw = compare(
         lambda: lidar.scan(scene, state), raw_lidar, args.frames, args.repeats
     )
+    analytic_s, analytic_raw = compare(
+        lambda: analytic.scan(scene, state), raw_lidar, args.frames, args.repeats
+    )
     points = len(lidar.scan(scene, state))
     scene.close()
     traffic.close()
@@ -136,6 +143,8 @@ def main() -> None:
             "project_rays_per_s": rays / lidar_ours,
             "raw_rays_per_s": rays / lidar_raw,
             "overhead": lidar_ours / lidar_raw - 1.0,
+            "analytic_rays_per_s": rays / analytic_s,
+            "analytic_speedup_vs_raw": analytic_raw / analytic_s,
         },
         "target_overhead": 0.15,
         "calls_per_block": args.frames,
@@ -149,6 +158,10 @@ def main() -> None:
     print(
         f"lidar {rays} rays ({points} points): Lidar.scan {li['project_rays_per_s']:.3g} rays/s, "
         f"raw rayTestBatch {li['raw_rays_per_s']:.3g} rays/s, overhead {100 * li['overhead']:+.1f}%"
+    )
+    print(
+        f"lidar analytic caster: {li['analytic_rays_per_s']:.3g} rays/s, "
+        f"{li['analytic_speedup_vs_raw']:.2f}x raw rayTestBatch"
     )
     print("target: overhead under 15% for both")
     if args.json:
