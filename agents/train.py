@@ -98,6 +98,14 @@ class TrainConfig:
     """Replay buffer of DQN / SAC, >= 1 (SB3's 1e6 would allocate gigabytes of Dict obs)."""
     learning_starts: int = 200
     """DQN / SAC: steps of random exploration before learning, >= 0."""
+    train_freq: int = 1
+    """DQN / SAC: env steps between gradient steps, >= 1 (highway-env's DQN example: 1)."""
+    target_update_interval: int = 50
+    """DQN: env steps between target-network updates, >= 1. SB3's 10,000 suits Atari-length
+    runs; highway-env's SB3 DQN example, which learns highway driving in 2e4 steps, uses 50."""
+    exploration_fraction: float = 0.7
+    """DQN: fraction of the run over which epsilon decays from 1 to 0.05, in (0, 1]
+    (highway-env's example: 0.7)."""
     progress_bar: bool = True
     """Show a progress bar."""
     tensorboard: bool = True
@@ -130,6 +138,8 @@ class TrainConfig:
             "batch_size": 2,
             "buffer_size": 1,
             "learning_starts": 0,
+            "train_freq": 1,
+            "target_update_interval": 1,
             "torch_threads": 1,
         }
         for name, low in minimum.items():
@@ -140,6 +150,10 @@ class TrainConfig:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0 < self.exploration_fraction <= 1:
+            raise ValueError(
+                f"exploration_fraction must be in (0, 1], got {self.exploration_fraction}"
+            )
         for key in ("weather", "perception", "action_type"):
             if key in self.env_kwargs:
                 raise ValueError(f"env_kwargs must not set {key!r}: the run sets it")
@@ -237,9 +251,17 @@ def _new_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
     off_policy: dict[str, Any] = {
         "buffer_size": config.buffer_size,
         "learning_starts": config.learning_starts,
+        "train_freq": config.train_freq,
     }
     if config.algo == "dqn":
-        return DQN("MultiInputPolicy", env, **off_policy, **common)
+        return DQN(
+            "MultiInputPolicy",
+            env,
+            target_update_interval=config.target_update_interval,
+            exploration_fraction=config.exploration_fraction,
+            **off_policy,
+            **common,
+        )
     return SAC("MultiInputPolicy", env, **off_policy, **common)
 
 

@@ -175,3 +175,28 @@ def test_t_interval_known_quantiles(df: int, quantile: float) -> None:
     half = quantile * values.std(ddof=1) / np.sqrt(df + 1)
     assert mean == pytest.approx(1.0 / (df + 1))
     assert (low, high) == pytest.approx((mean - half, mean + half), rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("exploration_fraction", 0.0), ("target_update_interval", 0), ("train_freq", 0)],
+)
+def test_bad_dqn_setting_names_the_field(tmp_path: Path, field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        _config(tmp_path, algo="dqn", **{field: value})
+
+
+def test_dqn_gets_the_short_run_recipe(tmp_path: Path) -> None:
+    # SB3's DQN defaults (target update every 10,000 steps, 10 % exploration)
+    # would leave a 2e4-step run with one target update; the run passes its own.
+    from agents.train import _make_envs, _new_model
+
+    config = _config(tmp_path, algo="dqn", n_envs=1, target_update_interval=7)
+    env = _make_envs(config, config.n_envs, config.seed, "dummy")
+    try:
+        model = _new_model(config, env)
+        assert model.target_update_interval == 7
+        assert model.exploration_fraction == pytest.approx(0.7)
+        assert model.train_freq.frequency == 1
+    finally:
+        env.close()
