@@ -17,6 +17,7 @@ from pathlib import Path
 
 from detector.arguments import float_list, folder, non_negative_int, positive_int, usage_error
 from mcff_gym.degradation import PRESET_NAMES
+from mcff_gym.raycast import CASTERS
 
 PERCEPTIONS = ("mcff", "oracle", "blind")
 
@@ -51,6 +52,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="TRAIN,CALIB,TEST",
         help="fractions of the episodes in ImageSets/{train,calib,test} (default 0.7,0.15,0.15;"
         " 0,0,1 makes a pure test set)",
+    )
+    generate.add_argument(
+        "--lidar-caster",
+        choices=CASTERS,
+        default=CASTERS[0],
+        help="how the LiDAR is cast (default analytic; 'pybullet' reproduces data written "
+        "before the closed-form caster, byte for byte)",
     )
     generate.add_argument("--json", type=Path, default=None, help="write the summary as JSON")
     generate.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -111,6 +119,7 @@ def _fractions(text: str) -> tuple[float, float, float]:
 
 def run_generate(args: argparse.Namespace) -> int:
     """``mcff sandbox generate``: validate everything, then write the dataset."""
+    from mcff_gym.lidar import LidarConfig
     from mcff_gym.sandbox import SandboxConfig, check_out_dir, generate
 
     command = "sandbox generate"
@@ -118,7 +127,11 @@ def run_generate(args: argparse.Namespace) -> int:
         return usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
     try:
         config = SandboxConfig(
-            frames=args.frames, seed=args.seed, weather=args.weather, split_fractions=args.splits
+            frames=args.frames,
+            seed=args.seed,
+            weather=args.weather,
+            split_fractions=args.splits,
+            lidar=LidarConfig.dense(caster=args.lidar_caster),
         )
     except ValueError as exc:
         return usage_error(command, str(exc))

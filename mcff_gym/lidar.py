@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet
 
-from mcff_gym.raycast import cast_rays, yaw_rotations
+from mcff_gym.raycast import CASTERS, cast_rays, yaw_rotations
 from mcff_gym.rig import RigConfig, world_from_lidar
 from mcff_gym.vehicle_shape import car_parts
 
@@ -46,9 +46,6 @@ RAY_BATCH_SIZE = int(getattr(pybullet, "MAX_RAY_INTERSECTION_BATCH_SIZE", 16384)
 """Rays per ``rayTestBatch`` call. pybullet rejects more than its cap (16384) and,
 at exactly the cap, drops the last ray's result (pybullet 3.2.7), so chunks
 stay one below it."""
-
-CASTERS = ("analytic", "pybullet")
-"""Values of ``LidarConfig.caster``."""
 
 _UID = itemgetter(0)
 _FRACTION = itemgetter(2)
@@ -73,7 +70,7 @@ class LidarConfig:
     """Azimuth of the coverage's centre, counter-clockwise from the LiDAR's +x."""
     range_m: float = 80.0
     """Maximum range, > 0."""
-    caster: str = "analytic"
+    caster: str = CASTERS[0]
     """How rays are cast: ``"analytic"`` (slab tests) or ``"pybullet"`` (``rayTestBatch``)."""
     num_threads: int = 1
     """pybullet ``rayTestBatch`` threads: 1 single core (the env's default), 0 all cores."""

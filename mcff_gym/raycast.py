@@ -16,6 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+CASTERS = ("analytic", "pybullet")
+"""The LiDAR's casters (``LidarConfig.caster``), the default first: this module's
+closed form, and pybullet's ``rayTestBatch`` (the reference)."""
+
 MISS = -2
 """``RayHits.target`` of a ray that hits nothing within range."""
 GROUND = -1

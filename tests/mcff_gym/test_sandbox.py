@@ -379,3 +379,28 @@ def test_cli_generate_writes_a_dataset(tmp_path, capsys):
     summary = json.loads(summary_path.read_text())
     assert summary["frames"] == 1 and summary["out_dir"] == str(out)
     assert KittiDataset(out).ids() == ["000000"]
+
+
+def test_cli_lidar_caster_changes_the_points_only_within_bullets_tolerance(tmp_path):
+    frames = {}
+    for caster in ("analytic", "pybullet"):
+        out = tmp_path / caster
+        args = parse(
+            ["sandbox", "generate", "--out", str(out), "--frames", "1", "--seed", "3"]
+            + ["--no-progress", "--lidar-caster", caster]
+        )
+        assert args.handler(args) == 0
+        frames[caster] = KittiDataset(out).frame("000000")
+    a, b = frames["analytic"], frames["pybullet"]
+    np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(a.labels.location, b.labels.location)
+    # The same rays hit (up to a handful of grazing ones), at the same places up to mm.
+    assert abs(len(a.points) - len(b.points)) <= 0.001 * len(b.points)
+    if len(a.points) == len(b.points):
+        close = np.abs(a.points[:, :3] - b.points[:, :3]).max(axis=1) < 1e-3
+        assert close.mean() > 0.999
+    with pytest.raises(SystemExit):
+        parse(
+            ["sandbox", "generate", "--out", str(tmp_path / "x"), "--frames", "1"]
+            + ["--lidar-caster", "embree"]
+        )
