@@ -105,6 +105,27 @@ def ray_box_entry(
     return np.where(hit, t_near, np.inf), normal
 
 
+def _azimuth_window(
+    order: np.ndarray, sorted_azimuth: np.ndarray, low: float, high: float
+) -> np.ndarray:
+    """Indices (into the unsorted rays) of the azimuths in ``[low, high]``, which may wrap +-pi.
+
+    ``order`` sorts the rays by azimuth; ``sorted_azimuth`` is their sorted azimuths.
+    """
+    pieces = [(max(low, -np.pi), min(high, np.pi))]
+    if low < -np.pi:
+        pieces.append((low + 2 * np.pi, np.pi))
+    if high > np.pi:
+        pieces.append((-np.pi, high - 2 * np.pi))
+    spans = [
+        order[
+            np.searchsorted(sorted_azimuth, a, "left") : np.searchsorted(sorted_azimuth, b, "right")
+        ]
+        for a, b in pieces
+    ]
+    return np.concatenate(spans)
+
+
 def ray_sphere_candidates(
     origin: np.ndarray,
     directions: np.ndarray,
@@ -141,22 +162,8 @@ def ray_sphere_candidates(
             picked = order
         else:
             width = float(np.arcsin(ratio[k]))
-            low, high = centre_azimuth[k] - width, centre_azimuth[k] + width
-            # The interval may wrap round +-pi: search it as up to two pieces.
-            pieces = [(max(low, -np.pi), min(high, np.pi))]
-            if low < -np.pi:
-                pieces.append((low + 2 * np.pi, np.pi))
-            if high > np.pi:
-                pieces.append((-np.pi, high - 2 * np.pi))
-            picked = np.concatenate(
-                [
-                    order[
-                        np.searchsorted(sorted_azimuth, a, "left") : np.searchsorted(
-                            sorted_azimuth, b, "right"
-                        )
-                    ]
-                    for a, b in pieces
-                ]
+            picked = _azimuth_window(
+                order, sorted_azimuth, centre_azimuth[k] - width, centre_azimuth[k] + width
             )
         # Exact: the segment's point nearest the centre lies within the radius,
         # |offset - a d|^2 = |offset|^2 - a (2 p - a) with a = clip(p, 0, range).
