@@ -17,8 +17,9 @@ SEED=${SEED:-0}
 
 gen() {  # folder frames seed weather [splits]
   [ -f "$DATA/$1/ImageSets/test.txt" ] && return 0
+  # The documented tables were measured on data cast with pybullet: keep it byte for byte.
   mcff sandbox generate --out "$DATA/$1" --frames "$2" --seed "$3" --weather "$4" \
-    ${5:+--splits $5} --no-progress --json "$DATA/$1.json"
+    ${5:+--splits $5} --lidar-caster pybullet --no-progress --json "$DATA/$1.json"
 }
 gen train_mix 1500 1 mix
 gen test_clear 300 1001 clear 0,0,1
