@@ -65,6 +65,19 @@ def _label(report: dict[str, Any]) -> str:
     return f"{report['policy']} ({report.get('perception', '?')})"
 
 
+def unique_labels(labels: list[str], paths: list[Path]) -> list[str]:
+    """``labels``, each repeated one suffixed with its report's file stem.
+
+    Runs of one command with different training seeds share a label
+    (``dqn (mcff)``); the file names tell them apart in the table and plot.
+    """
+    counts = {label: labels.count(label) for label in labels}
+    return [
+        f"{label} [{path.stem}]" if counts[label] > 1 else label
+        for label, path in zip(labels, paths, strict=True)
+    ]
+
+
 def _cell(metric: dict[str, Any]) -> str:
     value, low, high = metric["value"], metric["low"], metric["high"]
     if low is None or high is None:
@@ -214,10 +227,9 @@ def compare(inputs: list[Path], out_dir: Path) -> CompareResult:
     """Write ``out_dir/compare.md`` and ``out_dir/compare.png`` from the reports ``inputs``."""
     if not inputs:
         raise ValueError("inputs must name at least one evaluation report")
-    reports = []
-    for path in inputs:
-        report = load_report(path)
-        reports.append((_label(report), report))
+    loaded = [load_report(path) for path in inputs]
+    labels = unique_labels([_label(report) for report in loaded], list(inputs))
+    reports = list(zip(labels, loaded, strict=True))
     out_dir.mkdir(parents=True, exist_ok=True)
     table_path = out_dir / "compare.md"
     sources = "\n".join(f"- `{p}`" for p in inputs)

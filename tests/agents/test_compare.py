@@ -1,13 +1,14 @@
-"""Paired crash counts and McNemar's exact test of ``mcff agent compare``."""
+"""Paired crash counts, McNemar's exact test and the labels of ``mcff agent compare``."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import pytest
 
-from agents.compare import mcnemar_exact_p, paired_collisions, paired_table
+from agents.compare import mcnemar_exact_p, paired_collisions, paired_table, unique_labels
 
 
 def report(crashes: list[bool], seeds: list[int]) -> dict[str, Any]:
@@ -40,3 +41,10 @@ def test_pairs_count_discordant_crashes_on_shared_seeds_only() -> None:
     assert row["p"] == pytest.approx(mcnemar_exact_p(1, 2))
     assert "| A | B | mix | 5 | 1 | 1 | 2 |" in paired_table(rows)
     assert paired_table([]) == ""
+
+
+def test_repeated_labels_get_their_file_stem() -> None:
+    paths = [Path("e/dqn_mcff_s0.json"), Path("e/dqn_mcff_s1.json"), Path("e/rule.json")]
+    labels = unique_labels(["dqn (mcff)", "dqn (mcff)", "rule (mcff)"], paths)
+    assert labels == ["dqn (mcff) [dqn_mcff_s0]", "dqn (mcff) [dqn_mcff_s1]", "rule (mcff)"]
+    assert unique_labels(["a", "b"], [Path("x.json"), Path("y.json")]) == ["a", "b"]
