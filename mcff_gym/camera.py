@@ -158,6 +158,18 @@ def pybullet_matrix(matrix: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(matrix, dtype=np.float64).T.reshape(16)]
 
 
+def rgb_with_sky(rgba: np.ndarray, sky: np.ndarray, sky_rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 4) uint8 RGBA -> a fresh (H, W, 3) uint8 RGB with ``sky_rgb`` where ``sky`` (H, W).
+
+    Works on whole pixels as uint32 words: a masked assignment into the
+    3-channel copy was ~2 ms a frame, about a tenth of the render itself.
+    """
+    words = np.ascontiguousarray(rgba, dtype=np.uint8).view(np.uint32)[..., 0]
+    sky_word = np.array([*sky_rgb, 255], dtype=np.uint8).view(np.uint32)[0]
+    filled = np.where(sky, sky_word, words)
+    return np.ascontiguousarray(filled[..., None].view(np.uint8)[..., :3])
+
+
 def linearize_depth(z_buffer: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
     """OpenGL depth-buffer values in [0, 1] -> (same shape) float32 depth in metres.
 
@@ -208,8 +220,7 @@ class Camera:
         )
         shape = (cfg.height_px, cfg.width_px)
         z_buffer = np.reshape(z_buffer, shape)
-        rgb = np.reshape(rgba, (*shape, 4))[..., :3].copy()
-        rgb[z_buffer >= 1.0] = self._sky
+        rgb = rgb_with_sky(np.reshape(rgba, (*shape, 4)), z_buffer >= 1.0, self._sky)
         depth = linearize_depth(z_buffer, cfg.near_m, cfg.far_m)
         vehicle_id = scene.vehicle_ids_of_bodies(np.reshape(segmentation, shape))
         return CameraImage(

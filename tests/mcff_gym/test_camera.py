@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from mcff_gym.camera import (
     Camera,
@@ -13,6 +15,7 @@ from mcff_gym.camera import (
     intrinsics,
     linearize_depth,
     projection_matrix,
+    rgb_with_sky,
     view_matrix,
 )
 from mcff_gym.rig import (
@@ -248,3 +251,17 @@ def test_road_and_verge_keep_their_colours_wherever_the_treadmill_is(ego_x_m):
     assert abs(road[0] - road[2]) < 0.1  # grey asphalt, not a tinted surface
     assert verge[1] > verge[2]  # the green verge (ground_rgb) rather than white
     assert cfg.ground_rgb[1] > cfg.ground_rgb[2]
+
+
+@given(st.integers(1, 9), st.integers(1, 9), st.integers(0, 2**32 - 1))
+def test_sky_fill_equals_a_masked_assignment(height, width, seed):
+    rng = np.random.default_rng(seed)
+    rgba = rng.integers(0, 256, size=(height, width, 4), dtype=np.uint8)
+    sky = rng.random((height, width)) < 0.5
+    sky_rgb = rng.integers(0, 256, size=3, dtype=np.uint8)
+    expected = rgba[..., :3].copy()
+    expected[sky] = sky_rgb
+    rgb = rgb_with_sky(rgba, sky, sky_rgb)
+    assert rgb.dtype == np.uint8 and rgb.shape == (height, width, 3)
+    assert rgb.flags.c_contiguous and not np.shares_memory(rgb, rgba)
+    np.testing.assert_array_equal(rgb, expected)
