@@ -5,29 +5,35 @@
 # $ROOT/agent_eval; a stopped training resumes from its latest checkpoint when
 # the script is run again (a finished one is skipped).
 #   [ALGO=dqn] [STEPS=15000] [SEED=0] [WEATHER=mix] [EPISODES=50] [EVAL_SEED=0] \
+#   [ENV_ARGS="key=value ..."] [TAG=name] \
 #     bench/agent_study.sh [ROOT=/work] [PERCEPTION ...]   (PERCEPTION: mcff blind oracle)
+# ENV_ARGS go to gym.make in training and evaluation alike (e.g. a reward
+# variant, ENV_ARGS='reward={"collision_weight":-20}' TAG=crash20); TAG names
+# such runs apart.
 # One env per run (in-process) and one core per run: run two perceptions at once
 # on two cores by calling the script twice, one perception each.
 set -euo pipefail
 ROOT=${1:-/work}; shift || true
 PERCEPTIONS=${*:-mcff blind}
 ALGO=${ALGO:-dqn}; STEPS=${STEPS:-15000}; SEED=${SEED:-0}; WEATHER=${WEATHER:-mix}
-EPISODES=${EPISODES:-50}; EVAL_SEED=${EVAL_SEED:-0}
+EPISODES=${EPISODES:-50}; EVAL_SEED=${EVAL_SEED:-0}; TAG=${TAG:-}
+env_args=()
+for kv in ${ENV_ARGS:-}; do env_args+=(--env-arg "$kv"); done
 RUNS=$ROOT/agent_runs; EVAL=$ROOT/agent_eval
 mkdir -p "$RUNS" "$EVAL"
 export OMP_NUM_THREADS=1
 
 for perception in $PERCEPTIONS; do
-  name=${ALGO}_${perception}_${WEATHER}_s${SEED}_${STEPS}
+  name=${ALGO}_${perception}_${WEATHER}${TAG:+_$TAG}_s${SEED}_${STEPS}
   dir=$RUNS/$name
   if [ ! -f "$dir/final_model.zip" ]; then
     resume=()
     [ -d "$dir/checkpoints" ] && resume=(--resume)
     mcff agent train --algo "$ALGO" --perception "$perception" --weather "$WEATHER" \
       --timesteps "$STEPS" --seed "$SEED" --out "$dir" --n-envs 1 --dummy-vec-env \
-      --eval-freq 5000 --checkpoint-freq 2500 --no-progress "${resume[@]}"
+      --eval-freq 5000 --checkpoint-freq 2500 --no-progress "${resume[@]}" "${env_args[@]}"
   fi
   mcff agent eval --policy "$dir/final_model.zip" --algo "$ALGO" --perception "$perception" \
-    --weather "$WEATHER" --episodes "$EPISODES" --seed "$EVAL_SEED" --label "$ALGO $perception" \
-    --json "$EVAL/$name.json" --no-progress
+    --weather "$WEATHER" --episodes "$EPISODES" --seed "$EVAL_SEED" --label "$ALGO $perception s$SEED${TAG:+ $TAG}" \
+    --json "$EVAL/$name.json" --no-progress "${env_args[@]}"
 done
