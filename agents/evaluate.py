@@ -16,8 +16,10 @@ traffic), and each metric is reported with a confidence interval:
 The cost rate is averaged per episode, not pooled over steps, because steps
 within an episode are strongly correlated and a binomial interval over steps
 would be far too narrow. Episodes are independent, so the t interval over
-episode means is the honest one. With one episode a t interval is undefined
-and its bounds are written as null.
+episode means is the honest one. A t interval is cut to the values its metric
+can take (``SUPPORT``: a cost rate of 2 % over 50 episodes must not report a
+negative lower bound). With one episode a t interval is undefined and its
+bounds are written as null.
 
 A policy is anything with SB3's ``predict(obs, state, episode_start,
 deterministic) -> (action, state)``. With a fixed seed the output is
@@ -42,6 +44,9 @@ ENV_ID = "mcff_gym:MCFFDrive-v0"
 
 TTC_CAP_S = 60.0
 """Time-to-collision values above this (and inf: nothing ahead) count as this, so means exist."""
+
+SUPPORT = {"cost_rate": (0.0, 1.0), "min_ttc_s": (0.0, TTC_CAP_S)}
+"""The values a per-episode metric can take; its t interval is cut to them."""
 
 DEFAULT_POLICY_PATH = Path(__file__).resolve().parent / "checkpoints" / "ppo_default.zip"
 """The shipped default policy."""
@@ -267,6 +272,8 @@ def summarize(episodes: Sequence[EpisodeStats], confidence: float = 0.95) -> dic
     }
     for name, values in per_episode.items():
         mean, lo, hi = mean_interval(values, confidence)
+        floor, ceiling = SUPPORT.get(name, (-math.inf, math.inf))
+        lo, hi = max(lo, floor), min(hi, ceiling)  # NaN (one episode) stays NaN
         out[name] = Estimate(mean, _finite_or_none(lo), _finite_or_none(hi), "t")
     return out
 

@@ -12,7 +12,15 @@ import pytest
 from agents import evaluate as evaluate_module
 from agents.cli import main
 from agents.compare import compare
-from agents.evaluate import EvalConfig, evaluate, load_policy, mean_interval, wilson_interval
+from agents.evaluate import (
+    EpisodeStats,
+    EvalConfig,
+    evaluate,
+    load_policy,
+    mean_interval,
+    summarize,
+    wilson_interval,
+)
 from agents.train import TrainConfig, latest_checkpoint, train
 
 # Oracle perception, few cars and tiny sensors: the training loop is the point, not the detector.
@@ -175,6 +183,23 @@ def test_t_interval_known_quantiles(df: int, quantile: float) -> None:
     half = quantile * values.std(ddof=1) / np.sqrt(df + 1)
     assert mean == pytest.approx(1.0 / (df + 1))
     assert (low, high) == pytest.approx((mean - half, mean + half), rel=1e-4)
+
+
+def test_t_intervals_stay_inside_the_metric_support() -> None:
+    # One costly step in one of 50 episodes: the plain t interval dips below 0.
+    episodes = [
+        EpisodeStats(i, 40, False, 0.025 if i == 0 else 0.0, 20.0, 1.0, 60.0, 800.0)
+        for i in range(50)
+    ]
+    _, plain_low, _ = mean_interval([e.cost_rate for e in episodes])
+    assert plain_low < 0.0
+    summary = summarize(episodes)
+    assert summary["cost_rate"].low == 0.0
+    assert summary["cost_rate"].high == pytest.approx(mean_interval([0.025] + [0.0] * 49)[2])
+    # Every episode at the TTC cap: zero spread, the bounds are the cap itself.
+    assert (summary["min_ttc_s"].low, summary["min_ttc_s"].high) == (60.0, 60.0)
+    one = summarize(episodes[:1])
+    assert one["cost_rate"].low is None and one["cost_rate"].high is None
 
 
 @pytest.mark.parametrize(
