@@ -13,6 +13,7 @@ exact test, which is much sharper than comparing two independent intervals.
 
 from __future__ import annotations
 
+import collections
 import itertools
 import json
 import math
@@ -71,7 +72,7 @@ def unique_labels(labels: list[str], paths: list[Path]) -> list[str]:
     Runs of one command with different training seeds share a label
     (``dqn (mcff)``); the file names tell them apart in the table and plot.
     """
-    counts = {label: labels.count(label) for label in labels}
+    counts = collections.Counter(labels)
     return [
         f"{label} [{path.stem}]" if counts[label] > 1 else label
         for label, path in zip(labels, paths, strict=True)

@@ -273,7 +273,7 @@ def summarize(episodes: Sequence[EpisodeStats], confidence: float = 0.95) -> dic
     for name, values in per_episode.items():
         mean, lo, hi = mean_interval(values, confidence)
         floor, ceiling = SUPPORT.get(name, (-math.inf, math.inf))
-        lo, hi = max(lo, floor), min(hi, ceiling)  # NaN (one episode) stays NaN
+        lo, hi = (float(np.clip(b, floor, ceiling)) for b in (lo, hi))  # NaN stays NaN
         out[name] = Estimate(mean, _finite_or_none(lo), _finite_or_none(hi), "t")
     return out
 

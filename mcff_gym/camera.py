@@ -162,7 +162,7 @@ def rgb_with_sky(rgba: np.ndarray, sky: np.ndarray, sky_rgb: np.ndarray) -> np.n
     """(H, W, 4) uint8 RGBA -> a fresh (H, W, 3) uint8 RGB with ``sky_rgb`` where ``sky`` (H, W).
 
     Works on whole pixels as uint32 words: a masked assignment into the
-    3-channel copy was ~2 ms a frame, about a tenth of the render itself.
+    3-channel copy took ~2 ms a frame (416 x 128, measured under load), this ~0.4 ms.
     """
     words = np.ascontiguousarray(rgba, dtype=np.uint8).view(np.uint32)[..., 0]
     sky_word = np.array([*sky_rgb, 255], dtype=np.uint8).view(np.uint32)[0]

@@ -191,11 +191,11 @@ def test_t_intervals_stay_inside_the_metric_support() -> None:
         EpisodeStats(i, 40, False, 0.025 if i == 0 else 0.0, 20.0, 1.0, 60.0, 800.0)
         for i in range(50)
     ]
-    _, plain_low, _ = mean_interval([e.cost_rate for e in episodes])
+    _, plain_low, plain_high = mean_interval([e.cost_rate for e in episodes])
     assert plain_low < 0.0
     summary = summarize(episodes)
     assert summary["cost_rate"].low == 0.0
-    assert summary["cost_rate"].high == pytest.approx(mean_interval([0.025] + [0.0] * 49)[2])
+    assert summary["cost_rate"].high == pytest.approx(plain_high)
     # Every episode at the TTC cap: zero spread, the bounds are the cap itself.
     assert (summary["min_ttc_s"].low, summary["min_ttc_s"].high) == (60.0, 60.0)
     one = summarize(episodes[:1])
