@@ -169,6 +169,11 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         self.action_space: spaces.Space = self.traffic.action_space
         self.observation_space = observation_space(cfg)  # type: ignore[assignment]
         self._ego_from_camera = ego_from_camera(cfg.rig)
+        # The oracle reads only the labels: unless someone asks for the pixels, its
+        # frames are labelled from geometry (SensorSuite.capture(with_sensors=False)).
+        self._render_sensors = (
+            cfg.perception != "oracle" or cfg.include_raw_sensors or render_mode is not None
+        )
         self._degradation: Degradation | None = None
         self._state: TrafficState | None = None
         self._start_x = 0.0
@@ -245,7 +250,11 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         assert self._degradation is not None
         cfg = self.config
         capture = sensors.capture(
-            f"{self._steps:06d}", state, self._degradation, seed=self._episode_seed
+            f"{self._steps:06d}",
+            state,
+            self._degradation,
+            seed=self._episode_seed,
+            with_sensors=self._render_sensors,
         )
         timings.update(capture.timings_ms)
         percept = self.perception.perceive(capture.frame, capture.truth.corners)

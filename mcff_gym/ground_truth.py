@@ -36,6 +36,9 @@ Per object:
 - difficulty: KITTI's easy / moderate / hard with the pixel heights 40 and
   25 scaled by ``H / 375`` (0, 1, 2; -1 when none applies).
 
+Without a render (``geometric_view``, the oracle's pixel-free path) the id
+mask is painted from the same exact silhouettes, far to near.
+
 A vehicle yields a label when at least ``min_visible_px`` pixels of the id
 mask show it (default ``MIN_VISIBLE_PX = 4``: fewer pixels cannot give a 2D
 box with any extent, and such objects fall below every difficulty's height
@@ -45,6 +48,7 @@ label, and a scene without other vehicles gives empty arrays.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -101,7 +105,7 @@ class GroundTruth:
     ``labels`` KITTI label fields (type ``Car``); ``corners`` (N, 8, 3) box
     corners in the rectified camera frame (metres, KITTI devkit order);
     ``vehicle_ids`` (N,) ``TrafficState.ids``; ``lidar_hits`` (N,) LiDAR
-    returns on the vehicle; ``difficulty`` (N,) 0 easy, 1 moderate, 2 hard,
+    returns on the vehicle (-1: no LiDAR was cast); ``difficulty`` (N,) 0 easy, 1 moderate, 2 hard,
     -1 none; ``visible_fraction`` (N,) in [0, 1].
     """
 
@@ -261,20 +265,30 @@ def _row_intervals(
     )
     faces = np.flatnonzero(np.abs(area2) > 1e-9)
     polygons, edge, orient = polygons[faces], edge[faces], np.sign(area2[faces])
-    v = np.asarray(rows, dtype=np.float64)[None, :, None]  # (1, R, 1)
-    a = -(orient[:, None] * edge[..., 1])[:, None, :]  # (F, 1, K)
-    b = orient[:, None, None] * (
-        edge[:, None, :, 0] * (v - polygons[:, None, :, 1])
-        + edge[:, None, :, 1] * polygons[:, None, :, 0]
-    )  # (F, R, K)
+    rows = np.asarray(rows)
+    if len(rows) == 0 or len(faces) == 0:
+        empty = np.zeros(0)
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), empty, empty
+    # Only the rows a polygon's v-extent reaches (widened by a margin, so that a
+    # centre on its top or bottom edge is still tested) can hold covered centres.
+    lo = np.clip(np.ceil(polygons[..., 1].min(axis=1) - 1e-6) - rows[0], 0, len(rows))
+    hi = np.clip(np.floor(polygons[..., 1].max(axis=1) + 1e-6) - rows[0], -1, len(rows) - 1)
+    counts = np.maximum(hi - lo + 1, 0).astype(np.int64)
+    pair_face = np.repeat(np.arange(len(faces)), counts)  # (M,) face of each (face, row) pair
+    starts = np.cumsum(counts) - counts
+    pair_row = (lo[pair_face] + np.arange(len(pair_face)) - starts[pair_face]).astype(np.int64)
+    v = rows[pair_row].astype(np.float64)[:, None]  # (M, 1)
+    p, e, o = polygons[pair_face], edge[pair_face], orient[pair_face, None]
+    a = -o * e[..., 1]  # (M, K)
+    b = o * (e[..., 0] * (v - p[..., 1]) + e[..., 1] * p[..., 0])
     with np.errstate(divide="ignore", invalid="ignore"):
         bound = (-1e-9 - b) / a
-    first = np.ceil(np.where(a > 0, bound, -np.inf).max(axis=2))  # (F, R)
-    last = np.floor(np.where(a < 0, bound, np.inf).min(axis=2))
+    first = np.ceil(np.where(a > 0, bound, -np.inf).max(axis=1))  # (M,)
+    last = np.floor(np.where(a < 0, bound, np.inf).min(axis=1))
     # A horizontal edge (a = 0) keeps the whole row or none of it.
-    blocked = np.any((a == 0) & (b < -1e-9), axis=2)
-    face, row = np.nonzero(~blocked & (first <= last))
-    return faces[face], row, first[face, row], last[face, row]
+    blocked = np.any((a == 0) & (b < -1e-9), axis=1)
+    keep = ~blocked & (first <= last)
+    return faces[pair_face[keep]], pair_row[keep], first[keep], last[keep]
 
 
 def rasterise_polygons(polygons: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -357,6 +371,99 @@ def silhouette_window(
     return rows, cols, rasterise_polygons(projection_polygons, rows, cols)
 
 
+@dataclass(frozen=True)
+class GeometricView:
+    """What the camera would show of the vehicles, from their shapes alone (no render).
+
+    ``vehicle_id_mask`` (H, W) int64 ``TrafficState`` id per pixel, -1 none;
+    ``silhouettes`` maps a state row to its full, unoccluded silhouette
+    inside the image: ``(extent, pixels)``, the (4,) projected extent
+    ``u_min, v_min, u_max, v_max`` and the pixel count (only rows with pixels).
+    """
+
+    vehicle_id_mask: np.ndarray
+    silhouettes: dict[int, tuple[np.ndarray, int]]
+
+
+def geometric_view(
+    state: TrafficState,
+    camera_from_world: np.ndarray,
+    calib: Calibration,
+    image_hw: tuple[int, int],
+    near_m: float = NEAR_M,
+    far_m: float = math.inf,
+) -> GeometricView:
+    """The camera's vehicle-id buffer without a render (the oracle's pixel-free path).
+
+    Every non-ego vehicle's exact silhouette (the faces of its part boxes,
+    clipped at ``near_m``, projected with ``P2`` and rasterised at the pixel
+    centres, as ``ground_truth`` does for the visible fraction) is painted far
+    to near, ordered by the depth of its footprint centre in the rectified
+    camera frame. The painter's order is exact for cars that do not overlap
+    in depth along a line of sight, which holds for vehicles on a road seen
+    by a level camera. A vehicle wholly beyond ``far_m`` (the renderer's far
+    plane, metres of depth) is not drawn; one straddling it is drawn whole,
+    where the renderer cuts it at the plane. ``camera_from_world`` (4, 4) and
+    ``calib`` as in ``ground_truth``; ``tests/mcff_gym/test_ground_truth.py``
+    compares the result with pybullet's id buffer.
+    """
+    height, width = image_hw
+    mask = np.full((height, width), -1, dtype=np.int64)
+    ids = np.asarray(state.ids, dtype=np.int64)
+    if len(ids) <= 1:
+        return GeometricView(mask, {})
+    rect_from_world = _rect_from_world(np.asarray(camera_from_world, dtype=np.float64), calib)
+    poses = rect_from_world @ world_from_vehicle(state.position_m, state.heading_rad)  # (N, 4, 4)
+    parts = np.asarray(car_parts(state.length_m, state.width_m, state.height_m))  # (N, P, 2, 3)
+    local = parts[:, :, None, 0, :] + parts[:, :, None, 1, :] * _BOX_SIGNS  # (N, P, 8, 3)
+    corners = np.einsum("nij,npkj->npki", poses[:, :3, :3], local) + poses[:, None, None, :3, 3]
+    depth = corners[..., 2].reshape(len(ids), -1)  # (N, P * 8)
+    rows = np.flatnonzero((depth.max(axis=1) > near_m) & (depth.min(axis=1) < far_m))
+    rows = rows[rows > 0]
+    if len(rows) == 0:
+        return GeometricView(mask, {})
+    faces = corners[rows][:, :, _BOX_FACES].reshape(len(rows), -1, 4, 3)  # (V, F, 4, 3)
+    n_faces = faces.shape[1]
+    hom = faces.reshape(-1, 4, 3) @ calib.P2[:, :3].T + calib.P2[:, 3]
+    polygons, in_front = project_polygons(*clip_polygons_near(hom, near_m))  # (V F, K, 2)
+    owner = np.repeat(np.arange(len(rows)), n_faces)  # (V F,) index into rows
+    polygons, owner = polygons[in_front], owner[in_front]
+    face, row, first, last = _row_intervals(polygons, np.arange(height))
+    first, last = np.maximum(first, 0), np.minimum(last, width - 1)
+    keep = first <= last
+    face, row = face[keep], row[keep]
+    first, last = first[keep].astype(np.int64), last[keep].astype(np.int64)
+    span_owner = owner[face]
+    flat = polygons.reshape(-1, 2)
+    flat_owner = np.repeat(owner, polygons.shape[1])
+    silhouettes: dict[int, tuple[np.ndarray, int]] = {}
+    order = np.argsort(-poses[rows, 2, 3], kind="stable")  # far first
+    for v in order:
+        spans = np.flatnonzero(span_owner == v)
+        if len(spans) == 0:
+            continue
+        r, f, la = row[spans], first[spans], last[spans]
+        r0, c0 = int(r.min()), int(f.min())
+        diff = np.zeros((int(r.max()) - r0 + 1, int(la.max()) - c0 + 2), dtype=np.int32)
+        np.add.at(diff, (r - r0, f - c0), 1)
+        np.add.at(diff, (r - r0, la - c0 + 1), -1)
+        silhouette = np.cumsum(diff[:, :-1], axis=1) > 0
+        mask[r0 : r0 + silhouette.shape[0], c0 : c0 + silhouette.shape[1]][silhouette] = ids[
+            rows[v]
+        ]
+        vertices = flat[flat_owner == v]
+        extent = np.concatenate([vertices.min(axis=0), vertices.max(axis=0)])
+        silhouettes[int(rows[v])] = (extent, int(silhouette.sum()))
+    return GeometricView(mask, silhouettes)
+
+
+def _rect_from_world(camera_from_world: np.ndarray, calib: Calibration) -> np.ndarray:
+    """(4, 4) world -> rectified camera frame (``R0_rect`` after the camera's pose inverse)."""
+    rect = np.eye(4)
+    rect[:3, :3] = calib.R0_rect
+    return rect @ camera_from_world
+
+
 def _count_of(values: np.ndarray, counts: np.ndarray, key: int) -> int:
     """Count of ``key`` in the output of ``np.unique(..., return_counts=True)``."""
     at = int(np.searchsorted(values, key))
@@ -371,9 +478,10 @@ def ground_truth(
     camera_from_world: np.ndarray,
     calib: Calibration,
     vehicle_id_mask: np.ndarray,
-    lidar_vehicle_id: np.ndarray,
+    lidar_vehicle_id: np.ndarray | None,
     min_visible_px: int = MIN_VISIBLE_PX,
     near_m: float = NEAR_M,
+    silhouettes: dict[int, tuple[np.ndarray, int]] | None = None,
 ) -> GroundTruth:
     """KITTI labels of every non-ego vehicle the camera shows.
 
@@ -382,7 +490,10 @@ def ground_truth(
     forward; ``R0_rect`` of ``calib`` is applied on top); ``calib`` the
     frame's calibration (its ``P2`` projects); ``vehicle_id_mask`` (H, W)
     ``TrafficState`` ids per pixel, -1 for none; ``lidar_vehicle_id`` (M,)
-    the id of every LiDAR hit, -1 for ground. Rows come in ``state`` order.
+    the id of every LiDAR hit, -1 for ground, or None when no LiDAR was cast
+    (``lidar_hits`` are then -1). Rows come in ``state`` order.
+    ``silhouettes``: the full silhouettes already rasterised by
+    ``geometric_view`` (same ``near_m``), reused instead of recomputed.
     """
     if min_visible_px < 1:
         raise ValueError(f"min_visible_px must be >= 1, got {min_visible_px}")
@@ -401,11 +512,11 @@ def ground_truth(
 
     # Candidates: other vehicles with enough pixels in the mask.
     shown, shown_px = np.unique(mask[mask >= 0], return_counts=True)
-    lidar_ids = np.asarray(lidar_vehicle_id).reshape(-1)
-    hit_ids, hit_counts = np.unique(lidar_ids[lidar_ids >= 0], return_counts=True)
-    rect_from_world = np.eye(4)
-    rect_from_world[:3, :3] = calib.R0_rect
-    rect_from_world = rect_from_world @ camera_from_world
+    hit_ids = hit_counts = np.zeros(0, dtype=np.int64)
+    if lidar_vehicle_id is not None:
+        lidar_ids = np.asarray(lidar_vehicle_id).reshape(-1)
+        hit_ids, hit_counts = np.unique(lidar_ids[lidar_ids >= 0], return_counts=True)
+    rect_from_world = _rect_from_world(camera_from_world, calib)
     poses = world_from_vehicle(state.position_m, state.heading_rad)
     all_parts = np.asarray(car_parts(state.length_m, state.width_m, state.height_m))
 
@@ -423,11 +534,14 @@ def ground_truth(
         parts = all_parts[row]
         rect_from_vehicle = rect_from_world @ poses[row]
         corners = part_corners(parts) @ rect_from_vehicle[:3, :3].T + rect_from_vehicle[:3, 3]
-        projection = project_vehicle(corners, calib.P2, near_m)
-        if projection is None:
-            continue
-        _, _, silhouette = silhouette_window(projection.polygons, projection.extent, image_hw)
-        full_px = int(silhouette.sum())
+        if silhouettes is not None and row in silhouettes:
+            extent, full_px = silhouettes[row]
+        else:
+            projection = project_vehicle(corners, calib.P2, near_m)
+            if projection is None:
+                continue
+            _, _, silhouette = silhouette_window(projection.polygons, projection.extent, image_hw)
+            extent, full_px = projection.extent, int(silhouette.sum())
         r, c = np.nonzero(mask == vid)
         bottom, size = tight_box(parts)
         location = rect_from_vehicle[:3, :3] @ bottom + rect_from_vehicle[:3, 3]
@@ -436,11 +550,11 @@ def ground_truth(
         vids.append(vid)
         bboxes.append((float(c.min()), float(r.min()), float(c.max()), float(r.max())))
         boxes_list.append(np.array([size[2], size[1], size[0], *location, ry]))
-        extents.append(projection.extent)
+        extents.append(extent)
         # Rasterisation at the render's pixel centres can differ from the
         # renderer's by an edge pixel: the fraction is capped at 1.
         visible_list.append(min(1.0, n_px / full_px) if full_px > 0 else 1.0)
-        hits.append(_count_of(hit_ids, hit_counts, vid))
+        hits.append(-1 if lidar_vehicle_id is None else _count_of(hit_ids, hit_counts, vid))
     if not vids:
         return GroundTruth.empty()
 

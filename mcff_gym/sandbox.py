@@ -274,6 +274,7 @@ def _captured(
 ) -> CapturedFrame:
     """Sync, render, label (before degradation), degrade: one frame of episode ``episode``."""
     capture = sensors.capture(frame_id, state, degradation, seed=config.seed)
+    assert capture.camera is not None and capture.scan is not None  # captured with sensors
     return CapturedFrame(
         frame=capture.frame,
         truth=capture.truth,

@@ -12,12 +12,14 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from detector.frames import KITTI_IMAGE_HEIGHT_PX, Calibration, Frame, FrameMeta
 from mcff_gym.camera import Camera, CameraConfig, CameraImage
 from mcff_gym.degradation import Degradation, DegradedSensors
-from mcff_gym.ground_truth import GroundTruth, ground_truth
+from mcff_gym.ground_truth import GroundTruth, geometric_view, ground_truth
 from mcff_gym.lidar import Lidar, LidarConfig, LidarScan
-from mcff_gym.rig import RigConfig, calibration, rigid_inverse
+from mcff_gym.rig import RigConfig, calibration, rigid_inverse, world_from_camera
 from mcff_gym.scene import Scene, SceneConfig
 from mcff_gym.traffic import TrafficState
 
@@ -33,14 +35,16 @@ class Capture:
     ``truth`` the full ground truth (before degradation); ``camera`` and
     ``scan`` the raw sensor outputs (with their id buffers); ``sensors`` the
     degraded outputs (with the per-point ids); ``timings_ms`` wall-clock
-    milliseconds per ``CAPTURE_STAGES`` stage.
+    milliseconds per ``CAPTURE_STAGES`` stage. A capture without sensors
+    (``SensorSuite.capture(..., with_sensors=False)``) has ``camera``, ``scan``
+    and ``sensors`` None and a frame with a (0, 0, 3) image and no points.
     """
 
     frame: Frame
     truth: GroundTruth
-    camera: CameraImage
-    scan: LidarScan
-    sensors: DegradedSensors
+    camera: CameraImage | None
+    scan: LidarScan | None
+    sensors: DegradedSensors | None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -89,12 +93,23 @@ class SensorSuite:
         return self.scene.closed
 
     def capture(
-        self, frame_id: str, state: TrafficState, degradation: Degradation, seed: int = 0
+        self,
+        frame_id: str,
+        state: TrafficState,
+        degradation: Degradation,
+        seed: int = 0,
+        with_sensors: bool = True,
     ) -> Capture:
         """Sync, render, scan, label (before degradation), degrade: one frame of ``state``.
 
         ``seed`` is recorded in the frame's meta (the run's or episode's seed).
+        ``with_sensors=False`` labels the frame from geometry alone
+        (``ground_truth.geometric_view``): no pybullet call, no
+        pixels, no points, LiDAR hits -1; for consumers of the labels only
+        (the oracle perception when nothing asks for the pixels).
         """
+        if not with_sensors:
+            return self._capture_labels(frame_id, state, degradation, seed)
         clock = time.perf_counter
         t0 = clock()
         self.scene.sync(state)
@@ -131,6 +146,45 @@ class SensorSuite:
         timings = {name: 1e3 * (stamps[k + 1] - stamps[k]) for k, name in enumerate(CAPTURE_STAGES)}
         return Capture(
             frame=frame, truth=truth, camera=image, scan=scan, sensors=sensors, timings_ms=timings
+        )
+
+    def _capture_labels(
+        self, frame_id: str, state: TrafficState, degradation: Degradation, seed: int
+    ) -> Capture:
+        t0 = time.perf_counter()
+        camera_from_world = rigid_inverse(world_from_camera(state.ego_pose, self.rig))
+        image_hw = (self.camera_config.height_px, self.camera_config.width_px)
+        view = geometric_view(
+            state, camera_from_world, self.calib, image_hw, far_m=self.camera_config.far_m
+        )
+        truth = ground_truth(
+            state,
+            camera_from_world,
+            self.calib,
+            view.vehicle_id_mask,
+            None,
+            silhouettes=view.silhouettes,
+        )
+        t1 = time.perf_counter()
+        meta = FrameMeta(
+            weather=degradation.preset,
+            severity=float(degradation.config.severity_at(state.time_s)),
+            seed=seed,
+            image_scale=self.image_scale,
+            lidar_hits=tuple(int(h) for h in truth.lidar_hits),
+        )
+        frame = Frame(
+            frame_id=frame_id,
+            image=np.zeros((0, 0, 3), dtype=np.uint8),
+            points=np.zeros((0, 4), dtype=np.float32),
+            calib=self.calib,
+            labels=truth.labels,
+            meta=meta,
+        )
+        timings = dict.fromkeys(CAPTURE_STAGES, 0.0)
+        timings["ground_truth"] = 1e3 * (t1 - t0)
+        return Capture(
+            frame=frame, truth=truth, camera=None, scan=None, sensors=None, timings_ms=timings
         )
 
     def close(self) -> None:

@@ -193,6 +193,37 @@ def test_raw_sensors_are_included_on_request() -> None:
         env.close()
 
 
+def test_oracle_labels_from_geometry_unless_pixels_are_asked_for() -> None:
+    # Default camera: the renderer's far plane and image size as shipped.
+    rng = np.random.default_rng(3)
+    actions = [int(a) for a in rng.integers(0, 5, size=40)]
+    pixel_free = MCFFDriveEnv(perception="oracle")
+    rendered = MCFFDriveEnv(perception="oracle", render_mode="rgb_array")
+    try:
+        same = steps = 0
+        for seed in (0, 1):
+            pixel_free.reset(seed=seed)
+            rendered.reset(seed=seed)
+            assert pixel_free.last_capture.camera is None
+            assert pixel_free.last_capture.frame.image.shape == (0, 0, 3)
+            assert rendered.last_capture.camera is not None
+            for action in actions:
+                a, _, done_a, trunc_a, info_a = pixel_free.step(action)
+                b, _, done_b, trunc_b, info_b = rendered.step(action)
+                assert (done_a, trunc_a) == (done_b, trunc_b)  # same traffic either way
+                assert info_a["timings_ms"]["camera"] == 0.0
+                steps += 1
+                same += all(np.array_equal(a[k], b[k]) for k in a)
+                if done_a or trunc_a:
+                    break
+        # The geometric id mask and pybullet's agree to the pixel but for cars
+        # straddling the far plane: nearly every observation is identical.
+        assert same >= 0.9 * steps, (same, steps)
+    finally:
+        pixel_free.close()
+        rendered.close()
+
+
 def test_missing_default_checkpoint_fails_at_construction_without_leaks(
     tmp_path, monkeypatch
 ) -> None:

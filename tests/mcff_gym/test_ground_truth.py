@@ -13,6 +13,7 @@ from mcff_gym.ground_truth import (
     MIN_VISIBLE_PX,
     clip_polygons_near,
     difficulty_level,
+    geometric_view,
     ground_truth,
     occlusion_level,
     part_corners,
@@ -363,3 +364,46 @@ def test_bad_arguments_raise_value_errors():
         ground_truth(state, CAMERA_FROM_WORLD, CALIB, np.full(H, -1), np.zeros(0))
     with pytest.raises(ValueError, match="camera_from_world"):
         ground_truth(state, np.eye(3), CALIB, np.full((H, W), -1), np.zeros(0))
+
+
+# --- the pixel-free view -------------------------------------------------------------
+
+
+def test_geometric_view_paints_the_nearer_car_over_the_farther():
+    # Row 1 far, row 2 near in the same lane; rows are listed near-first so that the
+    # depth sort, not the row order, must put the near car on top.
+    state = make_state([(12.0, 0.0), (30.0, 0.0), (45.0, 3.5)], [0.0, 0.0, 0.0])
+    view = geometric_view(state, CAMERA_FROM_WORLD, CALIB, (H, W))
+    np.testing.assert_array_equal(view.vehicle_id_mask, full_mask(state, [3, 2, 1]))
+    assert (view.vehicle_id_mask == 11).any() and (view.vehicle_id_mask == 12).any()
+    for row in (1, 2, 3):
+        extent, pixels = view.silhouettes[row]
+        alone = full_mask(state, [row])
+        assert pixels == np.sum(alone == state.ids[row])
+        r, c = np.nonzero(alone == state.ids[row])
+        assert extent[0] <= c.min() and extent[2] >= c.max()
+        assert extent[1] <= r.min() and extent[3] >= r.max()
+
+
+def test_geometric_view_labels_equal_the_labels_of_the_painted_mask():
+    state = make_state([(12.0, 0.5), (30.0, 0.0), (8.0, -5.0)], [0.0, 0.1, 0.0])
+    view = geometric_view(state, CAMERA_FROM_WORLD, CALIB, (H, W))
+    reused = ground_truth(
+        state, CAMERA_FROM_WORLD, CALIB, view.vehicle_id_mask, None, silhouettes=view.silhouettes
+    )
+    fresh = ground_truth(state, CAMERA_FROM_WORLD, CALIB, view.vehicle_id_mask, None)
+    np.testing.assert_array_equal(reused.vehicle_ids, fresh.vehicle_ids)
+    np.testing.assert_allclose(reused.labels.truncated, fresh.labels.truncated)
+    np.testing.assert_allclose(reused.visible_fraction, fresh.visible_fraction)
+    np.testing.assert_array_equal(reused.labels.bbox, fresh.labels.bbox)
+    assert reused.lidar_hits.tolist() == [-1] * len(reused)
+
+
+def test_geometric_view_skips_cars_behind_or_beyond_the_far_plane():
+    state = make_state([(-20.0, 0.0), (60.0, 0.0)], [0.0, 0.0])
+    view = geometric_view(state, CAMERA_FROM_WORLD, CALIB, (H, W), far_m=50.0)
+    assert (view.vehicle_id_mask == -1).all() and view.silhouettes == {}
+    near_enough = geometric_view(state, CAMERA_FROM_WORLD, CALIB, (H, W), far_m=70.0)
+    assert set(np.unique(near_enough.vehicle_id_mask)) == {-1, 12}
+    empty = geometric_view(make_state([], []), CAMERA_FROM_WORLD, CALIB, (H, W))
+    assert (empty.vehicle_id_mask == -1).all()
