@@ -68,6 +68,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--eval-episodes", type=positive_int, default=5)
     train.add_argument("--checkpoint-freq", type=positive_int, default=10_000, help="env steps")
     train.add_argument("--n-steps", type=positive_int, default=256, help="PPO rollout per env")
+    train.add_argument(
+        "--gamma",
+        type=float,
+        default=None,
+        help="discount per decision, in (0, 1] (default: TrainConfig's, 0.9)",
+    )
     train.add_argument("--env-arg", type=_env_arg, action="append", help=env_arg_help)
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     train.set_defaults(handler=run_train)
@@ -132,6 +138,7 @@ def run_train(args: argparse.Namespace) -> int:
             eval_episodes=args.eval_episodes,
             checkpoint_freq=args.checkpoint_freq,
             n_steps=args.n_steps,
+            **({} if args.gamma is None else {"gamma": args.gamma}),
             progress_bar=not args.no_progress,
             env_kwargs=_env_kwargs(args.env_arg),
         )

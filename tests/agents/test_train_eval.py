@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from stable_baselines3 import PPO
 
 from agents import evaluate as evaluate_module
 from agents.cli import main
@@ -225,3 +226,17 @@ def test_dqn_gets_the_short_run_recipe(tmp_path: Path) -> None:
         assert model.train_freq.frequency == 1
     finally:
         env.close()
+
+
+def test_train_cli_passes_gamma_and_rejects_a_bad_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    argv = ["agent", "train", "--perception", "oracle", "--timesteps", "16", "--out", str(out)]
+    tiny = ["--n-envs", "1", "--dummy-vec-env", "--n-steps", "16", "--no-progress", *ENV_ARGS]
+    assert main([*argv, *tiny, "--gamma", "1.5"]) == 2
+    assert "gamma" in capsys.readouterr().err and not out.exists()
+    assert main([*argv, *tiny, "--gamma", "0.99", "--eval-freq", "16"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["gamma"] == 0.99
+    assert PPO.load(out / "final_model.zip").gamma == 0.99
