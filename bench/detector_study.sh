@@ -7,13 +7,15 @@
 # 'shipped' evaluates the packaged default checkpoint without training it.
 # SEED (default 0) is the training seed, on the same data; for SEED != 0 the
 # files are named <run>_s<SEED>, so runs of several seeds sit side by side.
+# EPOCHS and PROPOSAL_EPOCHS (default 8 each) set the schedule; any other
+# schedule adds _e<EPOCHS>p<PROPOSAL_EPOCHS> to the names.
 set -euo pipefail
 ROOT=${1:-/work}; shift || true
 RUNS=${*:-shipped fusion lidar camera fixednmi}
 DATA=$ROOT/data; OUT=$ROOT/runs; EVAL=$ROOT/eval; PRED=$ROOT/pred
 mkdir -p "$OUT" "$EVAL" "$PRED"
 export OMP_NUM_THREADS=1
-SEED=${SEED:-0}
+SEED=${SEED:-0}; EPOCHS=${EPOCHS:-8}; PROPOSAL_EPOCHS=${PROPOSAL_EPOCHS:-8}
 
 gen() {  # folder frames seed weather [splits]
   [ -f "$DATA/$1/ImageSets/test.txt" ] && return 0
@@ -46,10 +48,11 @@ for run in $RUNS; do
     fixednmi) extra=(--fixed-nmi 0.5) ;;
     *) echo "unknown run $run" >&2; exit 2 ;;
   esac
+  [ "$EPOCHS/$PROPOSAL_EPOCHS" = 8/8 ] || run=${run}_e${EPOCHS}p$PROPOSAL_EPOCHS
   [ "$SEED" = 0 ] || run=${run}_s$SEED
   ckpt=$OUT/mcff_$run.pt
   [ -f "$OUT/mcff_${run}_train.json" ] || mcff detector train --data "$DATA/train_mix" --out "$ckpt" \
-    --epochs 8 --proposal-epochs 8 --seed "$SEED" "${extra[@]}" --no-progress --json "$OUT/mcff_${run}_train.json"
+    --epochs "$EPOCHS" --proposal-epochs "$PROPOSAL_EPOCHS" --seed "$SEED" "${extra[@]}" --no-progress --json "$OUT/mcff_${run}_train.json"
   # NMI_EDGES sets the mondrian calibrator's interior bin edges (default
   # 0.25,0.5,0.75); the shipped checkpoint used NMI_EDGES=0.7132,0.7173.
   mcff detector calibrate --data "$DATA/train_mix" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
