@@ -58,6 +58,9 @@ class DriveConfig:
     """Lane the ego starts in (0 = leftmost), or None for a random one."""
     action_type: str = "discrete"
     """``"discrete"`` (highway-env's DiscreteMetaAction) or ``"continuous"`` (ContinuousAction)."""
+    target_speeds_mps: tuple[float, ...] = (20.0, 25.0, 30.0)
+    """Speeds FASTER / SLOWER step between (discrete actions; m/s, strictly increasing, in
+    [0, 40]). highway-env's default floor of 20 m/s cannot slow down for slower traffic."""
     # --- weather ---
     weather: str = "clear"
     """A ``mcff_gym.degradation.PRESET_NAMES`` preset, or ``"mix"`` (one drawn per episode)."""
@@ -191,6 +194,14 @@ class DriveConfig:
                 "DriveConfig.detector_checkpoint must be a non-empty path or 'default', "
                 f"got {self.detector_checkpoint!r}"
             )
+        try:
+            speeds = tuple(float(v) for v in self.target_speeds_mps)
+        except (TypeError, ValueError):
+            raise ValueError(
+                "DriveConfig.target_speeds_mps must be a sequence of speeds (m/s), "
+                f"got {self.target_speeds_mps!r}"
+            ) from None
+        object.__setattr__(self, "target_speeds_mps", speeds)
         # Fails here, naming the traffic's field, rather than at the first reset.
         self.traffic  # noqa: B018
 
@@ -216,6 +227,7 @@ class DriveConfig:
             simulation_frequency_hz=self.simulation_frequency_hz,
             policy_frequency_hz=self.policy_frequency_hz,
             action_type=self.action_type,
+            target_speeds_mps=self.target_speeds_mps,
             initial_lane_id=self.initial_lane_id,
         )
 

@@ -31,6 +31,8 @@ checks they agree). Written out so that the scene and the sensors, which need on
 this module's types, do not import highway-env (over a second)."""
 
 _ACTION_TYPES = {"discrete": "DiscreteMetaAction", "continuous": "ContinuousAction"}
+MAX_TARGET_SPEED_MPS = 40.0
+"""Upper bound of ``TrafficConfig.target_speeds_mps``: ``mcff_gym.observation``'s speed scale."""
 
 CAR_COLORS_RGB = np.array(
     [
@@ -86,6 +88,11 @@ class TrafficConfig:
     """Decisions (``step`` calls) per second, >= 1."""
     action_type: str = "discrete"
     """``"discrete"`` (highway-env's meta-actions) or ``"continuous"`` (acceleration, steering)."""
+    target_speeds_mps: tuple[float, ...] = (20.0, 25.0, 30.0)
+    """Speeds FASTER / SLOWER step between under discrete actions (m/s), strictly
+    increasing, in [0, 40]: highway-env's ``MDPVehicle.DEFAULT_TARGET_SPEEDS``, whose
+    floor of 20 m/s leaves the ego no way to slow down for slower traffic but a
+    lane change. 40 m/s is the observation's speed scale."""
     vehicle_length_m: tuple[float, float] = (3.5, 4.8)
     """Range of each vehicle's uniform length draw, (0, 5] m (highway-env spaces cars for 5 m)."""
     vehicle_width_m: tuple[float, float] = (1.55, 1.9)
@@ -126,6 +133,17 @@ class TrafficConfig:
                 f"TrafficConfig.action_type must be one of {sorted(_ACTION_TYPES)}, "
                 f"got {self.action_type!r}"
             )
+        speeds = tuple(float(v) for v in self.target_speeds_mps)
+        if not (
+            speeds
+            and all(math.isfinite(v) and 0.0 <= v <= MAX_TARGET_SPEED_MPS for v in speeds)
+            and all(a < b for a, b in zip(speeds, speeds[1:], strict=False))
+        ):
+            raise ValueError(
+                "TrafficConfig.target_speeds_mps must be strictly increasing speeds in "
+                f"[0, {MAX_TARGET_SPEED_MPS}] m/s, got {self.target_speeds_mps!r}"
+            )
+        object.__setattr__(self, "target_speeds_mps", speeds)
         for name, upper in (
             ("vehicle_length_m", 5.0),
             ("vehicle_width_m", 3.0),
@@ -253,7 +271,12 @@ class Traffic:
             # highway-env only computes its observation on reset here (step skips
             # it); Kinematics works with both ego classes.
             "observation": {"type": "Kinematics", "vehicles_count": 1},
-            "action": {"type": _ACTION_TYPES[cfg.action_type]},
+            "action": {"type": _ACTION_TYPES[cfg.action_type]}
+            | (
+                {"target_speeds": list(cfg.target_speeds_mps)}
+                if cfg.action_type == "discrete"
+                else {}
+            ),
             "lanes_count": cfg.lanes_count,
             "vehicles_count": cfg.vehicles_count,
             "vehicles_density": cfg.vehicles_density,

@@ -125,6 +125,10 @@ def test_bad_input_raises_clear_errors() -> None:
         gym.make("MCFFDriveOracle-v0", max_objects=0)
     with pytest.raises(ValueError, match="weather"):
         MCFFDriveEnv(perception="oracle", weather="snow")
+    for speeds in (25.0, [30.0, 20.0]):
+        with pytest.raises(ValueError, match="target_speeds_mps"):
+            gym.make("MCFFDriveOracle-v0", target_speeds_mps=speeds)
+    assert DriveConfig(target_speeds_mps=[10, 20, 30]).target_speeds_mps == (10.0, 20.0, 30.0)
     env = MCFFDriveEnv(perception="oracle", **SMALL)
     try:
         env.reset(seed=0)

@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 from highway_env.road.lane import StraightLane
 
-from mcff_gym.traffic import LANE_WIDTH_M, Traffic, TrafficConfig, TrafficState, lane_center_y_m
+from mcff_gym.observation import MAX_SPEED_MPS
+from mcff_gym.traffic import (
+    LANE_WIDTH_M,
+    MAX_TARGET_SPEED_MPS,
+    Traffic,
+    TrafficConfig,
+    TrafficState,
+    lane_center_y_m,
+)
 
 LANE_LEFT, IDLE, LANE_RIGHT = 0, 1, 2
 
@@ -33,6 +41,10 @@ def states_equal(a, b) -> bool:
         ("vehicle_width_m", (-1.0, 2.0)),
         ("vehicle_height_m", (1.0, 9.0)),
         ("initial_lane_id", 3),
+        ("target_speeds_mps", (20.0, 20.0, 30.0)),
+        ("target_speeds_mps", (-5.0, 30.0)),
+        ("target_speeds_mps", (20.0, 45.0)),
+        ("target_speeds_mps", ()),
     ],
 )
 def test_bad_config_names_the_field(field, value):
@@ -62,6 +74,18 @@ def test_ego_alone_at_constant_speed_covers_speed_times_dt():
         state = new
     assert state.heading_rad[0] == pytest.approx(0.0)
     assert state.position_m[0, 1] == pytest.approx(lane_center_y_m(state.lane_index[0]))
+
+
+def test_slower_reaches_the_lowest_target_speed():
+    SLOWER = 4
+    for speeds, floor in (((20.0, 25.0, 30.0), 20.0), ((10.0, 15.0, 20.0, 25.0, 30.0), 10.0)):
+        traffic = Traffic(TrafficConfig(vehicles_count=0, target_speeds_mps=speeds))
+        traffic.reset(np.random.default_rng(0))
+        for _ in range(8):
+            state = traffic.step(SLOWER)
+        # highway-env's speed controller closes in on the target exponentially.
+        assert state.speed_mps[0] == pytest.approx(floor, abs=0.5)
+    assert MAX_TARGET_SPEED_MPS == MAX_SPEED_MPS  # the observation's scale bounds the speeds
 
 
 def test_lane_change_to_the_left_moves_to_plus_y():
