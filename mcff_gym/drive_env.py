@@ -169,11 +169,10 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         self.action_space: spaces.Space = self.traffic.action_space
         self.observation_space = observation_space(cfg)  # type: ignore[assignment]
         self._ego_from_camera = ego_from_camera(cfg.rig)
-        # The oracle reads only the labels: unless someone asks for the pixels, its
-        # frames are labelled from geometry (SensorSuite.capture(with_sensors=False)).
-        self._render_sensors = (
-            cfg.perception != "oracle" or cfg.include_raw_sensors or render_mode is not None
-        )
+        # The oracle reads only the labels: unless its observation carries the raw
+        # sensors, its frames are labelled from geometry (SensorSuite.capture(
+        # with_sensors=False)) and render() draws the camera on demand.
+        self._render_sensors = cfg.perception != "oracle" or cfg.include_raw_sensors
         self._degradation: Degradation | None = None
         self._state: TrafficState | None = None
         self._start_x = 0.0
@@ -364,6 +363,15 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         from mcff_gym.rendering import render_scene
 
         capture = self.last_capture
+        if capture.camera is None:
+            # The pixel-free oracle: the camera of this very step, rendered now. The
+            # degradation draws noise for it, which no observation depends on.
+            _, sensors = self._require_open()
+            assert self._state is not None and self._degradation is not None
+            capture = sensors.capture(
+                capture.frame.frame_id, self._state, self._degradation, seed=self._episode_seed
+            )
+            self.last_capture = capture
         image = render_scene(
             capture.frame.image,
             capture.frame.calib,

@@ -201,8 +201,8 @@ def test_oracle_labels_from_geometry_unless_pixels_are_asked_for() -> None:
     # Default camera: the renderer's far plane and image size as shipped.
     rng = np.random.default_rng(3)
     actions = [int(a) for a in rng.integers(0, 5, size=40)]
-    pixel_free = MCFFDriveEnv(perception="oracle")
-    rendered = MCFFDriveEnv(perception="oracle", render_mode="rgb_array")
+    pixel_free = MCFFDriveEnv(perception="oracle", render_mode="rgb_array")
+    rendered = MCFFDriveEnv(perception="oracle", include_raw_sensors=True)
     try:
         same = steps = 0
         for seed in (0, 1):
@@ -220,6 +220,12 @@ def test_oracle_labels_from_geometry_unless_pixels_are_asked_for() -> None:
                 same += all(np.array_equal(a[k], b[k]) for k in a)
                 if done_a or trunc_a:
                     break
+            # render() draws this step's camera on demand, the same as the rendering env's.
+            frame = pixel_free.render()
+            assert frame is not None and frame.ndim == 3 and frame.dtype == np.uint8
+            np.testing.assert_array_equal(
+                pixel_free.last_capture.camera.rgb, rendered.last_capture.camera.rgb
+            )
         # The geometric id mask and pybullet's agree to the pixel but for cars
         # straddling the far plane: nearly every observation is identical.
         assert same >= 0.9 * steps, (same, steps)
