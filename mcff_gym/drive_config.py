@@ -58,9 +58,12 @@ class DriveConfig:
     """Lane the ego starts in (0 = leftmost), or None for a random one."""
     action_type: str = "discrete"
     """``"discrete"`` (highway-env's DiscreteMetaAction) or ``"continuous"`` (ContinuousAction)."""
-    target_speeds_mps: tuple[float, ...] = (20.0, 25.0, 30.0)
+    target_speeds_mps: tuple[float, ...] = (10.0, 15.0, 20.0, 25.0, 30.0)
     """Speeds FASTER / SLOWER step between (discrete actions; m/s, strictly increasing, in
-    [0, 40]). highway-env's default floor of 20 m/s cannot slow down for slower traffic."""
+    [0, 40]). Not highway-env's (20, 25, 30): from a floor of 20 m/s the ego cannot slow
+    down for slower traffic and can only change lanes, into cars its forward sensors
+    do not see; with (20, 25, 30) the cautious rule crashed in 5 of 20 clear oracle
+    episodes, with this default in 1 (docs/agents.md)."""
     # --- weather ---
     weather: str = "clear"
     """A ``mcff_gym.degradation.PRESET_NAMES`` preset, or ``"mix"`` (one drawn per episode)."""

@@ -16,8 +16,14 @@ CONFIG = RewardConfig()
 
 def test_constant_slower_scores_below_fast_driving_per_step() -> None:
     steps = 40
-    # SLOWER holds highway-env's lowest target speed, 20 m/s; even on the rightmost lane
-    # (the lane bonus) it earns less per step than 30 m/s on the leftmost lane.
+    # Always SLOWER ends at the lowest target speed (10 m/s by default, 20 m/s with
+    # highway-env's speeds); either way, even on the rightmost lane (the lane bonus), it
+    # earns less per step than 30 m/s on the leftmost lane.
+    for floor in (10.0, 20.0):
+        low = reward(
+            np.full(steps, floor), np.zeros(steps, bool), np.full(steps, 2), 3, True, CONFIG
+        )
+        assert low.sum() == pytest.approx(steps * 0.1)
     slow = reward(np.full(steps, 20.0), np.zeros(steps, bool), np.full(steps, 2), 3, True, CONFIG)
     fast = reward(np.full(steps, 30.0), np.zeros(steps, bool), np.zeros(steps), 3, True, CONFIG)
     assert np.all(slow < fast)
