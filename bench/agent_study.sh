@@ -19,7 +19,8 @@ PERCEPTIONS=${*:-mcff blind}
 ALGO=${ALGO:-dqn}; STEPS=${STEPS:-15000}; SEED=${SEED:-0}; WEATHER=${WEATHER:-mix}
 EPISODES=${EPISODES:-50}; EVAL_SEED=${EVAL_SEED:-0}; TAG=${TAG:-}
 env_args=()
-for kv in ${ENV_ARGS:-}; do env_args+=(--env-arg "$kv"); done
+read -r -a env_list <<< "${ENV_ARGS:-}"  # split on blanks, no glob: [20,25,30] is a pattern
+for kv in "${env_list[@]}"; do env_args+=(--env-arg "$kv"); done
 read -r -a train_args <<< "${TRAIN_ARGS:-}"
 RUNS=$ROOT/agent_runs; EVAL=$ROOT/agent_eval
 mkdir -p "$RUNS" "$EVAL"
