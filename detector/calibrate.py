@@ -141,6 +141,30 @@ def collect_calibration_set(
     )
 
 
+def nmi_quantile_edges(
+    detector: MCFFDetector, frames: Sequence[Frame] | Any, match_iou: float, bins: int
+) -> tuple[float, ...]:
+    """``bins - 1`` interior edges splitting the clipped NMI of the matched detections
+    of ``frames`` into ``bins`` equal-count bins.
+
+    For the Mondrian calibrator when NMI lies in a narrow band, where fixed edges
+    would put every object in one bin. Take ``frames`` apart from the calibration
+    split (e.g. the training split): edges drawn from the calibration objects
+    themselves would make the bins depend on the data the guarantee is about.
+    """
+    if not (isinstance(bins, int) and bins >= 2):
+        raise ValueError(f"bins must be an integer >= 2, got {bins!r}")
+    nmi = np.clip(collect_calibration_set(detector, frames, match_iou).nmi, 0.0, 1.0)
+    if len(nmi) < bins:
+        raise ValueError(
+            f"{len(nmi)} matched detections cannot give {bins} NMI bins (at 3D IoU >= {match_iou})"
+        )
+    edges = np.quantile(nmi, np.arange(1, bins) / bins)
+    if np.any(np.diff(edges) <= 0):
+        raise ValueError(f"NMI quantile edges {edges.tolist()} are not increasing: NMI is constant")
+    return tuple(float(e) for e in edges)
+
+
 def fit_calibrators(
     data: CalibrationSet, alpha: float, nmi_edges: Sequence[float] = DEFAULT_NMI_EDGES
 ) -> tuple[dict[str, dict[str, Any]], tuple[str, ...]]:
@@ -181,6 +205,7 @@ def calibrate(
     match_iou: float = 0.7,
     nmi_edges: Sequence[float] = DEFAULT_NMI_EDGES,
     detector_config: DetectorConfig | None = None,
+    nmi_edges_source: str = "fixed",
 ) -> CalibrationSummary:
     """Fit and store the conformal calibrators of a checkpoint (module docstring).
 
@@ -188,6 +213,7 @@ def calibrate(
     at test time, so that the calibration objects are drawn like the test ones.
     Warns (``SmallCalibrationSetWarning``) when a calibrator has fewer than
     ``min_calibration_size(alpha)`` objects: its bounds are then infinite.
+    ``nmi_edges_source`` says in the meta where ``nmi_edges`` came from.
     """
     from tqdm.auto import tqdm
 
@@ -238,6 +264,7 @@ def calibrate(
         "alpha": float(alpha),
         "match_iou": float(match_iou),
         "nmi_edges": [float(e) for e in nmi_edges],
+        "nmi_edges_source": nmi_edges_source,
         "n": n,
         "mondrian_bins": [int(c) for c in counts],
         "proposals": config.proposals,

@@ -285,6 +285,19 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         metavar="E1,E2,..",
         help="interior NMI bin edges of the mondrian calibrator (default 0.25,0.5,0.75)",
     )
+    ca.add_argument(
+        "--nmi-bins",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="instead of --nmi-edges: N equal-count NMI bins, from the matched detections "
+        "of --nmi-bins-split (not the calibration split)",
+    )
+    ca.add_argument(
+        "--nmi-bins-split",
+        default="train",
+        help="split whose detections place the --nmi-bins edges (default train)",
+    )
     _add_progress(ca)
     _add_json(ca)
     ca.set_defaults(handler=run_calibrate)
@@ -448,7 +461,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     """Handler of ``mcff detector calibrate``."""
     import warnings
 
-    from detector.calibrate import DEFAULT_NMI_EDGES, calibrate
+    from detector.calibrate import DEFAULT_NMI_EDGES, calibrate, nmi_quantile_edges
     from detector.checkpoint import CheckpointError
     from detector.conformal import SmallCalibrationSetWarning
     from detector.detect import DetectorConfig, MCFFDetector
@@ -461,10 +474,34 @@ def run_calibrate(args: argparse.Namespace) -> int:
         MCFFDetector.from_checkpoint(args.checkpoint, DetectorConfig(calibration="none"))
         if args.checkpoint == "default" and args.out is None:
             raise InputError("--checkpoint default: give --out (the shipped file is not changed)")
+        if args.nmi_bins is not None:
+            if args.nmi_edges is not None:
+                raise InputError("give --nmi-edges or --nmi-bins, not both")
+            if args.nmi_bins < 2:
+                raise InputError(f"argument --nmi-bins: must be >= 2, got {args.nmi_bins}")
+            if args.nmi_bins_split == args.split:
+                raise InputError(
+                    f"--nmi-bins-split {args.nmi_bins_split!r} is the calibration split: "
+                    "bins drawn from the calibration objects break the per-bin guarantee"
+                )
+            _check_split(args.data, args.nmi_bins_split, need_labels=True)
     except (InputError, CheckpointError) as exc:
         return usage_error("detector calibrate", exc)
 
     # --- calibrate --------------------------------------------------------------
+    edges, source = (args.nmi_edges or DEFAULT_NMI_EDGES), "fixed"
+    test_config = DetectorConfig(proposals=args.proposals, calibration="none")
+    if args.nmi_bins is not None:
+        from detector.kitti_io import KittiDataset
+
+        dataset = KittiDataset(Path(args.data))
+        frames = (dataset.frame(i) for i in dataset.ids(args.nmi_bins_split))
+        detector = MCFFDetector.from_checkpoint(args.checkpoint, test_config)
+        try:
+            edges = nmi_quantile_edges(detector, frames, args.match_iou, args.nmi_bins)
+        except ValueError as exc:
+            return usage_error("detector calibrate", exc, status=1)
+        source = f"{args.nmi_bins} equal-count bins of split {args.nmi_bins_split!r}"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", SmallCalibrationSetWarning)
         try:
@@ -476,8 +513,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 out_path=args.out,
                 progress=not args.no_progress,
                 match_iou=args.match_iou,
-                nmi_edges=args.nmi_edges if args.nmi_edges is not None else DEFAULT_NMI_EDGES,
-                detector_config=DetectorConfig(proposals=args.proposals, calibration="none"),
+                nmi_edges=edges,
+                detector_config=test_config,
+                nmi_edges_source=source,
             )
         except ValueError as exc:
             return usage_error("detector calibrate", exc, status=1)

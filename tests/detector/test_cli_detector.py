@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from detector import detect, kitti_io, model
+from detector.calibrate import collect_calibration_set
+from detector.checkpoint import load_checkpoint
 from detector.cli import CALIBRATION_KINDS, MODALITIES, PROPOSAL_SOURCES, main
 
 
@@ -159,3 +161,27 @@ def test_train_and_plot_check_their_input(tmp_path, capsys):
     png = tmp_path / "fig.png"
     assert main(["detector", "plot", "--log", str(tmp_path / "none.csv"), "--out", str(png)]) == 2
     assert not png.exists()
+
+
+@pytest.mark.filterwarnings("ignore::detector.conformal.SmallCalibrationSetWarning")
+def test_calibrate_places_equal_count_nmi_bins_from_another_split(tmp_path, data, checkpoint):
+    out = tmp_path / "binned.pt"
+    base = ["detector", "calibrate", "--data", str(data), "--checkpoint", str(checkpoint)]
+    base += ["--split", "calib", "--match-iou", "0", "--proposals", "oracle", "--no-progress"]
+    assert main([*base, "--out", str(out), "--nmi-bins", "3", "--nmi-bins-split", "train"]) == 0
+    meta = load_checkpoint(out)["meta"]["calibration"]
+    edges = meta["nmi_edges"]
+    assert len(edges) == 2 and edges[0] < edges[1]
+    assert meta["nmi_edges_source"] == "3 equal-count bins of split 'train'"
+    # The train split lists the same frames here: its clipped NMIs fall a third per bin.
+    config = detect.DetectorConfig(proposals="oracle", calibration="none")
+    detector = detect.MCFFDetector.from_checkpoint(checkpoint, config)
+    frames = [kitti_io.KittiDataset(data).frame(i) for i in kitti_io.read_split(data, "train")]
+    nmi = np.clip(collect_calibration_set(detector, frames, 0.0).nmi, 0.0, 1.0)
+    counts = np.bincount(np.searchsorted(edges, nmi, side="right"), minlength=3)
+    assert counts.max() - counts.min() <= 1, counts
+    assert sum(meta["mondrian_bins"]) == len(nmi)
+    # Bins from the calibration split itself, or both options at once, are refused.
+    assert main([*base, "--out", str(out), "--nmi-bins", "3", "--nmi-bins-split", "calib"]) == 2
+    assert main([*base, "--out", str(out), "--nmi-bins", "3", "--nmi-edges", "0.5"]) == 2
+    assert main([*base, "--out", str(out), "--nmi-bins", "1"]) == 2
