@@ -232,11 +232,12 @@ def test_train_cli_passes_gamma_and_rejects_a_bad_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "run"
-    argv = ["agent", "train", "--perception", "oracle", "--timesteps", "16", "--out", str(out)]
-    tiny = ["--n-envs", "1", "--dummy-vec-env", "--n-steps", "16", "--no-progress", *ENV_ARGS]
+    argv = ["agent", "train", "--perception", "oracle", "--timesteps", "64", "--out", str(out)]
+    # A rollout of 64: one whole minibatch of TrainConfig's batch size.
+    tiny = ["--n-envs", "1", "--dummy-vec-env", "--n-steps", "64", "--no-progress", *ENV_ARGS]
     assert main([*argv, *tiny, "--gamma", "1.5"]) == 2
     assert "gamma" in capsys.readouterr().err and not out.exists()
-    assert main([*argv, *tiny, "--gamma", "0.99", "--eval-freq", "16"]) == 0
+    assert main([*argv, *tiny, "--gamma", "0.99", "--eval-freq", "64"]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["gamma"] == 0.99
     assert PPO.load(out / "final_model.zip").gamma == 0.99
