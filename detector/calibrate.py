@@ -205,7 +205,8 @@ def calibrate(
     match_iou: float = 0.7,
     nmi_edges: Sequence[float] = DEFAULT_NMI_EDGES,
     detector_config: DetectorConfig | None = None,
-    nmi_edges_source: str = "fixed",
+    nmi_bins: int | None = None,
+    nmi_bins_split: str = "train",
 ) -> CalibrationSummary:
     """Fit and store the conformal calibrators of a checkpoint (module docstring).
 
@@ -213,7 +214,8 @@ def calibrate(
     at test time, so that the calibration objects are drawn like the test ones.
     Warns (``SmallCalibrationSetWarning``) when a calibrator has fewer than
     ``min_calibration_size(alpha)`` objects: its bounds are then infinite.
-    ``nmi_edges_source`` says in the meta where ``nmi_edges`` came from.
+    ``nmi_bins``: instead of ``nmi_edges``, that many equal-count bins from the
+    detections of split ``nmi_bins_split`` (``nmi_quantile_edges``; not ``split``).
     """
     from tqdm.auto import tqdm
 
@@ -234,6 +236,16 @@ def calibrate(
     ids = dataset.ids(split)
     if not ids:
         raise ValueError(f"split {split!r} of {data_dir} lists no frames")
+    edges_source = "fixed"
+    if nmi_bins is not None:
+        if nmi_bins_split == split:
+            raise ValueError(
+                f"nmi_bins_split {nmi_bins_split!r} is the calibration split: bins drawn "
+                "from the calibration objects break the per-bin guarantee"
+            )
+        bin_frames = (dataset.frame(i) for i in dataset.ids(nmi_bins_split))
+        nmi_edges = nmi_quantile_edges(detector, bin_frames, match_iou, nmi_bins)
+        edges_source = f"{nmi_bins} equal-count bins of split {nmi_bins_split!r}"
     frames = (dataset.frame(i) for i in ids)
     iterator = tqdm(frames, total=len(ids), desc="calibrate", disable=not progress)
     data = collect_calibration_set(detector, iterator, match_iou)
@@ -264,7 +276,7 @@ def calibrate(
         "alpha": float(alpha),
         "match_iou": float(match_iou),
         "nmi_edges": [float(e) for e in nmi_edges],
-        "nmi_edges_source": nmi_edges_source,
+        "nmi_edges_source": edges_source,
         "n": n,
         "mondrian_bins": [int(c) for c in counts],
         "proposals": config.proposals,

@@ -461,7 +461,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     """Handler of ``mcff detector calibrate``."""
     import warnings
 
-    from detector.calibrate import DEFAULT_NMI_EDGES, calibrate, nmi_quantile_edges
+    from detector.calibrate import DEFAULT_NMI_EDGES, calibrate
     from detector.checkpoint import CheckpointError
     from detector.conformal import SmallCalibrationSetWarning
     from detector.detect import DetectorConfig, MCFFDetector
@@ -489,19 +489,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
         return usage_error("detector calibrate", exc)
 
     # --- calibrate --------------------------------------------------------------
-    edges, source = (args.nmi_edges or DEFAULT_NMI_EDGES), "fixed"
-    test_config = DetectorConfig(proposals=args.proposals, calibration="none")
-    if args.nmi_bins is not None:
-        from detector.kitti_io import KittiDataset
-
-        dataset = KittiDataset(Path(args.data))
-        frames = (dataset.frame(i) for i in dataset.ids(args.nmi_bins_split))
-        detector = MCFFDetector.from_checkpoint(args.checkpoint, test_config)
-        try:
-            edges = nmi_quantile_edges(detector, frames, args.match_iou, args.nmi_bins)
-        except ValueError as exc:
-            return usage_error("detector calibrate", exc, status=1)
-        source = f"{args.nmi_bins} equal-count bins of split {args.nmi_bins_split!r}"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", SmallCalibrationSetWarning)
         try:
@@ -513,9 +500,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 out_path=args.out,
                 progress=not args.no_progress,
                 match_iou=args.match_iou,
-                nmi_edges=edges,
-                detector_config=test_config,
-                nmi_edges_source=source,
+                nmi_edges=args.nmi_edges or DEFAULT_NMI_EDGES,
+                detector_config=DetectorConfig(proposals=args.proposals, calibration="none"),
+                nmi_bins=args.nmi_bins,
+                nmi_bins_split=args.nmi_bins_split,
             )
         except ValueError as exc:
             return usage_error("detector calibrate", exc, status=1)

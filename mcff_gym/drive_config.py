@@ -197,16 +197,9 @@ class DriveConfig:
                 "DriveConfig.detector_checkpoint must be a non-empty path or 'default', "
                 f"got {self.detector_checkpoint!r}"
             )
-        try:
-            speeds = tuple(float(v) for v in self.target_speeds_mps)
-        except (TypeError, ValueError):
-            raise ValueError(
-                "DriveConfig.target_speeds_mps must be a sequence of speeds (m/s), "
-                f"got {self.target_speeds_mps!r}"
-            ) from None
-        object.__setattr__(self, "target_speeds_mps", speeds)
-        # Fails here, naming the traffic's field, rather than at the first reset.
-        self.traffic  # noqa: B018
+        # Fails here, naming the traffic's field, rather than at the first reset;
+        # TrafficConfig also gives the speeds their canonical tuple form.
+        object.__setattr__(self, "target_speeds_mps", self.traffic.target_speeds_mps)
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> DriveConfig:

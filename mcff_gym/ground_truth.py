@@ -171,9 +171,9 @@ def difficulty_level(
 
 
 def part_corners(parts: np.ndarray) -> np.ndarray:
-    """(P, 2, 3) part centres and half extents -> (P, 8, 3) corners, same frame."""
+    """(..., 2, 3) part centres and half extents -> (..., 8, 3) corners, same frame."""
     parts = np.asarray(parts, dtype=np.float64)
-    return parts[:, None, 0, :] + parts[:, None, 1, :] * _BOX_SIGNS
+    return parts[..., None, 0, :] + parts[..., None, 1, :] * _BOX_SIGNS
 
 
 def tight_box(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -300,16 +300,28 @@ def rasterise_polygons(polygons: np.ndarray, rows: np.ndarray, cols: np.ndarray)
     (faces seen edge-on) cover nothing. Scanline: one interval per polygon
     and row (``_row_intervals``), merged through a difference array.
     """
-    out = np.zeros((len(rows), len(cols)), dtype=bool)
     if len(rows) == 0 or len(cols) == 0 or len(polygons) == 0:
-        return out
+        return np.zeros((len(rows), len(cols)), dtype=bool)
     _, row, first, last = _row_intervals(polygons, rows)
     c0, c1 = int(cols[0]), int(cols[-1])
     first, last = np.maximum(first, c0), np.minimum(last, c1)
     keep = first <= last
-    diff = np.zeros((len(rows), len(cols) + 1), dtype=np.int32)
-    np.add.at(diff, (row[keep], first[keep].astype(np.int64) - c0), 1)
-    np.add.at(diff, (row[keep], last[keep].astype(np.int64) - c0 + 1), -1)
+    return _union_of_spans(
+        row[keep],
+        first[keep].astype(np.int64) - c0,
+        last[keep].astype(np.int64) - c0,
+        (len(rows), len(cols)),
+    )
+
+
+def _union_of_spans(
+    row: np.ndarray, first: np.ndarray, last: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
+    """(R, C) bool union of the (M,) inclusive column spans ``first..last`` on rows ``row``
+    (all inside the window), merged through a difference array."""
+    diff = np.zeros((shape[0], shape[1] + 1), dtype=np.int32)
+    np.add.at(diff, (row, first), 1)
+    np.add.at(diff, (row, last + 1), -1)
     return np.cumsum(diff[:, :-1], axis=1) > 0
 
 
@@ -415,7 +427,7 @@ def geometric_view(
     rect_from_world = _rect_from_world(np.asarray(camera_from_world, dtype=np.float64), calib)
     poses = rect_from_world @ world_from_vehicle(state.position_m, state.heading_rad)  # (N, 4, 4)
     parts = np.asarray(car_parts(state.length_m, state.width_m, state.height_m))  # (N, P, 2, 3)
-    local = parts[:, :, None, 0, :] + parts[:, :, None, 1, :] * _BOX_SIGNS  # (N, P, 8, 3)
+    local = part_corners(parts)  # (N, P, 8, 3)
     corners = np.einsum("nij,npkj->npki", poses[:, :3, :3], local) + poses[:, None, None, :3, 3]
     depth = corners[..., 2].reshape(len(ids), -1)  # (N, P * 8)
     rows = np.flatnonzero((depth.max(axis=1) > near_m) & (depth.min(axis=1) < far_m))
@@ -444,10 +456,8 @@ def geometric_view(
             continue
         r, f, la = row[spans], first[spans], last[spans]
         r0, c0 = int(r.min()), int(f.min())
-        diff = np.zeros((int(r.max()) - r0 + 1, int(la.max()) - c0 + 2), dtype=np.int32)
-        np.add.at(diff, (r - r0, f - c0), 1)
-        np.add.at(diff, (r - r0, la - c0 + 1), -1)
-        silhouette = np.cumsum(diff[:, :-1], axis=1) > 0
+        shape = (int(r.max()) - r0 + 1, int(la.max()) - c0 + 1)
+        silhouette = _union_of_spans(r - r0, f - c0, la - c0, shape)
         mask[r0 : r0 + silhouette.shape[0], c0 : c0 + silhouette.shape[1]][silhouette] = ids[
             rows[v]
         ]
@@ -533,10 +543,10 @@ def ground_truth(
             continue
         parts = all_parts[row]
         rect_from_vehicle = rect_from_world @ poses[row]
-        corners = part_corners(parts) @ rect_from_vehicle[:3, :3].T + rect_from_vehicle[:3, 3]
         if silhouettes is not None and row in silhouettes:
             extent, full_px = silhouettes[row]
         else:
+            corners = part_corners(parts) @ rect_from_vehicle[:3, :3].T + rect_from_vehicle[:3, 3]
             projection = project_vehicle(corners, calib.P2, near_m)
             if projection is None:
                 continue

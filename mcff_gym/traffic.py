@@ -133,7 +133,10 @@ class TrafficConfig:
                 f"TrafficConfig.action_type must be one of {sorted(_ACTION_TYPES)}, "
                 f"got {self.action_type!r}"
             )
-        speeds = tuple(float(v) for v in self.target_speeds_mps)
+        try:
+            speeds = tuple(float(v) for v in self.target_speeds_mps)
+        except (TypeError, ValueError):
+            speeds = ()
         if not (
             speeds
             and all(math.isfinite(v) and 0.0 <= v <= MAX_TARGET_SPEED_MPS for v in speeds)
