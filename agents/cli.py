@@ -13,6 +13,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -244,8 +245,8 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
     demo = subparsers.add_parser(
         "demo",
         help="one MCFFDrive-v0 episode as an MP4 and a JSON summary",
-        description="Drive one MCFFDrive-v0 episode with the detector and the cautious "
-        "rule-based policy; write DIR/mcff-demo-episode-0.mp4 (the camera with ground-truth, "
+        description="Drive one MCFFDrive-v0 episode with the detector and the shipped PPO "
+        "agent (or --policy); write DIR/mcff-demo-episode-0.mp4 (the camera with ground-truth, "
         "predicted and uncertainty boxes beside a bird's-eye panel) and DIR/summary.json.",
     )
     demo.add_argument("--out", type=folder, default=DEMO_OUT, help=f"folder (default {DEMO_OUT})")
@@ -266,6 +267,12 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
         "--detector-checkpoint", default="default", metavar="CKPT", help="CKPT or 'default'"
     )
     demo.add_argument(
+        "--policy",
+        default="default",
+        metavar="POLICY",
+        help="an SB3 .zip, or default (the shipped PPO agent), cautious-rule, idle, slower",
+    )
+    demo.add_argument(
         "--vehicles",
         type=non_negative_int,
         default=None,
@@ -277,7 +284,8 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    """``mcff demo``: one recorded episode with the cautious rule-based policy."""
+    """``mcff demo``: one recorded episode with the shipped (or a named) policy."""
+    from agents.evaluate import load_policy
     from mcff_gym.demo import DemoConfig, MissingCheckpointError
     from mcff_gym.demo import run_demo as drive
 
@@ -295,22 +303,32 @@ def run_demo(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         return usage_error(command, str(exc))
-
-    def make_policy(env_config: Any) -> Any:
-        # The cautious rule until a trained default policy ships (issue 6).
-        from agents.rule_policy import CautiousRulePolicy
-
-        return CautiousRulePolicy()
+    try:
+        loaded = load_policy(args.policy)
+    except FileNotFoundError as exc:
+        print(f"mcff {command}: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        return usage_error(command, str(exc))
+    if loaded.continuous:
+        config = replace(config, env_kwargs={**env_kwargs, "action_type": "continuous"})
 
     try:
-        summary = drive(args.out, config, make_policy, progress=not args.no_progress)
+        summary = drive(
+            args.out,
+            config,
+            loaded.policy,
+            progress=not args.no_progress,
+            policy_label=loaded.label,
+        )
     except MissingCheckpointError as exc:
         print(f"mcff {command}: {exc}", file=sys.stderr)
         return 1
     print(
         f"{summary.steps} steps, return {summary.episode_return:.2f}, "
         f"collision {summary.collision}, mean speed {summary.mean_speed_mps:.1f} m/s, "
-        f"distance {summary.distance_m:.0f} m, weather {summary.weather}"
+        f"distance {summary.distance_m:.0f} m, weather {summary.weather}, "
+        f"policy {summary.policy}"
     )
     print(f"video: {summary.video}\nsummary: {args.out / 'summary.json'}")
     return 0

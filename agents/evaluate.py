@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -52,11 +53,15 @@ DEFAULT_POLICY_PATH = Path(__file__).resolve().parent / "checkpoints" / "ppo_def
 """The shipped default policy."""
 
 DEFAULT_POLICY_COMMAND = (
-    "mcff agent train --algo ppo --perception mcff --weather mix --timesteps 200000 --seed 0 "
-    "--out runs/ppo_default && cp runs/ppo_default/final_model.zip "
+    "OMP_NUM_THREADS=1 mcff agent train --algo ppo --perception mcff --weather mix "
+    "--timesteps 25000 --seed 0 --gamma 0.99 --n-envs 1 --dummy-vec-env --eval-freq 5000 "
+    "--checkpoint-freq 2500 --out runs/ppo_default && cp runs/ppo_default/final_model.zip "
     "agents/checkpoints/ppo_default.zip"
 )
-"""The command that produces the shipped default policy."""
+"""The command that made the shipped default policy (docs/agents.md, with the shipped detector)."""
+
+DEFAULT_POLICY_PERCEPTION = "mcff"
+"""The perception the shipped default policy was trained with (it ships without a manifest)."""
 
 BUILTIN_POLICIES = ("default", "cautious-rule", "idle", "slower")
 """Names ``load_policy`` accepts besides a path to an SB3 ``.zip``."""
@@ -382,6 +387,12 @@ def _find_manifest(path: Path) -> dict[str, Any] | None:
     return None
 
 
+def _perception(spec: str, manifest: dict[str, Any] | None) -> str | None:
+    if spec == "default":
+        return DEFAULT_POLICY_PERCEPTION
+    return str(manifest["perception"]) if manifest and "perception" in manifest else None
+
+
 def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
     """A policy from a name in ``BUILTIN_POLICIES`` or a path to an SB3 ``.zip``.
 
@@ -389,7 +400,7 @@ def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
     ``manifest.json`` that ``mcff agent train`` writes beside the run (in the
     zip's folder or up to two above) and falls back on PPO. Raises
     ``FileNotFoundError`` naming the file when the zip (or the shipped default)
-    is missing.
+    is missing, ``ValueError`` naming it when it is not an SB3 model.
     """
     from agents.constant_policy import ConstantPolicy
     from agents.rule_policy import CautiousRulePolicy
@@ -413,18 +424,22 @@ def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
             )
     from agents.train import ALGORITHMS
 
-    manifest = _find_manifest(path)
+    # The shipped default has no manifest beside it (its facts are the constants above).
+    manifest = None if spec == "default" else _find_manifest(path)
     if algo == "auto":
         algo = str(manifest.get("algo", "ppo")) if manifest else "ppo"
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be 'auto' or one of {tuple(ALGORITHMS)}, got {algo!r}")
     from gymnasium import spaces
 
-    model = ALGORITHMS[algo].load(str(path), device="cpu")
+    try:
+        model = ALGORITHMS[algo].load(str(path), device="cpu")
+    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"policy file {path} is not a readable SB3 {algo} model: {exc}") from exc
     return LoadedPolicy(
         policy=model,
         label=str(path) if spec != "default" else "default",
-        perception=str(manifest["perception"]) if manifest and "perception" in manifest else None,
+        perception=_perception(spec, manifest),
         continuous=isinstance(model.action_space, spaces.Box),
     )
 

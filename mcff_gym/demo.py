@@ -4,9 +4,9 @@ The env runs with ``render_mode="rgb_array"`` inside Gymnasium's
 ``RecordVideo`` wrapper (moviepy writes the MP4), so each video frame is the
 env's own ``render()``: the camera image with ground-truth (black), predicted
 (green) and uncertainty (purple) boxes beside the bird's-eye panel
-(:mod:`mcff_gym.rendering`). The policy is passed in (``mcff demo`` uses the
-cautious rule-based policy until a trained one ships), so this module does
-not import ``agents``.
+(:mod:`mcff_gym.rendering`). The policy is passed in (``mcff demo`` loads
+the shipped PPO agent, or the policy named by ``--policy``), so this module
+does not import ``agents``.
 
 Summary fields (``summary.json``):
 
@@ -18,13 +18,13 @@ Summary fields (``summary.json``):
   observation's scene summaries (per-step mean MAU in metres, mean clipped
   NMI); None when nothing was detected (or under ``perception="blind"``,
   which hides them from the policy and so reports zeros);
-- ``weather`` / ``severity``: from the first step's ``info``; ``video``: the MP4.
+- ``weather`` / ``severity``: from the first step's ``info``; ``video``: the MP4;
+- ``policy``: the label of the policy that drove.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -39,9 +39,15 @@ PERCEPTIONS: tuple[str, ...] = ("mcff", "oracle", "blind")
 
 
 class Policy(Protocol):
-    """What the demo drives with: SB3's ``predict`` shape (``(action, state)`` or an action)."""
+    """What the demo drives with: SB3's ``predict``, returning ``(action, state)``."""
 
-    def predict(self, observation: dict[str, np.ndarray]) -> Any: ...
+    def predict(
+        self,
+        observation: dict[str, np.ndarray],
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]: ...
 
 
 class MissingCheckpointError(FileNotFoundError):
@@ -110,6 +116,7 @@ class DemoSummary:
     seed: int
     detector_checkpoint: str | None
     video: str | None
+    policy: str
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -137,21 +144,26 @@ def check_checkpoint(path: str) -> Path:
     raise MissingCheckpointError(f"detector checkpoint {resolved} does not exist: {how}")
 
 
-def _action(prediction: Any) -> Any:
-    # SB3's predict returns (action, state); a bare action is accepted too.
-    return prediction[0] if isinstance(prediction, tuple) else prediction
+def _env_action(action: Any, env: Any) -> Any:
+    # SB3 returns 0-d or (1,) arrays; the env's spaces take an int or a flat float32 vector.
+    from gymnasium import spaces
+
+    array = np.asarray(action)
+    if isinstance(env.action_space, spaces.Discrete):
+        return int(array.reshape(-1)[0])
+    return array.astype(np.float32).reshape(-1)
 
 
 def run_demo(
     out_dir: str | Path,
     config: DemoConfig,
-    make_policy: Callable[[Any], Policy],
+    policy: Policy,
     progress: bool = True,
+    policy_label: str = "policy",
 ) -> DemoSummary:
-    """Drive one episode, record it, and write ``out_dir/summary.json``.
+    """Drive one episode with ``policy``, record it, and write ``out_dir/summary.json``.
 
-    ``make_policy(drive_config)`` builds the policy from the env's
-    :class:`~mcff_gym.drive_config.DriveConfig`. Raises
+    ``policy_label`` names the policy in the summary. Raises
     :class:`MissingCheckpointError` before any work when the detector
     checkpoint is needed and missing.
     """
@@ -199,11 +211,16 @@ def run_demo(
 
         bar = tqdm(total=total, desc="mcff demo", unit="step")
     try:
-        policy = make_policy(env.unwrapped.config)  # type: ignore[attr-defined]
         obs, _ = env.reset(seed=config.seed)
+        # The state carries a stateful policy's memory (the cautious rule's unsafe lanes).
+        state, episode_start = None, np.ones((1,), dtype=bool)
         done = False
         while not done and (config.steps is None or len(rewards) < config.steps):
-            obs, reward, terminated, truncated, info = env.step(_action(policy.predict(obs)))
+            action, state = policy.predict(
+                obs, state=state, episode_start=episode_start, deterministic=True
+            )
+            episode_start = np.zeros((1,), dtype=bool)
+            obs, reward, terminated, truncated, info = env.step(_env_action(action, env))
             done = bool(terminated or truncated)
             rewards.append(float(reward))
             speeds.append(float(info.get("speed_mps", np.nan)))
@@ -243,6 +260,7 @@ def run_demo(
         seed=config.seed,
         detector_checkpoint=checkpoint,
         video=str(videos[0]) if videos else None,
+        policy=policy_label,
     )
     (out / SUMMARY_NAME).write_text(json.dumps(summary.to_dict(), indent=1, sort_keys=True) + "\n")
     return summary
