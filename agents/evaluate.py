@@ -144,6 +144,15 @@ def t_quantile(probability: float, df: float) -> float:
     return 0.5 * (low + high)
 
 
+def t_two_sided_p(t: float, df: float) -> float:
+    """Two-sided p-value ``P(|T| >= |t|)`` of Student's t with ``df`` degrees of freedom."""
+    if df <= 0:
+        raise ValueError(f"df must be > 0, got {df}")
+    if not math.isfinite(t):
+        return 0.0 if math.isinf(t) else math.nan
+    return float(min(1.0, max(0.0, 1.0 - 2.0 * _t_cdf_above_zero(abs(t), df))))
+
+
 def mean_interval(
     values: Sequence[float] | np.ndarray, confidence: float = 0.95
 ) -> tuple[float, float, float]:

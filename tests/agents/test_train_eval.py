@@ -20,6 +20,7 @@ from agents.evaluate import (
     load_policy,
     mean_interval,
     summarize,
+    t_two_sided_p,
     wilson_interval,
 )
 from agents.train import TrainConfig, latest_checkpoint, train
@@ -184,6 +185,16 @@ def test_t_interval_known_quantiles(df: int, quantile: float) -> None:
     half = quantile * values.std(ddof=1) / np.sqrt(df + 1)
     assert mean == pytest.approx(1.0 / (df + 1))
     assert (low, high) == pytest.approx((mean - half, mean + half), rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("t", "df", "p"),
+    # Two-sided 5% and 1% critical values of Student's t tables; t = 1 at 1 df is the
+    # Cauchy's P(|T| >= 1) = 1/2 exactly.
+    [(4.303, 2, 0.05), (2.776, 4, 0.05), (-3.169, 10, 0.01), (1.0, 1, 0.5), (0.0, 3, 1.0)],
+)
+def test_t_two_sided_p_known_values(t: float, df: int, p: float) -> None:
+    assert t_two_sided_p(t, df) == pytest.approx(p, abs=2e-4)
 
 
 def test_t_intervals_stay_inside_the_metric_support() -> None:

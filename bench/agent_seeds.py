@@ -1,0 +1,162 @@
+"""The training-seed table of docs/agents.md from the JSON that bench/agent_study.sh writes.
+
+    python bench/agent_seeds.py --eval /work/agent_eval --seeds 0,1,2 \\
+        --pattern 'ppo_{perception}_mix_g99_s{seed}_25000' [--a mcff] [--b blind]
+
+Reads ``EVAL/<pattern>.json`` (``mcff agent eval``) for perceptions A and B
+and every seed; a missing file is a row of dashes, never a number from
+elsewhere. Per seed: each side's collision rate, mean speed and return, and
+the paired crashes on the shared episode seeds (McNemar). Over seeds: the
+mean with a Student-t interval over training seeds, A's collision rate
+relative to B's (the issue's "30 % lower"), its speed relative to B's, the
+paired t-test over seeds of the collision-rate difference, and McNemar on
+all episodes pooled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from agents.compare import mcnemar_exact_p
+from agents.evaluate import mean_interval, t_two_sided_p
+
+METRICS = ("collision_rate", "mean_speed_mps", "return")
+
+
+def load(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(cells) + " |" for cells in (header, *rows)]
+    lines.insert(1, "|" + "---|" * len(header))
+    return "\n".join(lines)
+
+
+def only_preset(report: dict[str, Any]) -> dict[str, Any]:
+    presets = report["presets"]
+    if len(presets) != 1:
+        raise ValueError(f"expected one weather preset per report, got {sorted(presets)}")
+    return dict(next(iter(presets.values())))
+
+
+def metric(report: dict[str, Any], name: str) -> float:
+    """The report's estimate of one metric (its only preset)."""
+    return float(only_preset(report)["metrics"][name]["value"])
+
+
+def discordant(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int]:
+    """(only A crashed, only B crashed) over shared episodes; ValueError if seeds differ."""
+    eps_a, eps_b = only_preset(a)["episodes"], only_preset(b)["episodes"]
+    if [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
+        raise ValueError("the two reports were not evaluated on the same episode seeds")
+    only_a = sum(x["crashed"] and not y["crashed"] for x, y in zip(eps_a, eps_b, strict=True))
+    only_b = sum(y["crashed"] and not x["crashed"] for x, y in zip(eps_a, eps_b, strict=True))
+    return only_a, only_b
+
+
+def fmt(value: float, spec: str) -> str:
+    return "-" if value is None or not math.isfinite(value) else format(value, spec)
+
+
+def seeds_report(eval_dir: Path, pattern: str, seeds: list[int], a: str, b: str) -> str:
+    """The per-seed table and the over-seeds table, as markdown."""
+    reports = {
+        (side, seed): load(eval_dir / (pattern.format(perception=side, seed=seed) + ".json"))
+        for side in (a, b)
+        for seed in seeds
+    }
+    header = ["training seed"]
+    header += [f"{side} {m}" for side in (a, b) for m in ("collisions", "speed (m/s)", "return")]
+    header += [f"only {a} / only {b} crashed", "McNemar p"]
+    rows, paired = [], []
+    values: dict[tuple[str, str], list[float]] = {}
+    pooled = [0, 0]
+    for seed in seeds:
+        row = [str(seed)]
+        for side in (a, b):
+            report = reports[(side, seed)]
+            for m, spec in zip(METRICS, (".2f", ".1f", ".2f"), strict=True):
+                row.append(fmt(metric(report, m) if report else math.nan, spec))
+        ra, rb = reports[(a, seed)], reports[(b, seed)]
+        if ra and rb:
+            only_a, only_b = discordant(ra, rb)
+            pooled[0] += only_a
+            pooled[1] += only_b
+            row += [f"{only_a} / {only_b}", f"{mcnemar_exact_p(only_a, only_b):.3g}"]
+            for side, report in ((a, ra), (b, rb)):
+                for m in METRICS:
+                    values.setdefault((side, m), []).append(metric(report, m))
+            paired.append(metric(ra, "collision_rate") - metric(rb, "collision_rate"))
+        else:
+            row += ["-", "-"]
+        rows.append(row)
+    out = [table(header, rows), ""]
+    if not paired:
+        return "\n".join(out + ["No seed has both reports."]) + "\n"
+    n = len(paired)
+    summary = []
+    for side in (a, b):
+        cells = [side]
+        for m, spec in zip(METRICS, (".3f", ".2f", ".2f"), strict=True):
+            mean, low, high = mean_interval(values[(side, m)])
+            if m == "collision_rate":  # a rate: the t interval is cut to its support
+                low, high = max(low, 0.0), min(high, 1.0)
+            cells.append(f"{fmt(mean, spec)} [{fmt(low, spec)}, {fmt(high, spec)}]")
+        summary.append(cells)
+    out += [
+        table([f"over {n} seeds (mean, 95% t interval)", *METRICS], summary),
+        "",
+    ]
+    coll_a = sum(values[(a, "collision_rate")]) / n
+    coll_b = sum(values[(b, "collision_rate")]) / n
+    speed_a = sum(values[(a, "mean_speed_mps")]) / n
+    speed_b = sum(values[(b, "mean_speed_mps")]) / n
+    relative = coll_a / coll_b - 1.0 if coll_b else math.nan
+    out.append(
+        f"- {a} collision rate relative to {b}: {fmt(relative, '+.1%')} (mean {coll_a:.3f} vs "
+        f"{coll_b:.3f}); mean speed {fmt(speed_a / speed_b - 1.0, '+.1%')}."
+    )
+    if n >= 2:
+        mean, _, _ = mean_interval(paired)
+        sd = math.sqrt(sum((d - mean) ** 2 for d in paired) / (n - 1))
+        t = mean / (sd / math.sqrt(n)) if sd > 0 else math.copysign(math.inf, mean) if mean else 0.0
+        p_value = t_two_sided_p(t, n - 1)
+        out.append(
+            f"- paired over seeds, collision-rate difference {a} - {b}: mean {mean:+.3f}, "
+            f"t = {fmt(t, '.2f')} ({n - 1} df), two-sided p = {fmt(p_value, '.3g')}."
+        )
+    out.append(
+        f"- pooled over seeds and episodes: only {a} crashed {pooled[0]}, only {b} {pooled[1]}, "
+        f"McNemar p = {mcnemar_exact_p(*pooled):.3g}."
+    )
+    return "\n".join(out) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--eval", type=Path, required=True, help="folder of eval JSON")
+    parser.add_argument("--pattern", required=True, help="file stem with {perception} and {seed}")
+    parser.add_argument("--seeds", required=True, help="training seeds, e.g. 0,1,2")
+    parser.add_argument("--a", default="mcff", help="perception A (default mcff)")
+    parser.add_argument("--b", default="blind", help="perception B (default blind)")
+    args = parser.parse_args()
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x]
+    except ValueError:
+        parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    if not seeds:
+        parser.error("--seeds names no seed")
+    if "{perception}" not in args.pattern or "{seed}" not in args.pattern:
+        parser.error(f"--pattern must contain {{perception}} and {{seed}}, got {args.pattern!r}")
+    if not args.eval.is_dir():
+        parser.error(f"--eval {str(args.eval)!r} is not a folder")
+    print(seeds_report(args.eval, args.pattern, seeds, args.a, args.b), end="")
+
+
+if __name__ == "__main__":
+    main()
