@@ -144,16 +144,6 @@ def check_checkpoint(path: str) -> Path:
     raise MissingCheckpointError(f"detector checkpoint {resolved} does not exist: {how}")
 
 
-def _env_action(action: Any, env: Any) -> Any:
-    # SB3 returns 0-d or (1,) arrays; the env's spaces take an int or a flat float32 vector.
-    from gymnasium import spaces
-
-    array = np.asarray(action)
-    if isinstance(env.action_space, spaces.Discrete):
-        return int(array.reshape(-1)[0])
-    return array.astype(np.float32).reshape(-1)
-
-
 def run_demo(
     out_dir: str | Path,
     config: DemoConfig,
@@ -220,7 +210,7 @@ def run_demo(
                 obs, state=state, episode_start=episode_start, deterministic=True
             )
             episode_start = np.zeros((1,), dtype=bool)
-            obs, reward, terminated, truncated, info = env.step(_env_action(action, env))
+            obs, reward, terminated, truncated, info = env.step(action)
             done = bool(terminated or truncated)
             rewards.append(float(reward))
             speeds.append(float(info.get("speed_mps", np.nan)))
