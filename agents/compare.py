@@ -184,6 +184,9 @@ def _errors(metric: dict[str, Any]) -> tuple[float, float]:
     return value - low, high - value
 
 
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X")
+
+
 def plot(reports: list[tuple[str, dict[str, Any]]], path: Path) -> None:
     """Collision rate vs mean speed per preset, with interval error bars, to ``path`` (PNG)."""
     import matplotlib
@@ -193,7 +196,7 @@ def plot(reports: list[tuple[str, dict[str, Any]]], path: Path) -> None:
 
     presets = sorted({p for _, r in reports for p in r["presets"]})
     fig, axes = plt.subplots(
-        1, len(presets), figsize=(4.5 * len(presets), 4), squeeze=False, sharey=True
+        1, len(presets), figsize=(4.5 * len(presets) + 2.5, 4), squeeze=False, sharey=True
     )
     for ax, preset in zip(axes[0], presets, strict=True):
         for index, (label, report) in enumerate(reports):
@@ -207,7 +210,8 @@ def plot(reports: list[tuple[str, dict[str, Any]]], path: Path) -> None:
                 crash["value"],
                 xerr=[[e] for e in _errors(speed)],
                 yerr=[[e] for e in _errors(crash)],
-                fmt="o",
+                # Ten colours, seven markers: up to 70 policies stay distinct.
+                fmt=_MARKERS[index // 10 % len(_MARKERS)],
                 capsize=3,
                 color=f"C{index % 10}",
                 label=label,
@@ -217,7 +221,7 @@ def plot(reports: list[tuple[str, dict[str, Any]]], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("collision rate")
     axes[0][0].set_ylim(bottom=0.0)
-    axes[0][-1].legend(fontsize="small", loc="best")
+    axes[0][-1].legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
