@@ -13,7 +13,6 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -290,7 +289,16 @@ def run_demo(args: argparse.Namespace) -> int:
     from mcff_gym.demo import run_demo as drive
 
     command = "demo"
-    env_kwargs = {} if args.vehicles is None else {"vehicles_count": args.vehicles}
+    try:
+        loaded = load_policy(args.policy)
+    except FileNotFoundError as exc:
+        print(f"mcff {command}: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        return usage_error(command, str(exc))
+    env_kwargs: dict[str, Any] = {} if args.vehicles is None else {"vehicles_count": args.vehicles}
+    if loaded.continuous:
+        env_kwargs["action_type"] = "continuous"
     try:
         config = DemoConfig(
             seed=args.seed,
@@ -303,15 +311,6 @@ def run_demo(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         return usage_error(command, str(exc))
-    try:
-        loaded = load_policy(args.policy)
-    except FileNotFoundError as exc:
-        print(f"mcff {command}: {exc}", file=sys.stderr)
-        return 1
-    except ValueError as exc:
-        return usage_error(command, str(exc))
-    if loaded.continuous:
-        config = replace(config, env_kwargs={**env_kwargs, "action_type": "continuous"})
 
     try:
         summary = drive(

@@ -115,6 +115,21 @@ def mcnemar_exact_p(only_a: int, only_b: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
+def paired_crashes(
+    eps_a: list[dict[str, Any]], eps_b: list[dict[str, Any]]
+) -> tuple[int, int, int] | None:
+    """``(both, only_a, only_b)`` crashed over two reports' episode lists, or None
+    when they are empty or were not run on the same episode seeds."""
+    if not eps_a or [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
+        return None
+    crash = [(bool(x["crashed"]), bool(y["crashed"])) for x, y in zip(eps_a, eps_b, strict=True)]
+    return (
+        sum(x and y for x, y in crash),
+        sum(x and not y for x, y in crash),
+        sum(y and not x for x, y in crash),
+    )
+
+
 def _paired_row(
     label_a: str,
     label_b: str,
@@ -123,17 +138,16 @@ def _paired_row(
     eps_b: list[dict[str, Any]],
 ) -> dict[str, Any] | None:
     """One :func:`paired_collisions` row, or None when the episode seeds differ."""
-    if not eps_a or [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
+    counts = paired_crashes(eps_a, eps_b)
+    if counts is None:
         return None
-    crash = [(bool(x["crashed"]), bool(y["crashed"])) for x, y in zip(eps_a, eps_b, strict=True)]
-    only_a = sum(x and not y for x, y in crash)
-    only_b = sum(y and not x for x, y in crash)
+    both, only_a, only_b = counts
     return {
         "a": label_a,
         "b": label_b,
         "preset": preset,
-        "episodes": len(crash),
-        "both": sum(x and y for x, y in crash),
+        "episodes": len(eps_a),
+        "both": both,
         "only_a": only_a,
         "only_b": only_b,
         "p": mcnemar_exact_p(only_a, only_b),

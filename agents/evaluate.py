@@ -61,7 +61,10 @@ DEFAULT_POLICY_COMMAND = (
 """The command that made the shipped default policy (docs/agents.md, with the shipped detector)."""
 
 DEFAULT_POLICY_PERCEPTION = "mcff"
-"""The perception the shipped default policy was trained with (it ships without a manifest)."""
+"""The perception the shipped default policy was trained with."""
+
+_DEFAULT_POLICY_MANIFEST = {"algo": "ppo", "perception": DEFAULT_POLICY_PERCEPTION}
+"""Stands in for the run manifest, which the shipped policy does not carry."""
 
 BUILTIN_POLICIES = ("default", "cautious-rule", "idle", "slower")
 """Names ``load_policy`` accepts besides a path to an SB3 ``.zip``."""
@@ -396,12 +399,6 @@ def _find_manifest(path: Path) -> dict[str, Any] | None:
     return None
 
 
-def _perception(spec: str, manifest: dict[str, Any] | None) -> str | None:
-    if spec == "default":
-        return DEFAULT_POLICY_PERCEPTION
-    return str(manifest["perception"]) if manifest and "perception" in manifest else None
-
-
 def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
     """A policy from a name in ``BUILTIN_POLICIES`` or a path to an SB3 ``.zip``.
 
@@ -433,8 +430,7 @@ def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
             )
     from agents.train import ALGORITHMS
 
-    # The shipped default has no manifest beside it (its facts are the constants above).
-    manifest = None if spec == "default" else _find_manifest(path)
+    manifest = _DEFAULT_POLICY_MANIFEST if spec == "default" else _find_manifest(path)
     if algo == "auto":
         algo = str(manifest.get("algo", "ppo")) if manifest else "ppo"
     if algo not in ALGORITHMS:
@@ -448,7 +444,7 @@ def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
     return LoadedPolicy(
         policy=model,
         label=str(path) if spec != "default" else "default",
-        perception=_perception(spec, manifest),
+        perception=str(manifest["perception"]) if manifest and "perception" in manifest else None,
         continuous=isinstance(model.action_space, spaces.Box),
     )
 

@@ -16,25 +16,17 @@ all episodes pooled.
 from __future__ import annotations
 
 import argparse
-import json
 import math
+import statistics
 from pathlib import Path
 from typing import Any
 
-from agents.compare import mcnemar_exact_p
+from detector_tables import load, table  # bench/, beside this script
+
+from agents.compare import mcnemar_exact_p, paired_crashes
 from agents.evaluate import mean_interval, t_two_sided_p
 
 METRICS = ("collision_rate", "mean_speed_mps", "return")
-
-
-def load(path: Path) -> dict[str, Any] | None:
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
-def table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(cells) + " |" for cells in (header, *rows)]
-    lines.insert(1, "|" + "---|" * len(header))
-    return "\n".join(lines)
 
 
 def only_preset(report: dict[str, Any]) -> dict[str, Any]:
@@ -51,16 +43,14 @@ def metric(report: dict[str, Any], name: str) -> float:
 
 def discordant(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int]:
     """(only A crashed, only B crashed) over shared episodes; ValueError if seeds differ."""
-    eps_a, eps_b = only_preset(a)["episodes"], only_preset(b)["episodes"]
-    if [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
+    counts = paired_crashes(only_preset(a)["episodes"], only_preset(b)["episodes"])
+    if counts is None:
         raise ValueError("the two reports were not evaluated on the same episode seeds")
-    only_a = sum(x["crashed"] and not y["crashed"] for x, y in zip(eps_a, eps_b, strict=True))
-    only_b = sum(y["crashed"] and not x["crashed"] for x, y in zip(eps_a, eps_b, strict=True))
-    return only_a, only_b
+    return counts[1], counts[2]
 
 
 def fmt(value: float, spec: str) -> str:
-    return "-" if value is None or not math.isfinite(value) else format(value, spec)
+    return format(value, spec) if math.isfinite(value) else "-"
 
 
 def seeds_report(eval_dir: Path, pattern: str, seeds: list[int], a: str, b: str) -> str:
@@ -122,9 +112,11 @@ def seeds_report(eval_dir: Path, pattern: str, seeds: list[int], a: str, b: str)
         f"{coll_b:.3f}); mean speed {fmt(speed_a / speed_b - 1.0, '+.1%')}."
     )
     if n >= 2:
-        mean, _, _ = mean_interval(paired)
-        sd = math.sqrt(sum((d - mean) ** 2 for d in paired) / (n - 1))
-        t = mean / (sd / math.sqrt(n)) if sd > 0 else math.copysign(math.inf, mean) if mean else 0.0
+        mean, sd = statistics.mean(paired), statistics.stdev(paired)
+        if sd > 0:
+            t = mean / (sd / math.sqrt(n))
+        else:  # identical differences: t is infinite, or 0 when they are all 0
+            t = math.copysign(math.inf, mean) if mean else 0.0
         p_value = t_two_sided_p(t, n - 1)
         out.append(
             f"- paired over seeds, collision-rate difference {a} - {b}: mean {mean:+.3f}, "
