@@ -4,7 +4,10 @@
 
 On one traffic scene (highway-env traffic synced into a pybullet Scene) this
 measures camera frames/s through ``Camera.render`` beside raw
-``getCameraImage`` calls with the same matrices and lighting, and LiDAR
+``getCameraImage`` calls with the same matrices and lighting, both on a scene
+whose road TinyRenderer draws (``road_renderer="tinyrenderer"``), and the
+default camera (the road in closed form, the vehicles by TinyRenderer) against
+the same raw calls, i.e. against TinyRenderer drawing the same image; and LiDAR
 rays/s through ``Lidar.scan`` beside raw ``rayTestBatch`` calls on the same
 rays with the ``"pybullet"`` caster, and prints the overhead ratios (target:
 under 15%); it also times the default ``"analytic"`` caster on the same scan
@@ -28,7 +31,7 @@ import pybullet
 from mcff_gym.camera import Camera, CameraConfig
 from mcff_gym.lidar import RAY_BATCH_SIZE, Lidar, LidarConfig
 from mcff_gym.rig import RigConfig
-from mcff_gym.scene import Scene
+from mcff_gym.scene import Scene, SceneConfig
 from mcff_gym.traffic import Traffic, TrafficConfig
 
 
@@ -66,8 +69,10 @@ def main() -> None:
     state = traffic.reset(np.random.default_rng(args.seed))
     for _ in range(3):
         state = traffic.step(1)
-    scene = Scene()
+    scene = Scene(SceneConfig(road_renderer="tinyrenderer"))
     scene.sync(state)
+    analytic_scene = Scene(SceneConfig(road_renderer="analytic"))
+    analytic_scene.sync(state)
     rig = RigConfig()
     camera = Camera(CameraConfig(), rig)
     lidar = Lidar(dataclasses.replace(LidarConfig(), caster="pybullet"), rig)
@@ -98,6 +103,9 @@ def main() -> None:
     cam_ours, cam_raw = compare(
         lambda: camera.render(scene, state), raw_camera, args.frames, args.repeats
     )
+    cam_analytic, cam_analytic_raw = compare(
+        lambda: camera.render(analytic_scene, state), raw_camera, args.frames, args.repeats
+    )
 
     # -- LiDAR -----------------------------------------------------------------------------
     _, ray_from, ray_to = lidar.rays_world(pose)
@@ -122,6 +130,7 @@ def main() -> None:
     )
     points = len(lidar.scan(scene, state))
     scene.close()
+    analytic_scene.close()
     traffic.close()
 
     rays = lidar.config.rays
@@ -135,6 +144,8 @@ def main() -> None:
             "project_fps": 1.0 / cam_ours,
             "raw_fps": 1.0 / cam_raw,
             "overhead": cam_ours / cam_raw - 1.0,
+            "analytic_road_fps": 1.0 / cam_analytic,
+            "analytic_road_speedup_vs_raw": cam_analytic_raw / cam_analytic,
         },
         "lidar": {
             "rays_per_scan": rays,
@@ -154,6 +165,10 @@ def main() -> None:
     print(
         f"camera {cfg.width_px}x{cfg.height_px}: Camera.render {c['project_fps']:.1f} frames/s, "
         f"raw getCameraImage {c['raw_fps']:.1f} frames/s, overhead {100 * c['overhead']:+.1f}%"
+    )
+    print(
+        f"camera, road in closed form: {c['analytic_road_fps']:.1f} frames/s, "
+        f"{c['analytic_road_speedup_vs_raw']:.2f}x raw getCameraImage drawing the road"
     )
     print(
         f"lidar {rays} rays ({points} points): Lidar.scan {li['project_rays_per_s']:.3g} rays/s, "

@@ -11,7 +11,12 @@ renderer draws (checked in the tests to a pixel, depth to centimetres).
 
 Rendering always uses pybullet's TinyRenderer (a CPU rasteriser with the same
 output on every machine), never the OpenGL renderer, because the detector's
-calibration depends on the pixels. Lighting is fixed.
+calibration depends on the pixels. Lighting is fixed. With the scene's
+default ``road_renderer="analytic"`` TinyRenderer draws only the vehicles and
+the road under them comes from ``mcff_gym.road_image``, which reproduces
+TinyRenderer's road pixels in closed form at a fraction of the cost (the
+road's large quads were most of a frame); ``"tinyrenderer"`` draws the road
+with TinyRenderer too.
 """
 
 from __future__ import annotations
@@ -24,6 +29,16 @@ import numpy as np
 import pybullet
 
 from mcff_gym.rig import RigConfig, rigid_inverse, world_from_camera
+from mcff_gym.road_image import (
+    FACE_NORMALS,
+    RoadColors,
+    RoadLayout,
+    pixel_rays,
+    road_image,
+    shade,
+    snap,
+)
+from mcff_gym.scene import SceneConfig, road_layout
 
 if TYPE_CHECKING:
     from mcff_gym.scene import Scene
@@ -170,6 +185,12 @@ def rgb_with_sky(rgba: np.ndarray, sky: np.ndarray, sky_rgb: np.ndarray) -> np.n
     return np.ascontiguousarray(filled[..., None].view(np.uint8)[..., :3])
 
 
+def rgb_with_background(rgba: np.ndarray, empty: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """(H, W, 4) uint8 RGBA -> a fresh (H, W, 3) uint8 RGB with ``background`` (H, W, 3)
+    where ``empty`` (H, W)."""
+    return np.where(empty[..., None], background, np.asarray(rgba)[..., :3])
+
+
 def linearize_depth(z_buffer: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
     """OpenGL depth-buffer values in [0, 1] -> (same shape) float32 depth in metres.
 
@@ -194,6 +215,23 @@ class Camera:
         self.intrinsics = intrinsics(self.config)
         self._projection = pybullet_matrix(projection_matrix(self.config))
         self._sky = np.array(self.config.sky_rgb, dtype=np.uint8)
+        self._rays = pixel_rays(self.intrinsics, self.config.height_px, self.config.width_px)
+        self._roads: dict[SceneConfig, tuple[RoadLayout, RoadColors]] = {}
+
+    def road(self, scene_config: SceneConfig) -> tuple[RoadLayout, RoadColors]:
+        """The road's geometry and its faces' flat-shaded colours under this camera's light."""
+        road = self._roads.get(scene_config)
+        if road is None:
+            cfg = self.config
+            lit = (cfg.light_direction, cfg.ambient, cfg.diffuse, cfg.specular)
+            colors = RoadColors(
+                asphalt=shade(np.array(scene_config.road_rgb), FACE_NORMALS, *lit),
+                ground=shade(np.array(scene_config.ground_rgb), FACE_NORMALS[0], *lit),
+                marking=shade(np.array(scene_config.marking_rgb), FACE_NORMALS, *lit),
+                sky=self._sky,
+            )
+            road = self._roads[scene_config] = (road_layout(scene_config), colors)
+        return road
 
     def pybullet_matrices(self, ego_pose: np.ndarray) -> tuple[list[float], list[float]]:
         """View and projection matrices (pybullet's column-major lists) for an ego pose."""
@@ -220,9 +258,22 @@ class Camera:
         )
         shape = (cfg.height_px, cfg.width_px)
         z_buffer = np.reshape(z_buffer, shape)
-        rgb = rgb_with_sky(np.reshape(rgba, (*shape, 4)), z_buffer >= 1.0, self._sky)
+        nothing = z_buffer >= 1.0
         depth = linearize_depth(z_buffer, cfg.near_m, cfg.far_m)
         vehicle_id = scene.vehicle_ids_of_bodies(np.reshape(segmentation, shape))
+        if scene.config.road_renderer == "analytic":
+            # TinyRenderer drew the vehicles only; the road shows wherever none was drawn.
+            road_rgb, road_depth, _ = road_image(
+                *self.road(scene.config),
+                self._rays,
+                world_from_cam,
+                snap(pose[0], scene.config.dash_period_m),
+                cfg.far_m,
+            )
+            rgb = rgb_with_background(np.reshape(rgba, (*shape, 4)), nothing, road_rgb)
+            depth = np.where(nothing, road_depth, depth)
+        else:
+            rgb = rgb_with_sky(np.reshape(rgba, (*shape, 4)), nothing, self._sky)
         return CameraImage(
             rgb=rgb, depth_m=depth, vehicle_id=vehicle_id, world_from_camera=world_from_cam
         )

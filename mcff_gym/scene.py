@@ -10,8 +10,10 @@ Contents:
 
 - a "treadmill" that follows the ego along x in steps of the dash period (so
   that the markings stand still in the world): a 10 km wide collision slab
-  with its top at z = 0 (what the LiDAR hits between cars), and visual-only
-  ground, asphalt and lane markings spanning ``[-road_behind_m, road_ahead_m]``;
+  with its top at z = 0 (what the LiDAR hits between cars), and, with
+  ``road_renderer="tinyrenderer"``, visual-only ground, asphalt and lane
+  markings spanning ``[-road_behind_m, road_ahead_m]`` (by default the camera
+  draws that road in closed form instead: ``mcff_gym.road_image``);
 - one body per vehicle other than the ego (the sensors sit inside the ego,
   which therefore has no body), made of the boxes of
   ``mcff_gym.vehicle_shape.car_parts`` for that vehicle's size and coloured
@@ -32,10 +34,12 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 
+from mcff_gym.road_image import RoadLayout, snap
 from mcff_gym.traffic import LANE_WIDTH_M, TrafficState
 from mcff_gym.vehicle_shape import PART_NAMES, car_parts
 
 MARKING_STYLES = ("dashed", "solid", "none")
+ROAD_RENDERERS = ("analytic", "tinyrenderer")
 
 MAX_SHAPES_PER_ARRAY = 16
 """pybullet 3.2.7 crashes (segfault) on a ``create*ShapeArray`` of more than 16 shapes."""
@@ -76,6 +80,10 @@ class SceneConfig:
     marking_rgb: tuple[float, float, float] = (0.95, 0.95, 0.92)
     max_bodies_per_world: int = 512
     """Vehicle bodies created before the world is reset to free their shapes, >= 1."""
+    road_renderer: str = "analytic"
+    """How the camera draws the road: ``"analytic"`` (closed form, ``mcff_gym.road_image``;
+    the vehicles still by TinyRenderer) or ``"tinyrenderer"`` (visual road bodies, the
+    reference it is tested against). The LiDAR is unaffected."""
 
     def __post_init__(self) -> None:
         for name, low in (("lanes_count", 1), ("max_bodies_per_world", 1)):
@@ -94,6 +102,11 @@ class SceneConfig:
             raise ValueError(
                 f"SceneConfig.dash_length_m must lie in (0, dash_period_m={self.dash_period_m}], "
                 f"got {self.dash_length_m}"
+            )
+        if self.road_renderer not in ROAD_RENDERERS:
+            raise ValueError(
+                f"SceneConfig.road_renderer must be one of {ROAD_RENDERERS}, "
+                f"got {self.road_renderer!r}"
             )
         if self.marking_style not in MARKING_STYLES:
             raise ValueError(
@@ -151,6 +164,29 @@ def road_boxes(config: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
         ]
     colors += [cfg.marking_rgb] * (len(boxes) - len(colors))
     return np.array(boxes, dtype=np.float64), np.array(colors, dtype=np.float64)
+
+
+def road_layout(config: SceneConfig) -> RoadLayout:
+    """The geometry of :func:`road_boxes` as planes and bands, for ``mcff_gym.road_image``."""
+    cfg = config
+    top = 0.5 * cfg.lane_width_m
+    bottom = -(cfg.lanes_count - 0.5) * cfg.lane_width_m
+    separators = tuple((top - cfg.lane_width_m * np.arange(1, cfg.lanes_count)).tolist())
+    x0, x1 = -cfg.road_behind_m - cfg.dash_period_m, cfg.road_ahead_m + cfg.dash_period_m
+    return RoadLayout(
+        x_min=x0,
+        x_max=x1,
+        asphalt_center_y=0.5 * (top + bottom),
+        asphalt_half_width=0.5 * (top - bottom) + cfg.shoulder_m,
+        ground_half_width=0.5 * (x1 - x0),
+        solid_y=(top, bottom) + (separators if cfg.marking_style == "solid" else ()),
+        dashed_y=separators if cfg.marking_style == "dashed" else (),
+        dash_length=cfg.dash_length_m,
+        dash_period=cfg.dash_period_m,
+        marking_half_width=0.5 * cfg.marking_width_m,
+        marking_height=_MARKING_HEIGHT_M,
+        ground_drop=_GROUND_DROP_M,
+    )
 
 
 @dataclass
@@ -268,11 +304,10 @@ class Scene:
             pybullet.resetBasePositionAndOrientation(
                 self._bodies[vid].uid, (x, y, 0.0), quat, physicsClientId=client
             )
-        period = self.config.dash_period_m
-        snap = math.floor(float(state.position_m[0, 0]) / period) * period
+        snap_x = snap(float(state.position_m[0, 0]), self.config.dash_period_m)
         for uid in self._road_uids:
             pybullet.resetBasePositionAndOrientation(
-                uid, (snap, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), physicsClientId=client
+                uid, (snap_x, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), physicsClientId=client
             )
 
     # -- building -------------------------------------------------------------
@@ -303,6 +338,9 @@ class Scene:
         self._road_uids = [
             pybullet.createMultiBody(0.0, ground, hidden, (0.0, 0.0, 0.0), physicsClientId=client)
         ]
+        self._lut = np.full(2, -1, dtype=np.int32)
+        if self.config.road_renderer != "tinyrenderer":
+            return
         boxes, rgb = road_boxes(self.config)
         rgba = np.column_stack([rgb, np.ones(len(rgb))])
         for start in range(0, len(boxes), MAX_SHAPES_PER_ARRAY):
@@ -317,7 +355,6 @@ class Scene:
             self._road_uids.append(
                 pybullet.createMultiBody(0.0, -1, visual, (0.0, 0.0, 0.0), physicsClientId=client)
             )
-        self._lut = np.full(2, -1, dtype=np.int32)
 
     def _create_vehicle(self, key: tuple[float, ...]) -> int:
         client = self._client
