@@ -19,9 +19,11 @@ SEED=${SEED:-0}; EPOCHS=${EPOCHS:-8}; PROPOSAL_EPOCHS=${PROPOSAL_EPOCHS:-8}
 
 gen() {  # folder frames seed weather [splits]
   [ -f "$DATA/$1/ImageSets/test.txt" ] && return 0
-  # The documented tables were measured on data cast with pybullet: keep it byte for byte.
+  # The documented tables were measured on data cast with pybullet and a road drawn
+  # by TinyRenderer: keep it byte for byte.
   mcff sandbox generate --out "$DATA/$1" --frames "$2" --seed "$3" --weather "$4" \
-    ${5:+--splits $5} --lidar-caster pybullet --no-progress --json "$DATA/$1.json"
+    ${5:+--splits $5} --lidar-caster pybullet --road-renderer tinyrenderer --no-progress \
+    --json "$DATA/$1.json"
 }
 gen train_mix 1500 1 mix
 gen test_clear 300 1001 clear 0,0,1

@@ -18,6 +18,7 @@ from pathlib import Path
 from detector.arguments import float_list, folder, non_negative_int, positive_int, usage_error
 from mcff_gym.degradation import PRESET_NAMES
 from mcff_gym.raycast import CASTERS
+from mcff_gym.road_image import ROAD_RENDERERS
 
 PERCEPTIONS = ("mcff", "oracle", "blind")
 
@@ -59,6 +60,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=CASTERS[0],
         help="how the LiDAR is cast (default analytic; 'pybullet' reproduces data written "
         "before the closed-form caster, byte for byte)",
+    )
+    generate.add_argument(
+        "--road-renderer",
+        choices=ROAD_RENDERERS,
+        default=ROAD_RENDERERS[0],
+        help="how the camera draws the road (default analytic; 'tinyrenderer' reproduces data "
+        "written before the closed-form road, byte for byte)",
     )
     generate.add_argument("--json", type=Path, default=None, help="write the summary as JSON")
     generate.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -121,6 +129,7 @@ def run_generate(args: argparse.Namespace) -> int:
     """``mcff sandbox generate``: validate everything, then write the dataset."""
     from mcff_gym.lidar import LidarConfig
     from mcff_gym.sandbox import SandboxConfig, check_out_dir, generate
+    from mcff_gym.scene import SceneConfig
 
     command = "sandbox generate"
     if args.json is not None and args.json.is_dir():
@@ -132,6 +141,7 @@ def run_generate(args: argparse.Namespace) -> int:
             weather=args.weather,
             split_fractions=args.splits,
             lidar=LidarConfig.dense(caster=args.lidar_caster),
+            scene=SceneConfig(road_renderer=args.road_renderer),
         )
     except ValueError as exc:
         return usage_error(command, str(exc))

@@ -19,6 +19,7 @@ from mcff_gym.degradation import PRESET_NAMES, DegradationConfig, SeveritySchedu
 from mcff_gym.lidar import LidarConfig
 from mcff_gym.reward import RewardConfig
 from mcff_gym.rig import RigConfig
+from mcff_gym.road_image import ROAD_RENDERERS
 from mcff_gym.scene import SceneConfig
 from mcff_gym.tracking import TrackerConfig
 from mcff_gym.traffic import TrafficConfig
@@ -110,6 +111,10 @@ class DriveConfig:
     """The LiDAR (64 x 250 rays over 90 degrees)."""
     rig: RigConfig = field(default_factory=RigConfig)
     """Sensor mounting on the ego."""
+    road_renderer: str = "analytic"
+    """How the camera draws the road: ``"analytic"`` (closed form) or ``"tinyrenderer"``
+    (``mcff_gym.scene.SceneConfig.road_renderer``; the pixels agree but for the odd
+    sample on a marking's edge)."""
 
     def __post_init__(self) -> None:
         nested: dict[str, type] = {
@@ -169,6 +174,7 @@ class DriveConfig:
             ("weather", PRESET_NAMES),
             ("perception", PERCEPTION_MODES),
             ("calibration", CALIBRATIONS),
+            ("road_renderer", ROAD_RENDERERS),
         ):
             value = getattr(self, name)
             if value not in allowed:
@@ -230,7 +236,7 @@ class DriveConfig:
     @property
     def scene(self) -> SceneConfig:
         """The pybullet road for ``lanes_count`` lanes."""
-        return SceneConfig(lanes_count=self.lanes_count)
+        return SceneConfig(lanes_count=self.lanes_count, road_renderer=self.road_renderer)
 
     @property
     def max_episode_steps(self) -> int:

@@ -33,6 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+ROAD_RENDERERS = ("analytic", "tinyrenderer")
+"""``SceneConfig.road_renderer`` values: this module, or TinyRenderer drawing the road's boxes."""
+
 SPECULAR_EXPONENT = 2.0
 """TinyRenderer's specular exponent for an untextured shape."""
 

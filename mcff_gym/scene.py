@@ -34,12 +34,11 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 
-from mcff_gym.road_image import RoadLayout, snap
+from mcff_gym.road_image import ROAD_RENDERERS, RoadLayout, snap
 from mcff_gym.traffic import LANE_WIDTH_M, TrafficState
 from mcff_gym.vehicle_shape import PART_NAMES, car_parts
 
 MARKING_STYLES = ("dashed", "solid", "none")
-ROAD_RENDERERS = ("analytic", "tinyrenderer")
 
 MAX_SHAPES_PER_ARRAY = 16
 """pybullet 3.2.7 crashes (segfault) on a ``create*ShapeArray`` of more than 16 shapes."""

@@ -125,6 +125,9 @@ def test_bad_input_raises_clear_errors() -> None:
         gym.make("MCFFDriveOracle-v0", max_objects=0)
     with pytest.raises(ValueError, match="weather"):
         MCFFDriveEnv(perception="oracle", weather="snow")
+    with pytest.raises(ValueError, match="DriveConfig.road_renderer"):
+        MCFFDriveEnv(perception="oracle", road_renderer="opengl")
+    assert DriveConfig(road_renderer="tinyrenderer").scene.road_renderer == "tinyrenderer"
     for speeds in (25.0, [30.0, 20.0]):
         with pytest.raises(ValueError, match="target_speeds_mps"):
             gym.make("MCFFDriveOracle-v0", target_speeds_mps=speeds)

@@ -404,3 +404,24 @@ def test_cli_lidar_caster_changes_the_points_only_within_bullets_tolerance(tmp_p
             ["sandbox", "generate", "--out", str(tmp_path / "x"), "--frames", "1"]
             + ["--lidar-caster", "embree"]
         )
+
+
+def test_cli_road_renderer_changes_no_label_and_hardly_a_pixel(tmp_path):
+    frames = {}
+    for renderer in ("analytic", "tinyrenderer"):
+        out = tmp_path / renderer
+        args = parse(
+            ["sandbox", "generate", "--out", str(out), "--frames", "2", "--seed", "3"]
+            + ["--no-progress", "--road-renderer", renderer]
+        )
+        assert args.handler(args) == 0
+        frames[renderer] = [KittiDataset(out).frame(i) for i in ("000000", "000001")]
+    for a, b in zip(frames["analytic"], frames["tinyrenderer"], strict=True):
+        assert ((a.image != b.image).any(axis=-1)).sum() <= 10
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.labels.location, b.labels.location)
+    with pytest.raises(SystemExit):
+        parse(
+            ["sandbox", "generate", "--out", str(tmp_path / "x"), "--frames", "1"]
+            + ["--road-renderer", "opengl"]
+        )
