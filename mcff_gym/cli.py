@@ -113,6 +113,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench.add_argument(
         "--detector-checkpoint", default="default", metavar="CKPT", help="CKPT or 'default'"
     )
+    bench.add_argument(
+        "--road-renderer",
+        choices=ROAD_RENDERERS,
+        default=ROAD_RENDERERS[0],
+        help="how the camera draws the road (default analytic)",
+    )
     bench.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
     bench.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     bench.set_defaults(handler=run_env_bench)
@@ -189,6 +195,7 @@ def run_env_bench(args: argparse.Namespace) -> int:
             vehicles_count=args.vehicles,
             lanes_count=args.lanes,
             detector_checkpoint=args.detector_checkpoint,
+            env_kwargs={"road_renderer": args.road_renderer},
         )
     except ValueError as exc:
         return usage_error(command, str(exc))

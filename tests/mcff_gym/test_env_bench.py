@@ -82,9 +82,11 @@ def test_cli_bench_writes_the_figures(tmp_path, capsys) -> None:
     out = tmp_path / "bench.json"
     argv = ["env", "bench", "--steps", "5", "--warmup", "1", "--perception", "oracle"]
     argv += ["--vehicles", "3", "--json", str(out), "--no-progress"]
+    argv += ["--road-renderer", "tinyrenderer"]
     args = build_parser().parse_args(argv)
     assert args.handler(args) == 0
     result = json.loads(out.read_text())
+    assert result["config"]["env_kwargs"] == {"road_renderer": "tinyrenderer"}
     assert {"highway_fast", "mcff", "ratio", "oracle", "oracle_ratio", "machine", "config"} <= set(
         result
     )
