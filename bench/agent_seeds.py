@@ -1,12 +1,14 @@
 """The training-seed table of docs/agents.md from the JSON that bench/agent_study.sh writes.
 
     python bench/agent_seeds.py --eval /work/agent_eval --seeds 0,1,2 \\
-        --pattern 'ppo_{perception}_mix_g99_s{seed}_25000' [--a mcff] [--b blind]
+        --pattern 'ppo_{perception}_mix_g99_s{seed}_25000' [--pattern ...] [--a mcff] [--b blind]
 
 Reads ``EVAL/<pattern>.json`` (``mcff agent eval``) for perceptions A and B
 and every seed; a missing file is a row of dashes, never a number from
-elsewhere. Per seed: each side's collision rate, mean speed and return, and
-the paired crashes on the shared episode seeds (McNemar). Over seeds: the
+elsewhere. Several ``--pattern`` pool evaluations of the same runs on
+disjoint episode sets (e.g. two evaluation seeds) into one report per run.
+Per seed: each side's collision rate, mean speed and return, and the paired
+crashes on the shared episode seeds (McNemar). Over seeds: the
 mean with a Student-t interval over training seeds, A's collision rate
 relative to B's (the issue's "30 % lower"), its speed relative to B's, the
 paired t-test over seeds of the collision-rate difference, and McNemar on
@@ -24,7 +26,7 @@ from typing import Any
 from detector_tables import load, table  # bench/, beside this script
 
 from agents.compare import mcnemar_exact_p, paired_crashes
-from agents.evaluate import mean_interval, t_two_sided_p
+from agents.evaluate import EpisodeStats, mean_interval, summarize, t_two_sided_p
 
 METRICS = ("collision_rate", "mean_speed_mps", "return")
 
@@ -49,14 +51,39 @@ def discordant(a: dict[str, Any], b: dict[str, Any]) -> tuple[int, int]:
     return counts[1], counts[2]
 
 
+def merge(reports: list[dict[str, Any] | None]) -> dict[str, Any] | None:
+    """Reports of one run on disjoint episode sets -> one report over all their episodes.
+
+    None if any is missing; ValueError if two share an episode seed (then they
+    are not separate evaluations and pooling would count episodes twice).
+    """
+    if any(report is None for report in reports):
+        return None
+    present = [report for report in reports if report is not None]
+    if len(present) == 1:
+        return present[0]
+    episodes = [e for report in present for e in only_preset(report)["episodes"]]
+    seeds = [e["seed"] for e in episodes]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError("the reports share episode seeds: pooling would count episodes twice")
+    stats = [EpisodeStats(**e) for e in episodes]
+    metrics = {name: {"value": est.value} for name, est in summarize(stats).items()}
+    return {"presets": {"pooled": {"episodes": episodes, "metrics": metrics}}}
+
+
 def fmt(value: float, spec: str) -> str:
     return format(value, spec) if math.isfinite(value) else "-"
 
 
-def seeds_report(eval_dir: Path, pattern: str, seeds: list[int], a: str, b: str) -> str:
+def seeds_report(eval_dir: Path, patterns: list[str], seeds: list[int], a: str, b: str) -> str:
     """The per-seed table and the over-seeds table, as markdown."""
     reports = {
-        (side, seed): load(eval_dir / (pattern.format(perception=side, seed=seed) + ".json"))
+        (side, seed): merge(
+            [
+                load(eval_dir / (pattern.format(perception=side, seed=seed) + ".json"))
+                for pattern in patterns
+            ]
+        )
         for side in (a, b)
         for seed in seeds
     }
@@ -132,7 +159,12 @@ def seeds_report(eval_dir: Path, pattern: str, seeds: list[int], a: str, b: str)
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--eval", type=Path, required=True, help="folder of eval JSON")
-    parser.add_argument("--pattern", required=True, help="file stem with {perception} and {seed}")
+    parser.add_argument(
+        "--pattern",
+        required=True,
+        action="append",
+        help="file stem with {perception} and {seed}; repeat to pool disjoint evaluations",
+    )
     parser.add_argument("--seeds", required=True, help="training seeds, e.g. 0,1,2")
     parser.add_argument("--a", default="mcff", help="perception A (default mcff)")
     parser.add_argument("--b", default="blind", help="perception B (default blind)")
@@ -143,11 +175,15 @@ def main() -> None:
         parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
     if not seeds:
         parser.error("--seeds names no seed")
-    if "{perception}" not in args.pattern or "{seed}" not in args.pattern:
-        parser.error(f"--pattern must contain {{perception}} and {{seed}}, got {args.pattern!r}")
+    for pattern in args.pattern:
+        if "{perception}" not in pattern or "{seed}" not in pattern:
+            parser.error(f"--pattern must contain {{perception}} and {{seed}}, got {pattern!r}")
     if not args.eval.is_dir():
         parser.error(f"--eval {str(args.eval)!r} is not a folder")
-    print(seeds_report(args.eval, args.pattern, seeds, args.a, args.b), end="")
+    try:
+        print(seeds_report(args.eval, args.pattern, seeds, args.a, args.b), end="")
+    except ValueError as exc:
+        parser.error(str(exc))
 
 
 if __name__ == "__main__":
