@@ -34,7 +34,7 @@ from mcff_gym.road_image import (
     RoadColors,
     RoadLayout,
     pixel_rays,
-    road_image,
+    road_surface,
     shade,
     snap,
 )
@@ -186,9 +186,14 @@ def rgb_with_sky(rgba: np.ndarray, sky: np.ndarray, sky_rgb: np.ndarray) -> np.n
 
 
 def rgb_with_background(rgba: np.ndarray, empty: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """(H, W, 4) uint8 RGBA -> a fresh (H, W, 3) uint8 RGB with ``background`` (H, W, 3)
-    where ``empty`` (H, W)."""
-    return np.where(empty[..., None], background, np.asarray(rgba)[..., :3])
+    """(H, W, 4) uint8 RGBA -> a fresh (H, W, 3) uint8 RGB with ``background`` where ``empty``.
+
+    ``background`` (H, W) uint32 whole RGBA pixels (``RoadColors.words``);
+    whole-pixel words, as in :func:`rgb_with_sky`.
+    """
+    words = np.ascontiguousarray(rgba, dtype=np.uint8).view(np.uint32)[..., 0]
+    filled = np.where(empty, background, words)
+    return np.ascontiguousarray(filled[..., None].view(np.uint8)[..., :3])
 
 
 def linearize_depth(z_buffer: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
@@ -216,10 +221,14 @@ class Camera:
         self._projection = pybullet_matrix(projection_matrix(self.config))
         self._sky = np.array(self.config.sky_rgb, dtype=np.uint8)
         self._rays = pixel_rays(self.intrinsics, self.config.height_px, self.config.width_px)
-        self._roads: dict[SceneConfig, tuple[RoadLayout, RoadColors]] = {}
+        self._roads: dict[SceneConfig, tuple[RoadLayout, RoadColors, np.ndarray]] = {}
 
     def road(self, scene_config: SceneConfig) -> tuple[RoadLayout, RoadColors]:
         """The road's geometry and its faces' flat-shaded colours under this camera's light."""
+        layout, colors, _ = self._road(scene_config)
+        return layout, colors
+
+    def _road(self, scene_config: SceneConfig) -> tuple[RoadLayout, RoadColors, np.ndarray]:
         road = self._roads.get(scene_config)
         if road is None:
             cfg = self.config
@@ -230,7 +239,8 @@ class Camera:
                 marking=shade(np.array(scene_config.marking_rgb), FACE_NORMALS, *lit),
                 sky=self._sky,
             )
-            road = self._roads[scene_config] = (road_layout(scene_config), colors)
+            road = (road_layout(scene_config), colors, colors.words())
+            self._roads[scene_config] = road
         return road
 
     def pybullet_matrices(self, ego_pose: np.ndarray) -> tuple[list[float], list[float]]:
@@ -263,14 +273,15 @@ class Camera:
         vehicle_id = scene.vehicle_ids_of_bodies(np.reshape(segmentation, shape))
         if scene.config.road_renderer == "analytic":
             # TinyRenderer drew the vehicles only; the road shows wherever none was drawn.
-            road_rgb, road_depth, _ = road_image(
-                *self.road(scene.config),
+            layout, _, words = self._road(scene.config)
+            surface, road_depth = road_surface(
+                layout,
                 self._rays,
                 world_from_cam,
                 snap(pose[0], scene.config.dash_period_m),
                 cfg.far_m,
             )
-            rgb = rgb_with_background(np.reshape(rgba, (*shape, 4)), nothing, road_rgb)
+            rgb = rgb_with_background(np.reshape(rgba, (*shape, 4)), nothing, words[surface])
             depth = np.where(nothing, road_depth, depth)
         else:
             rgb = rgb_with_sky(np.reshape(rgba, (*shape, 4)), nothing, self._sky)

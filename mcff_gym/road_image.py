@@ -121,8 +121,13 @@ class RoadColors:
     sky: np.ndarray
 
     def table(self) -> np.ndarray:
-        """(12, 3) uint8 colour of each surface code of :func:`road_image`."""
+        """(12, 3) uint8 colour of each surface code of :func:`road_surface`."""
         return np.vstack([self.sky, self.ground, self.asphalt, self.marking]).astype(np.uint8)
+
+    def words(self) -> np.ndarray:
+        """(12,) uint32: :meth:`table` as opaque RGBA pixels, for whole-pixel composites."""
+        rgba = np.column_stack([self.table(), np.full(len(self.table()), 255, np.uint8)])
+        return np.ascontiguousarray(rgba).view(np.uint32)[:, 0]
 
 
 def pixel_rays(intrinsics: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -146,7 +151,7 @@ def _inside_markings(layout: RoadLayout, x: np.ndarray, y: np.ndarray) -> np.nda
 
 
 SKY, GROUND, ASPHALT, MARKING = 0, 1, 2, 7
-"""Surface codes of :func:`road_image`: face ``f`` of the asphalt is ``ASPHALT + f``, of a
+"""Surface codes of :func:`road_surface`: face ``f`` of the asphalt is ``ASPHALT + f``, of a
 marking ``MARKING + f`` (:data:`FACE_NORMALS` order)."""
 
 
@@ -158,14 +163,29 @@ def road_image(
     snap_x: float,
     far_m: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The road as the camera sees it, with no vehicles.
+    """The road as the camera sees it, with no vehicles: :func:`road_surface` in colour.
+
+    Returns ``rgb`` (H, W, 3) uint8 (``colors.sky`` where no road face is
+    hit), ``depth`` (H, W) float32 metres and ``surface`` (H, W) uint8 codes.
+    """
+    surface, depth = road_surface(layout, rays_cam, world_from_camera, snap_x, far_m)
+    return colors.table()[surface], depth, surface
+
+
+def road_surface(
+    layout: RoadLayout,
+    rays_cam: np.ndarray,
+    world_from_camera: np.ndarray,
+    snap_x: float,
+    far_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which road face each pixel sees, and how deep.
 
     ``rays_cam`` (H, W, 3) from :func:`pixel_rays`; ``world_from_camera``
-    (4, 4); ``snap_x`` the treadmill's x (metres). Returns ``rgb`` (H, W, 3)
-    uint8 (``colors.sky`` where no road face is hit), ``depth`` (H, W)
-    float32 metres along the optical axis (``far_m`` for the sky) and
-    ``surface`` (H, W) uint8 codes (:data:`SKY`, :data:`GROUND`,
-    ``ASPHALT + face``, ``MARKING + face``).
+    (4, 4); ``snap_x`` the treadmill's x (metres). Returns ``surface`` (H, W)
+    uint8 codes (:data:`SKY`, :data:`GROUND`, ``ASPHALT + face``,
+    ``MARKING + face``) and ``depth`` (H, W) float32 metres along the optical
+    axis (``far_m`` for the sky).
     """
     height, width = rays_cam.shape[:2]
     pose = np.asarray(world_from_camera, dtype=np.float64)
@@ -203,8 +223,16 @@ def road_image(
     # Seen from beside the road (the ego off it), the asphalt's edge shows above the ground.
     asphalt_side = rest & (np.abs(offset) <= layout.asphalt_half_width)
     ground = rest & ~asphalt_side & (np.abs(offset) <= layout.ground_half_width)
-    code = np.select([top, asphalt, ground], [MARKING + TOP, ASPHALT + TOP, GROUND], SKY)
-    t_hit = np.select([top, asphalt, ground], [t_top, t_road, t_ground], far_m)
+    # The masks are disjoint: each face writes its own pixels.
+    code = np.zeros(len(down), dtype=np.uint8)
+    t_hit = np.full(len(down), far_m)
+    for mask, value, t in (
+        (top, MARKING + TOP, t_top),
+        (asphalt, ASPHALT + TOP, t_road),
+        (ground, GROUND, t_ground),
+    ):
+        code[mask] = value
+        t_hit[mask] = t[mask]
     if np.any(side):
         face, t_side = _side_faces(layout, d[side], origin, on_foot[side])
         code[side] = MARKING + face
@@ -216,11 +244,7 @@ def road_image(
         t_hit[asphalt_side] = (y_face - origin[1]) / dy
     surface[down] = code
     depth[down] = t_hit
-    return (
-        colors.table()[surface].reshape(height, width, 3),
-        depth.reshape(height, width),
-        surface.reshape(height, width),
-    )
+    return surface.reshape(height, width), depth.reshape(height, width)
 
 
 def _side_faces(
