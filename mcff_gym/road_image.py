@@ -14,15 +14,18 @@ It reproduces TinyRenderer's conventions so that the pixels agree:
   camera's centre-of-pixel intrinsics; ``mcff_gym.camera.projection_matrix``);
 - faces: a ray going down meets a marking's top (z = marking height), else a
   marking's side face between that height and the asphalt, else the asphalt
-  top (z = 0), else the ground top (z = -ground drop); back faces are culled,
-  so only the faces turned towards the camera are ever seen;
+  top (z = 0), else (seen from beside the road) the asphalt's side, else the
+  ground top (z = -ground drop); back faces are culled, so only the faces
+  turned towards the camera are ever seen;
 - far plane: fragments deeper than ``far_m`` along the optical axis are
   discarded (sky), as TinyRenderer discards clip depths beyond it;
 - shading: :func:`shade`, TinyRenderer's flat shading of a white-textured
   box with ambient, diffuse and specular coefficients (exponent 2).
 
 ``tests/mcff_gym/test_road_image.py`` checks it against TinyRenderer on
-rendered frames, pixel for pixel.
+rendered frames, pixel for pixel but for the odd sample on a marking's edge,
+where float32 (TinyRenderer) and float64 (here) round apart: 12 of 2.6 million
+pixels over 49 env frames.
 """
 
 from __future__ import annotations
