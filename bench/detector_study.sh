@@ -53,8 +53,10 @@ for run in $RUNS; do
   [ "$EPOCHS/$PROPOSAL_EPOCHS" = 8/8 ] || run=${run}_e${EPOCHS}p$PROPOSAL_EPOCHS
   [ "$SEED" = 0 ] || run=${run}_s$SEED
   ckpt=$OUT/mcff_$run.pt
+  # --resume continues a run a stopped session left behind (and starts afresh without one).
   [ -f "$OUT/mcff_${run}_train.json" ] || mcff detector train --data "$DATA/train_mix" --out "$ckpt" \
-    --epochs "$EPOCHS" --proposal-epochs "$PROPOSAL_EPOCHS" --seed "$SEED" "${extra[@]}" --no-progress --json "$OUT/mcff_${run}_train.json"
+    --epochs "$EPOCHS" --proposal-epochs "$PROPOSAL_EPOCHS" --seed "$SEED" "${extra[@]}" --resume \
+    --no-progress --json "$OUT/mcff_${run}_train.json"
   # NMI_EDGES sets the mondrian calibrator's interior bin edges (default
   # 0.25,0.5,0.75); the shipped checkpoint used NMI_EDGES=0.7132,0.7173.
   mcff detector calibrate --data "$DATA/train_mix" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
