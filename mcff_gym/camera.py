@@ -173,27 +173,22 @@ def pybullet_matrix(matrix: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(matrix, dtype=np.float64).T.reshape(16)]
 
 
-def rgb_with_sky(rgba: np.ndarray, sky: np.ndarray, sky_rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 4) uint8 RGBA -> a fresh (H, W, 3) uint8 RGB with ``sky_rgb`` where ``sky`` (H, W).
-
-    Works on whole pixels as uint32 words: a masked assignment into the
-    3-channel copy took ~2 ms a frame (416 x 128, measured under load), this ~0.4 ms.
-    """
-    words = np.ascontiguousarray(rgba, dtype=np.uint8).view(np.uint32)[..., 0]
-    sky_word = np.array([*sky_rgb, 255], dtype=np.uint8).view(np.uint32)[0]
-    filled = np.where(sky, sky_word, words)
-    return np.ascontiguousarray(filled[..., None].view(np.uint8)[..., :3])
-
-
 def rgb_with_background(rgba: np.ndarray, empty: np.ndarray, background: np.ndarray) -> np.ndarray:
     """(H, W, 4) uint8 RGBA -> a fresh (H, W, 3) uint8 RGB with ``background`` where ``empty``.
 
-    ``background`` (H, W) uint32 whole RGBA pixels (``RoadColors.words``);
-    whole-pixel words, as in :func:`rgb_with_sky`.
+    ``background``: uint32 whole RGBA pixels, (H, W) (``RoadColors.words``) or
+    one word. Works on whole pixels: a masked assignment into the 3-channel
+    copy took ~2 ms a frame (416 x 128, measured under load), this ~0.4 ms.
     """
     words = np.ascontiguousarray(rgba, dtype=np.uint8).view(np.uint32)[..., 0]
     filled = np.where(empty, background, words)
     return np.ascontiguousarray(filled[..., None].view(np.uint8)[..., :3])
+
+
+def rgb_with_sky(rgba: np.ndarray, sky: np.ndarray, sky_rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 4) uint8 RGBA -> a fresh (H, W, 3) uint8 RGB with ``sky_rgb`` where ``sky`` (H, W)."""
+    sky_word = np.array([*sky_rgb, 255], dtype=np.uint8).view(np.uint32)[0]
+    return rgb_with_background(rgba, sky, sky_word)
 
 
 def linearize_depth(z_buffer: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
@@ -221,14 +216,10 @@ class Camera:
         self._projection = pybullet_matrix(projection_matrix(self.config))
         self._sky = np.array(self.config.sky_rgb, dtype=np.uint8)
         self._rays = pixel_rays(self.intrinsics, self.config.height_px, self.config.width_px)
-        self._roads: dict[SceneConfig, tuple[RoadLayout, RoadColors, np.ndarray]] = {}
+        self._roads: dict[SceneConfig, tuple[RoadLayout, RoadColors]] = {}
 
     def road(self, scene_config: SceneConfig) -> tuple[RoadLayout, RoadColors]:
         """The road's geometry and its faces' flat-shaded colours under this camera's light."""
-        layout, colors, _ = self._road(scene_config)
-        return layout, colors
-
-    def _road(self, scene_config: SceneConfig) -> tuple[RoadLayout, RoadColors, np.ndarray]:
         road = self._roads.get(scene_config)
         if road is None:
             cfg = self.config
@@ -239,8 +230,7 @@ class Camera:
                 marking=shade(np.array(scene_config.marking_rgb), FACE_NORMALS, *lit),
                 sky=self._sky,
             )
-            road = (road_layout(scene_config), colors, colors.words())
-            self._roads[scene_config] = road
+            road = self._roads[scene_config] = (road_layout(scene_config), colors)
         return road
 
     def pybullet_matrices(self, ego_pose: np.ndarray) -> tuple[list[float], list[float]]:
@@ -273,7 +263,7 @@ class Camera:
         vehicle_id = scene.vehicle_ids_of_bodies(np.reshape(segmentation, shape))
         if scene.config.road_renderer == "analytic":
             # TinyRenderer drew the vehicles only; the road shows wherever none was drawn.
-            layout, _, words = self._road(scene.config)
+            layout, colors = self.road(scene.config)
             surface, road_depth = road_surface(
                 layout,
                 self._rays,
@@ -281,7 +271,7 @@ class Camera:
                 snap(pose[0], scene.config.dash_period_m),
                 cfg.far_m,
             )
-            rgb = rgb_with_background(np.reshape(rgba, (*shape, 4)), nothing, words[surface])
+            rgb = rgb_with_background(np.reshape(rgba, (*shape, 4)), nothing, colors.words[surface])
             depth = np.where(nothing, road_depth, depth)
         else:
             rgb = rgb_with_sky(np.reshape(rgba, (*shape, 4)), nothing, self._sky)

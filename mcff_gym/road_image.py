@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -127,9 +128,11 @@ class RoadColors:
         """(12, 3) uint8 colour of each surface code of :func:`road_surface`."""
         return np.vstack([self.sky, self.ground, self.asphalt, self.marking]).astype(np.uint8)
 
+    @cached_property
     def words(self) -> np.ndarray:
         """(12,) uint32: :meth:`table` as opaque RGBA pixels, for whole-pixel composites."""
-        rgba = np.column_stack([self.table(), np.full(len(self.table()), 255, np.uint8)])
+        table = self.table()
+        rgba = np.column_stack([table, np.full(len(table), 255, np.uint8)])
         return np.ascontiguousarray(rgba).view(np.uint32)[:, 0]
 
 
@@ -237,7 +240,7 @@ def road_surface(
         code[mask] = value
         t_hit[mask] = t[mask]
     if np.any(side):
-        face, t_side = _side_faces(layout, d[side], origin, on_foot[side])
+        face, t_side = _side_faces(layout, d[side], origin, on_foot[side], x_road[side])
         code[side] = MARKING + face
         t_hit[side] = t_side
     if np.any(asphalt_side):
@@ -251,9 +254,15 @@ def road_surface(
 
 
 def _side_faces(
-    layout: RoadLayout, rays: np.ndarray, origin: np.ndarray, marking: np.ndarray
+    layout: RoadLayout,
+    rays: np.ndarray,
+    origin: np.ndarray,
+    marking: np.ndarray,
+    x_road: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rays (M, 3) entering marking ``marking`` (M,) through a side -> (face, depth).
+
+    ``x_road`` (M,) is where each ray meets z = 0 (inside the marking's footprint).
 
     The entry face is the slab (x or y) whose entry comes last, as in a
     ray-box slab test; along x a dash spans ``[k period, k period + length]``
@@ -263,8 +272,6 @@ def _side_faces(
     lines_y = np.array(layout.solid_y + layout.dashed_y, dtype=np.float64)
     centre_y = lines_y[marking]
     dashed = marking >= len(layout.solid_y)
-    t_road = -origin[2] / rays[:, 2]
-    x_road = origin[0] + t_road * rays[:, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
         half = np.where(rays[:, 1] > 0, -1.0, 1.0) * layout.marking_half_width
         y_face = centre_y + half

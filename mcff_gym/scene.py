@@ -125,48 +125,9 @@ def yaw_quaternions(yaw: np.ndarray) -> np.ndarray:
     return np.stack([zero, zero, np.sin(half), np.cos(half)], axis=-1)
 
 
-def road_boxes(config: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The treadmill's boxes in its own frame (x along the road, origin at the ego's snap point).
-
-    Returns ``(boxes, rgb)``: (B, 2, 3) centres and half extents, (B, 3) colours;
-    ground first, then asphalt, then the painted lines.
-    """
-    cfg = config
-    top = 0.5 * cfg.lane_width_m
-    bottom = -(cfg.lanes_count - 0.5) * cfg.lane_width_m
-    x0, x1 = -cfg.road_behind_m - cfg.dash_period_m, cfg.road_ahead_m + cfg.dash_period_m
-    xc, hx = 0.5 * (x0 + x1), 0.5 * (x1 - x0)
-    road_half_width = 0.5 * (top - bottom) + cfg.shoulder_m
-    boxes = [
-        # Ground: wide enough to reach the horizon on either side.
-        ((xc, 0.5 * (top + bottom), -_GROUND_DROP_M - 0.5), (hx, hx, 0.5)),
-        (
-            (xc, 0.5 * (top + bottom), -0.5 * _ROAD_THICKNESS_M),
-            (hx, road_half_width, 0.5 * _ROAD_THICKNESS_M),
-        ),
-    ]
-    colors = [cfg.ground_rgb, cfg.road_rgb]
-    half_line = (0.5 * cfg.marking_width_m, 0.5 * _MARKING_HEIGHT_M)
-    for y in (top, bottom):
-        boxes.append(((xc, y, half_line[1]), (hx, half_line[0], half_line[1])))
-    separators = top - cfg.lane_width_m * np.arange(1, cfg.lanes_count)
-    if cfg.marking_style == "solid":
-        boxes += [((xc, y, half_line[1]), (hx, half_line[0], half_line[1])) for y in separators]
-    elif cfg.marking_style == "dashed":
-        starts = np.arange(math.floor(x0 / cfg.dash_period_m), math.ceil(x1 / cfg.dash_period_m))
-        dash_x = (starts * cfg.dash_period_m + 0.5 * cfg.dash_length_m).tolist()
-        half_dash = 0.5 * cfg.dash_length_m
-        boxes += [
-            ((x, y, half_line[1]), (half_dash, half_line[0], half_line[1]))
-            for y in separators.tolist()
-            for x in dash_x
-        ]
-    colors += [cfg.marking_rgb] * (len(boxes) - len(colors))
-    return np.array(boxes, dtype=np.float64), np.array(colors, dtype=np.float64)
-
-
 def road_layout(config: SceneConfig) -> RoadLayout:
-    """The geometry of :func:`road_boxes` as planes and bands, for ``mcff_gym.road_image``."""
+    """The road's geometry as planes and bands: what :func:`road_boxes` builds and
+    ``mcff_gym.road_image`` draws."""
     cfg = config
     top = 0.5 * cfg.lane_width_m
     bottom = -(cfg.lanes_count - 0.5) * cfg.lane_width_m
@@ -186,6 +147,38 @@ def road_layout(config: SceneConfig) -> RoadLayout:
         marking_height=_MARKING_HEIGHT_M,
         ground_drop=_GROUND_DROP_M,
     )
+
+
+def road_boxes(config: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The treadmill's boxes in its own frame (x along the road, origin at the ego's snap point).
+
+    Returns ``(boxes, rgb)``: (B, 2, 3) centres and half extents, (B, 3) colours;
+    ground first, then asphalt, then the painted lines; built from :func:`road_layout`.
+    """
+    cfg, road = config, road_layout(config)
+    xc, hx = 0.5 * (road.x_min + road.x_max), 0.5 * (road.x_max - road.x_min)
+    yc = road.asphalt_center_y
+    boxes = [
+        # Ground: wide enough to reach the horizon on either side.
+        ((xc, yc, -road.ground_drop - 0.5), (road.ground_half_width, road.ground_half_width, 0.5)),
+        (
+            (xc, yc, -0.5 * _ROAD_THICKNESS_M),
+            (hx, road.asphalt_half_width, 0.5 * _ROAD_THICKNESS_M),
+        ),
+    ]
+    colors = [cfg.ground_rgb, cfg.road_rgb]
+    half_line = (road.marking_half_width, 0.5 * road.marking_height)
+    boxes += [((xc, y, half_line[1]), (hx, *half_line)) for y in road.solid_y]
+    if road.dashed_y:
+        period = road.dash_period
+        starts = np.arange(math.floor(road.x_min / period), math.ceil(road.x_max / period))
+        dash_x = (starts * period + 0.5 * road.dash_length).tolist()
+        half_dash = 0.5 * road.dash_length
+        boxes += [
+            ((x, y, half_line[1]), (half_dash, *half_line)) for y in road.dashed_y for x in dash_x
+        ]
+    colors += [cfg.marking_rgb] * (len(boxes) - len(colors))
+    return np.array(boxes, dtype=np.float64), np.array(colors, dtype=np.float64)
 
 
 @dataclass

@@ -381,17 +381,25 @@ def test_cli_generate_writes_a_dataset(tmp_path, capsys):
     assert KittiDataset(out).ids() == ["000000"]
 
 
-def test_cli_lidar_caster_changes_the_points_only_within_bullets_tolerance(tmp_path):
-    frames = {}
-    for caster in ("analytic", "pybullet"):
-        out = tmp_path / caster
+def generate_each(tmp_path, flag: str, values: tuple[str, ...], frames: int) -> dict[str, list]:
+    """``mcff sandbox generate --FLAG VALUE`` (seed 3) for each value -> its frames, in order."""
+    out = {}
+    for value in values:
+        folder = tmp_path / value
         args = parse(
-            ["sandbox", "generate", "--out", str(out), "--frames", "1", "--seed", "3"]
-            + ["--no-progress", "--lidar-caster", caster]
+            ["sandbox", "generate", "--out", str(folder), "--frames", str(frames), "--seed", "3"]
+            + ["--no-progress", flag, value]
         )
         assert args.handler(args) == 0
-        frames[caster] = KittiDataset(out).frame("000000")
-    a, b = frames["analytic"], frames["pybullet"]
+        out[value] = [KittiDataset(folder).frame(f"{i:06d}") for i in range(frames)]
+    with pytest.raises(SystemExit):
+        parse(["sandbox", "generate", "--out", str(tmp_path / "x"), "--frames", "1", flag, "bad"])
+    return out
+
+
+def test_cli_lidar_caster_changes_the_points_only_within_bullets_tolerance(tmp_path):
+    frames = generate_each(tmp_path, "--lidar-caster", ("analytic", "pybullet"), 1)
+    a, b = frames["analytic"][0], frames["pybullet"][0]
     np.testing.assert_array_equal(a.image, b.image)
     np.testing.assert_array_equal(a.labels.location, b.labels.location)
     # The same rays hit (up to a handful of grazing ones), at the same places up to mm.
@@ -399,29 +407,11 @@ def test_cli_lidar_caster_changes_the_points_only_within_bullets_tolerance(tmp_p
     if len(a.points) == len(b.points):
         close = np.abs(a.points[:, :3] - b.points[:, :3]).max(axis=1) < 1e-3
         assert close.mean() > 0.999
-    with pytest.raises(SystemExit):
-        parse(
-            ["sandbox", "generate", "--out", str(tmp_path / "x"), "--frames", "1"]
-            + ["--lidar-caster", "embree"]
-        )
 
 
 def test_cli_road_renderer_changes_no_label_and_hardly_a_pixel(tmp_path):
-    frames = {}
-    for renderer in ("analytic", "tinyrenderer"):
-        out = tmp_path / renderer
-        args = parse(
-            ["sandbox", "generate", "--out", str(out), "--frames", "2", "--seed", "3"]
-            + ["--no-progress", "--road-renderer", renderer]
-        )
-        assert args.handler(args) == 0
-        frames[renderer] = [KittiDataset(out).frame(i) for i in ("000000", "000001")]
+    frames = generate_each(tmp_path, "--road-renderer", ("analytic", "tinyrenderer"), 2)
     for a, b in zip(frames["analytic"], frames["tinyrenderer"], strict=True):
         assert ((a.image != b.image).any(axis=-1)).sum() <= 10
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.labels.location, b.labels.location)
-    with pytest.raises(SystemExit):
-        parse(
-            ["sandbox", "generate", "--out", str(tmp_path / "x"), "--frames", "1"]
-            + ["--road-renderer", "opengl"]
-        )
