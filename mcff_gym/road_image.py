@@ -2,7 +2,8 @@
 
 TinyRenderer spends most of a frame on the road: the ground and asphalt
 quads cover half the image and every covered sample runs its fragment shader,
-so an empty road costs ~15 ms where ten cars cost almost nothing. The road is
+so a ground box alone cost ~14-16 ms a frame where ten 1 m boxes cost
+~0.02 ms more than an empty scene (an ad-hoc timing under load). The road is
 simple, though: axis-aligned boxes (``mcff_gym.scene.road_boxes``) flat-shaded
 by one fixed light, so each visible face has one colour. This module casts
 one ray per pixel sample against the road's planes instead, and the camera
