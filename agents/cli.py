@@ -38,7 +38,7 @@ def _env_kwargs(pairs: list[tuple[str, Any]] | None) -> dict[str, Any]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``agent`` command group: ``train``, ``eval``, ``compare``."""
+    """Add the ``agent`` command group: ``train``, ``eval``, ``compare``, ``crashes``."""
     from mcff_gym.degradation import PRESET_NAMES
 
     group = subparsers.add_parser("agent", help="SB3 agents on uncertainty observations")
@@ -117,6 +117,42 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     compare.add_argument("--inputs", type=Path, nargs="+", required=True, help="eval JSON files")
     compare.add_argument("--out", type=Path, required=True, help="folder for compare.md/.png")
     compare.set_defaults(handler=run_compare)
+
+    crashes = commands.add_parser(
+        "crashes",
+        help="replay an evaluation's crashes: was the vehicle ahead in the observation?",
+        description="Replays every crashed episode of each eval JSON with its policy and "
+        "classifies the crash as seen (the vehicle ahead was observed in the last LOOKBACK "
+        "decisions), missed (it was not, at least once) or none_ahead (agents.crashes).",
+    )
+    crashes.add_argument(
+        "--eval", type=Path, nargs="+", required=True, help="mcff agent eval JSON files"
+    )
+    crashes.add_argument(
+        "--policy",
+        nargs="+",
+        required=True,
+        help="the policy of each eval JSON, in the same order (as for mcff agent eval)",
+    )
+    crashes.add_argument(
+        "--algo", choices=("auto", "ppo", "dqn", "sac"), default="auto", help="for a .zip"
+    )
+    crashes.add_argument(
+        "--lookback", type=positive_int, default=3, help="decisions before the crash checked"
+    )
+    crashes.add_argument(
+        "--match-m", type=float, default=5.0, help="distance error that still counts as seen (m)"
+    )
+    crashes.add_argument(
+        "--env-arg",
+        type=_env_arg,
+        action="append",
+        help="override an eval JSON's gym.make argument (e.g. road_renderer=tinyrenderer "
+        "for a report written before it was recorded); repeatable",
+    )
+    crashes.add_argument("--json", type=Path, default=None, help="write the results here")
+    crashes.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    crashes.set_defaults(handler=run_crashes)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -229,6 +265,65 @@ def run_compare(args: argparse.Namespace) -> int:
     except ValueError as exc:
         return usage_error("agent compare", str(exc))
     print(f"wrote {result.table_path} and {result.plot_path}")
+    return 0
+
+
+def run_crashes(args: argparse.Namespace) -> int:
+    """``mcff agent crashes``: check every input first, then replay and classify."""
+    import torch
+
+    from agents.compare import load_report
+    from agents.crashes import CrashConfig, causes_table, crash_causes
+    from agents.evaluate import load_policy, write_json
+
+    torch.set_num_threads(1)
+    if len(args.eval) != len(args.policy):
+        return usage_error(
+            "agent crashes",
+            f"give one --policy per --eval file: {len(args.eval)} files, "
+            f"{len(args.policy)} policies",
+        )
+    if args.json is not None and args.json.is_dir():
+        return usage_error("agent crashes", f"argument --json: {str(args.json)!r} is a folder")
+    try:
+        config = CrashConfig(lookback=args.lookback, match_m=args.match_m)
+    except ValueError as exc:
+        return usage_error("agent crashes", str(exc))
+    reports, policies = [], []
+    for path, spec in zip(args.eval, args.policy, strict=True):
+        try:
+            report = load_report(path)
+            report["env_kwargs"] = {**report.get("env_kwargs", {}), **_env_kwargs(args.env_arg)}
+            reports.append(report)
+            policies.append(load_policy(spec, args.algo))
+        except FileNotFoundError as exc:
+            print(f"mcff agent crashes: {exc}", file=sys.stderr)
+            return 1
+        except ValueError as exc:  # json.JSONDecodeError included
+            return usage_error("agent crashes", f"{path}: {exc}")
+    results = []
+    for path, report, loaded in zip(args.eval, reports, policies, strict=True):
+        bar = None
+        if not args.no_progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(unit="crash", desc=path.name, file=sys.stderr)
+
+        def progress(done: int, total: int, bar: Any = bar) -> None:
+            if bar is not None:
+                bar.total = total
+                bar.update(1)
+
+        try:
+            results.append(crash_causes(loaded.policy, report, config, progress=progress))
+        except ValueError as exc:
+            return usage_error("agent crashes", f"{path}: {exc}")
+        finally:
+            if bar is not None:
+                bar.close()
+    print(causes_table(results))
+    if args.json is not None:
+        write_json({"results": results}, args.json)
     return 0
 
 

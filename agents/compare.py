@@ -191,6 +191,36 @@ def paired_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def weather_table(reports: list[tuple[str, dict[str, Any]]]) -> str:
+    """Markdown of crashes / episodes per drawn weather, for presets whose episodes
+    record it (the ``"mix"`` draws; reports written before it was recorded are
+    skipped); '' when no report has it."""
+    rows: list[tuple[str, str, collections.Counter[str], collections.Counter[str]]] = []
+    for label, report in reports:
+        for preset, entry in report["presets"].items():
+            episodes = entry.get("episodes", [])
+            if not episodes or any(e.get("weather") is None for e in episodes):
+                continue
+            drawn = collections.Counter(e["weather"] for e in episodes)
+            if preset != "mix" and set(drawn) == {preset}:
+                continue  # one preset: the main table already says it
+            crashed = collections.Counter(e["weather"] for e in episodes if e["crashed"])
+            rows.append((label, preset, drawn, crashed))
+    if not rows:
+        return ""
+    weathers = sorted({w for _, _, drawn, _ in rows for w in drawn})
+    lines = [
+        "Collisions by the weather drawn (crashed / episodes):",
+        "",
+        "| policy | preset | " + " | ".join(weathers) + " |",
+        "|" + "---|" * (2 + len(weathers)),
+    ]
+    for label, preset, drawn, crashed in rows:
+        cells = [f"{crashed[w]} / {drawn[w]}" if drawn[w] else "-" for w in weathers]
+        lines.append(f"| {label} | {preset} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _errors(metric: dict[str, Any]) -> tuple[float, float]:
     value, low, high = metric["value"], metric["low"], metric["high"]
     if low is None or high is None:
@@ -252,9 +282,13 @@ def compare(inputs: list[Path], out_dir: Path) -> CompareResult:
     out_dir.mkdir(parents=True, exist_ok=True)
     table_path = out_dir / "compare.md"
     sources = "\n".join(f"- `{p}`" for p in inputs)
-    paired = paired_table(paired_collisions(reports))
+    extra = [paired_table(paired_collisions(reports)), weather_table(reports)]
     table_path.write_text(
-        markdown_table(reports) + (f"\n{paired}" if paired else "") + "\nFrom:\n" + sources + "\n"
+        markdown_table(reports)
+        + "".join(f"\n{part}" for part in extra if part)
+        + "\nFrom:\n"
+        + sources
+        + "\n"
     )
     plot_path = out_dir / "compare.png"
     plot(reports, plot_path)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -194,21 +195,38 @@ class EpisodeStats:
     min_ttc_s: float
     """Capped at ``TTC_CAP_S``."""
     progress_m: float
+    weather: str | None = None
+    """The preset at reset (the episode's draw under ``"mix"``); None in reports
+    written before it was recorded."""
+    severity: float | None = None
+    """The degradation's severity at reset."""
 
 
-def _to_env_action(action: Any, discrete: bool) -> Any:
+def to_env_action(action: Any, discrete: bool) -> Any:
+    """A policy's output -> what ``env.step`` takes: an int, or a float32 vector."""
     array = np.asarray(action)
     if discrete:
         return int(array.reshape(-1)[0])
     return array.astype(np.float32).reshape(-1)
 
 
-def run_episode(env: Any, policy: Policy, seed: int) -> EpisodeStats:
-    """Run one episode of ``env`` (a Gymnasium env) with ``policy``, reset with ``seed``."""
+StepObserver = Callable[[dict[str, Any], dict[str, Any], Any], None]
+"""Called as ``(observation, info, env_action)`` before each step: what the policy
+saw (with the ``info`` of the same frame) and the action it chose."""
+
+
+def run_episode(
+    env: Any, policy: Policy, seed: int, observer: StepObserver | None = None
+) -> EpisodeStats:
+    """Run one episode of ``env`` (a Gymnasium env) with ``policy``, reset with ``seed``.
+
+    ``observer``, if given, sees every decision (``StepObserver``).
+    """
     from gymnasium import spaces
 
     discrete = isinstance(env.action_space, spaces.Discrete)
-    observation, _ = env.reset(seed=seed)
+    observation, first = env.reset(seed=seed)
+    info = first
     state = None
     episode_start = np.ones((1,), dtype=bool)
     steps = 0
@@ -224,9 +242,10 @@ def run_episode(env: Any, policy: Policy, seed: int) -> EpisodeStats:
             observation, state=state, episode_start=episode_start, deterministic=True
         )
         episode_start = np.zeros((1,), dtype=bool)
-        observation, reward, terminated, truncated, info = env.step(
-            _to_env_action(action, discrete)
-        )
+        env_action = to_env_action(action, discrete)
+        if observer is not None:
+            observer(observation, info, env_action)
+        observation, reward, terminated, truncated, info = env.step(env_action)
         steps += 1
         total += float(reward)
         costs += int(float(info.get("cost", 0.0)) > 0.0)
@@ -245,6 +264,8 @@ def run_episode(env: Any, policy: Policy, seed: int) -> EpisodeStats:
         episode_return=total,
         min_ttc_s=max(0.0, min_ttc),
         progress_m=progress,
+        weather=first.get("weather"),
+        severity=None if first.get("severity") is None else float(first["severity"]),
     )
 
 
@@ -461,5 +482,9 @@ def write_json(report: dict[str, Any], path: Path) -> None:
             return [clean(v) for v in value]
         return value
 
+    text = json.dumps(clean(report), indent=1, sort_keys=True, allow_nan=False) + "\n"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(clean(report), indent=1, sort_keys=True, allow_nan=False) + "\n")
+    # Through a temporary file beside it: an interrupted write never leaves half a report.
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

@@ -329,6 +329,8 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
             "aci_alpha_t": percept.alpha_t,
             "weather": meta.weather,
             "severity": float(meta.severity),
+            # None, not 0, when no LiDAR was simulated (the oracle): nothing was lost.
+            "lidar_points": len(capture.frame.points) if self._render_sensors else None,
             "detector_timings_ms": StageTimings(percept.detector_timings_ms),
         }
 

@@ -8,7 +8,13 @@ from typing import Any
 
 import pytest
 
-from agents.compare import mcnemar_exact_p, paired_collisions, paired_table, unique_labels
+from agents.compare import (
+    mcnemar_exact_p,
+    paired_collisions,
+    paired_table,
+    unique_labels,
+    weather_table,
+)
 
 
 def report(crashes: list[bool], seeds: list[int]) -> dict[str, Any]:
@@ -48,3 +54,15 @@ def test_repeated_labels_get_their_file_stem() -> None:
     labels = unique_labels(["dqn (mcff)", "dqn (mcff)", "rule (mcff)"], paths)
     assert labels == ["dqn (mcff) [dqn_mcff_s0]", "dqn (mcff) [dqn_mcff_s1]", "rule (mcff)"]
     assert unique_labels(["a", "b"], [Path("x.json"), Path("y.json")]) == ["a", "b"]
+
+
+def test_weather_table_counts_crashes_per_drawn_weather() -> None:
+    a = report([True, False, True, False], [1, 2, 3, 4])
+    weathers = ["fog", "fog", "clear", "rain"]
+    for episode, weather in zip(a["presets"]["mix"]["episodes"], weathers, strict=True):
+        episode["weather"] = weather
+    table = weather_table([("A", a), ("old", report([True], [1]))])  # "old" records no weather
+    assert "| policy | preset | clear | fog | rain |" in table
+    assert "| A | mix | 1 / 1 | 1 / 2 | 0 / 1 |" in table
+    assert "old" not in table
+    assert weather_table([("old", report([True], [1]))]) == ""

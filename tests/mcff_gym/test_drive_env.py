@@ -106,6 +106,7 @@ def test_step_info_fresh_arrays_and_episode_end() -> None:
         assert set(TIMING_STAGES) <= set(info["timings_ms"]) and "total" in info["timings_ms"]
         assert info["cost"] in (0.0, 1.0) and info["speed_mps"] > 0 and info["progress_m"] > 0
         assert info["weather"] == "clear" and 0.0 <= info["severity"] <= 1.0
+        assert info["lidar_points"] is None  # the pixel-free oracle simulates no LiDAR
         if len(info["gt_boxes"]):
             assert info["coverage"] == 1.0  # oracle boxes are the ground truth
         done = terminated
@@ -162,7 +163,11 @@ def test_every_preset_gives_finite_observations_inside_the_space(
     for preset in presets:
         env = MCFFDriveEnv(perception=perception, weather=preset, severity=1.0, **SMALL, **kwargs)
         try:
-            obs, _ = env.reset(seed=3)
+            obs, info = env.reset(seed=3)
+            if perception != "oracle":
+                # Either dropout mode loses the whole sweep at severity 1; other presets keep some.
+                lost = preset == "lidar_dropout"
+                assert (info["lidar_points"] == 0) == lost, (preset, info["lidar_points"])
             for _ in range(2):
                 assert env.observation_space.contains(obs), preset
                 assert all(np.isfinite(v).all() for v in obs.values()), preset
@@ -191,9 +196,10 @@ def test_online_calibration_reports_running_coverage() -> None:
 def test_raw_sensors_are_included_on_request() -> None:
     env = MCFFDriveEnv(perception="oracle", include_raw_sensors=True, **SMALL)
     try:
-        obs, _ = env.reset(seed=5)
+        obs, info = env.reset(seed=5)
         assert obs["rgb"].shape == (64, 208, 3) and obs["rgb"].dtype == np.uint8
         assert obs["lidar"].shape == (1600, 4) and 0 < obs["lidar_count"][0] <= 1600
+        assert min(info["lidar_points"], 1600) == obs["lidar_count"][0]  # raw sensors: a LiDAR
         assert not obs["lidar"][obs["lidar_count"][0] :].any()
         assert env.observation_space.contains(obs)
     finally:
