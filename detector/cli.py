@@ -79,12 +79,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--pred", required=True, type=Path, help="folder of <id>.txt [+ <id>.npz]")
     ev.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
     ev.add_argument("--iou", type=_iou, default=0.7, help="IoU threshold (default 0.7)")
+    ev.add_argument(
+        "--weather",
+        default=None,
+        metavar="PRESET",
+        help="only the split's frames of this weather (meta/<id>.json), e.g. lidar_dropout",
+    )
     ev.set_defaults(handler=run_eval)
     _register_lifecycle(commands)
 
 
-def _check_eval_input(data: Path, split: str, pred: Path) -> tuple[list[str], int, bool]:
-    """Frame ids, count of frames without a result file, whether bounds files exist."""
+def _check_eval_input(
+    data: Path, split: str, pred: Path, weather: str | None = None
+) -> tuple[list[str], int, bool]:
+    """Frame ids (of ``weather`` only, if given), count of frames without a result
+    file, whether bounds files exist."""
     from detector import kitti_io
 
     label_dir = data / "training" / "label_2"
@@ -106,6 +115,8 @@ def _check_eval_input(data: Path, split: str, pred: Path) -> tuple[list[str], in
             f"{len(no_label)} frames in {split_file} have no label file in {label_dir} "
             f"(first: {', '.join(no_label[:5])})"
         )
+    if weather is not None:
+        frame_ids = _frames_of_weather(data, split, frame_ids, weather)
     has_txt = [(pred / f"{i}.txt").is_file() for i in frame_ids]
     has_npz = [(pred / f"{i}.npz").is_file() for i in frame_ids]
     lacking = [i for i, t, b in zip(frame_ids, has_txt, has_npz, strict=True) if t and not b]
@@ -115,6 +126,25 @@ def _check_eval_input(data: Path, split: str, pred: Path) -> tuple[list[str], in
             f"(first: {', '.join(lacking[:5])}); give all or none"
         )
     return frame_ids, has_txt.count(False), any(has_npz)
+
+
+def _frames_of_weather(data: Path, split: str, frame_ids: list[str], weather: str) -> list[str]:
+    from detector import kitti_io
+
+    no_meta = [i for i in frame_ids if not kitti_io.meta_path(data, i).is_file()]
+    if no_meta:
+        raise InputError(
+            f"--weather {weather}: {len(no_meta)} frames of split {split} have no meta file "
+            f"to read their weather from (first: {', '.join(no_meta[:5])})"
+        )
+    drawn = {i: kitti_io.read_meta(kitti_io.meta_path(data, i)).weather for i in frame_ids}
+    kept = [i for i in frame_ids if drawn[i] == weather]
+    if not kept:
+        raise InputError(
+            f"--weather {weather}: no frame of split {split} has it; "
+            f"the split has {', '.join(sorted(set(drawn.values())))}"
+        )
+    return kept
 
 
 def _finite_or_none(values: dict[str, float]) -> dict[str, float | None]:
@@ -132,7 +162,9 @@ def run_eval(args: argparse.Namespace) -> int:
 
     # --- check the input ------------------------------------------------------
     try:
-        frame_ids, missing, with_bounds = _check_eval_input(args.data, args.split, args.pred)
+        frame_ids, missing, with_bounds = _check_eval_input(
+            args.data, args.split, args.pred, args.weather
+        )
     except InputError as exc:
         print(f"mcff detector eval: error: {exc}", file=sys.stderr)
         return 2
@@ -146,7 +178,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
     # --- read ---------------------------------------------------------------------
     try:
-        loaded = load_split(args.data, args.pred, args.split)
+        loaded = load_split(args.data, args.pred, args.split, frame_ids=frame_ids)
         lower, upper = [], []
         if with_bounds:
             for frame_id, dt in zip(loaded.frame_ids, loaded.dt, strict=True):
@@ -174,7 +206,8 @@ def run_eval(args: argparse.Namespace) -> int:
     else:
         result = evaluate(loaded.gt, loaded.dt, image_scale=loaded.image_scale, config=config)
     figures.update(result.to_dict())
-    print(f"{len(frame_ids)} frames of split {args.split!r} in {args.data}")
+    only = "" if args.weather is None else f" (weather {args.weather} only)"
+    print(f"{len(frame_ids)} frames of split {args.split!r} in {args.data}{only}")
     print(result.table())
     if with_bounds:
         print(unc.table())
@@ -187,6 +220,7 @@ def run_eval(args: argparse.Namespace) -> int:
             "num_frames": len(frame_ids),
             "iou_threshold": args.iou,
             "split": args.split,
+            "weather": args.weather,
             "missing_predictions": missing,
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)

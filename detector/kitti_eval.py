@@ -470,11 +470,19 @@ class LoadedSplit:
     missing_predictions: list[str]
 
 
-def load_split(data_root: str | Path, pred_dir: str | Path, split: str = "test") -> LoadedSplit:
-    """Read ``DIR/training/label_2``, ``DIR/ImageSets/<split>.txt`` and ``PRED/<id>.txt``."""
+def load_split(
+    data_root: str | Path,
+    pred_dir: str | Path,
+    split: str = "test",
+    frame_ids: Sequence[str] | None = None,
+) -> LoadedSplit:
+    """Read ``DIR/training/label_2``, ``DIR/ImageSets/<split>.txt`` and ``PRED/<id>.txt``.
+
+    ``frame_ids``, when given, replaces the split list (a subset of it, e.g. one weather).
+    """
     from detector import kitti_io
 
-    frame_ids = kitti_io.read_split(data_root, split)
+    frame_ids = list(kitti_io.read_split(data_root, split) if frame_ids is None else frame_ids)
     pred_dir = Path(pred_dir)
     gt, dt, scales, missing = [], [], [], []
     for frame_id in frame_ids:

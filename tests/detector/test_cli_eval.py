@@ -9,7 +9,7 @@ import pytest
 
 from detector import kitti_io
 from detector.cli import main
-from detector.frames import ObjectLabels
+from detector.frames import FrameMeta, ObjectLabels
 from detector.geometry import boxes_to_corners
 
 N_FRAMES = 50
@@ -97,6 +97,31 @@ def test_eval_without_bounds_and_missing_predictions(tmp_path, capsys):
     assert figures["Car_3d/moderate_R11"] == pytest.approx(100 * 9 / 11)
     err = capsys.readouterr().err
     assert err.count("warning") == 1 and "10 of 50" in err
+
+
+def test_eval_of_one_weather_keeps_only_its_frames(tmp_path, capsys):
+    # The first 10 frames are fog and have no predictions; the other 40 are clear and perfect.
+    ids = write_dataset(tmp_path / "data", tmp_path / "pred", with_bounds=False, skip_pred=10)
+    out = tmp_path / "eval.json"
+    assert run(tmp_path, "--weather", "clear") == 2  # no meta files yet: nothing to read
+    assert "no meta file" in capsys.readouterr().err
+    for i, frame_id in enumerate(ids):
+        weather = "fog" if i < 10 else "clear"
+        kitti_io.write_meta(kitti_io.meta_path(tmp_path / "data", frame_id), FrameMeta(weather))
+    assert run(tmp_path, "--weather", "clear", "--json", str(out)) == 0
+    figures = json.loads(out.read_text())
+    assert figures["num_frames"] == 40 and figures["missing_predictions"] == 0
+    assert figures["weather"] == "clear"
+    # 40 perfect detections of 40 cars: KITTI's threshold sampling (41 points over
+    # recall, as in the devkit) reaches 39 of the 40 R40 positions with so few objects.
+    assert figures["Car_3d/moderate_R40"] == pytest.approx(100.0 * 39 / 40)
+    assert run(tmp_path, "--weather", "fog", "--json", str(out)) == 0
+    figures = json.loads(out.read_text())
+    assert figures["num_frames"] == 10 and figures["missing_predictions"] == 10
+    assert figures["Car_3d/moderate_R40"] == pytest.approx(0.0)
+    capsys.readouterr()
+    assert run(tmp_path, "--weather", "snow") == 2
+    assert "the split has clear, fog" in capsys.readouterr().err
 
 
 def test_missing_folders_and_files_exit_2(tmp_path, capsys):
