@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from detector.detect import MCFFDetector
+from detector.detect import DetectorConfig, MCFFDetector
 from detector.kitti_io import KittiDataset
 
 BINS_M = (0.0, 15.0, 30.0, 45.0, np.inf)
@@ -100,7 +100,8 @@ def main() -> None:
         parser.error(f"--iou must lie in (0, 1], got {args.iou}")
     if not (args.data / "ImageSets" / f"{args.split}.txt").is_file():
         parser.error(f"--data {args.data}: no split list ImageSets/{args.split}.txt")
-    detector = MCFFDetector.from_checkpoint(args.checkpoint)
+    # Proposals need no calibrator: an uncalibrated training checkpoint works too.
+    detector = MCFFDetector.from_checkpoint(args.checkpoint, DetectorConfig(calibration="none"))
     counts = recall_by_distance(detector, args.data, args.split, args.iou, args.min_height)
     print(table(counts))
     if args.json is not None:
