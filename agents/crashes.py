@@ -36,6 +36,14 @@ from typing import Any
 import numpy as np
 
 from agents.evaluate import ENV_ID, Policy, run_episode
+from mcff_gym.observation import (
+    DX_SCALE_M,
+    DY_SCALE_M,
+    MAX_HALF_WIDTH_M,
+    OBJ_DX,
+    OBJ_DY,
+    OBJ_MAU,
+)
 
 CAUSES = ("seen", "missed", "none_ahead")
 """The crash causes of :func:`classify_crash`, in report order."""
@@ -102,15 +110,6 @@ def nearest_ahead(xy_m: np.ndarray, half_width_m: float) -> tuple[float, int]:
 
 def observed_objects(observation: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The valid slots of an observation -> ((N, 2) ego-frame centres in m, (N,) MAU in m)."""
-    from mcff_gym.observation import (
-        DX_SCALE_M,
-        DY_SCALE_M,
-        MAX_HALF_WIDTH_M,
-        OBJ_DX,
-        OBJ_DY,
-        OBJ_MAU,
-    )
-
     objects = np.asarray(observation["objects"], dtype=np.float64)
     valid = np.asarray(observation["mask"]) > 0
     rows = objects[valid]
