@@ -7,7 +7,7 @@ yet, 2 bad input (reported before any evaluation starts). ``main`` runs the
 group alone, for tests.
 
 ``mcff detector train --data DIR --out CKPT [--epochs E] [--seed S] [--modalities M]
-[--fixed-nmi X] [--batch-size B] [--proposal-epochs P] [--resume]``,
+[--fixed-nmi X] [--batch-size B] [--proposal-epochs P] [--proposal-stride 4|8] [--resume]``,
 ``mcff detector calibrate --data DIR --checkpoint CKPT [--split calib] [--alpha 0.1]
 [--out CKPT2]``, ``mcff detector predict --data DIR --split test --checkpoint CKPT|default
 [--calibration coordinate|boxwise|mondrian|none] [--proposals merged|rgb|lidar|oracle]
@@ -283,6 +283,13 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     tr.add_argument(
         "--proposal-epochs", type=non_negative_int, default=None, help="proposal-net epochs"
     )
+    tr.add_argument(
+        "--proposal-stride",
+        type=int,
+        choices=(4, 8),
+        default=None,
+        help="output stride of the RGB proposal net's heatmap, pixels (ProposalNetConfig.stride)",
+    )
     tr.add_argument("--resume", action="store_true", help="continue CKPT")
     _add_progress(tr)
     _add_json(tr)
@@ -461,6 +468,10 @@ def run_train(args: argparse.Namespace) -> int:
             changes["model"] = dataclasses.replace(config.model, modalities=args.modalities)
         if args.fixed_nmi is not None:
             changes["loss"] = dataclasses.replace(config.loss, nmi_override=args.fixed_nmi)
+        if args.proposal_stride is not None:
+            changes["proposal_net"] = dataclasses.replace(
+                config.proposal_net, stride=args.proposal_stride
+            )
         config = dataclasses.replace(config, **changes)
     except (CheckpointError, KeyError) as exc:
         return usage_error("detector train", f"--resume {args.out}: {exc}")

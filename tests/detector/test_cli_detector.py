@@ -163,6 +163,25 @@ def test_train_and_plot_check_their_input(tmp_path, capsys):
     assert not png.exists()
 
 
+def test_train_takes_the_proposal_stride(tmp_path, data):
+    out = tmp_path / "stride4.pt"
+    args = ["detector", "train", "--data", str(data), "--out", str(out), "--no-progress"]
+    args += ["--epochs", "1", "--proposal-epochs", "1", "--batch-size", "8"]
+    with pytest.raises(SystemExit):  # only the strides the network supports
+        main([*args, "--proposal-stride", "2"])
+    assert main([*args, "--proposal-stride", "4"]) == 0
+    configs = load_checkpoint(out)["configs"]
+    assert configs["proposal_net"]["stride"] == 4
+    assert configs["train"]["proposal_net"]["stride"] == 4
+    # The detector built from it proposes at that stride.
+    assert (
+        detect.MCFFDetector.from_checkpoint(
+            out, detect.DetectorConfig(calibration="none")
+        ).proposal_net.config.stride
+        == 4
+    )
+
+
 @pytest.mark.filterwarnings("ignore::detector.conformal.SmallCalibrationSetWarning")
 def test_calibrate_places_equal_count_nmi_bins_from_another_split(tmp_path, data, checkpoint):
     out = tmp_path / "binned.pt"
