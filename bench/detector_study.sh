@@ -8,7 +8,8 @@
 # SEED (default 0) is the training seed, on the same data; for SEED != 0 the
 # files are named <run>_s<SEED>, so runs of several seeds sit side by side.
 # EPOCHS and PROPOSAL_EPOCHS (default 8 each) set the schedule; any other
-# schedule adds _e<EPOCHS>p<PROPOSAL_EPOCHS> to the names.
+# schedule adds _e<EPOCHS>p<PROPOSAL_EPOCHS> to the names. PROPOSAL_STRIDE=4
+# trains the RGB proposal net at stride 4 (the default is 8) and adds _ps4.
 set -euo pipefail
 ROOT=${1:-/work}; shift || true
 RUNS=${*:-shipped fusion lidar camera fixednmi}
@@ -16,6 +17,7 @@ DATA=$ROOT/data; OUT=$ROOT/runs; EVAL=$ROOT/eval; PRED=$ROOT/pred
 mkdir -p "$OUT" "$EVAL" "$PRED"
 export OMP_NUM_THREADS=1
 SEED=${SEED:-0}; EPOCHS=${EPOCHS:-8}; PROPOSAL_EPOCHS=${PROPOSAL_EPOCHS:-8}
+PROPOSAL_STRIDE=${PROPOSAL_STRIDE:-}
 
 gen() {  # folder frames seed weather [splits]
   [ -f "$DATA/$1/ImageSets/test.txt" ] && return 0
@@ -51,6 +53,9 @@ for run in $RUNS; do
     *) echo "unknown run $run" >&2; exit 2 ;;
   esac
   [ "$EPOCHS/$PROPOSAL_EPOCHS" = 8/8 ] || run=${run}_e${EPOCHS}p$PROPOSAL_EPOCHS
+  if [ -n "$PROPOSAL_STRIDE" ]; then
+    extra+=(--proposal-stride "$PROPOSAL_STRIDE"); run=${run}_ps$PROPOSAL_STRIDE
+  fi
   [ "$SEED" = 0 ] || run=${run}_s$SEED
   ckpt=$OUT/mcff_$run.pt
   # --resume continues a run a stopped session left behind (and starts afresh without one).
