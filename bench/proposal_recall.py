@@ -21,22 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from detector.detect import DetectorConfig, MCFFDetector
+from detector.iou import iou_2d
 from detector.kitti_io import KittiDataset
 
 BINS_M = (0.0, 15.0, 30.0, 45.0, np.inf)
 """Depth bins of the table (m)."""
-
-
-def iou_one_to_many(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(4,) and (N, 4) pixel boxes ``x1, y1, x2, y2`` -> (N,) 2D IoU."""
-    x1 = np.maximum(box[0], boxes[:, 0])
-    y1 = np.maximum(box[1], boxes[:, 1])
-    x2 = np.minimum(box[2], boxes[:, 2])
-    y2 = np.minimum(box[3], boxes[:, 3])
-    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    return inter / np.maximum(area + areas - inter, 1e-9)
 
 
 def recall_by_distance(
@@ -48,29 +37,33 @@ def recall_by_distance(
         for lo, hi in itertools.pairwise(BINS_M)
     ]
     counts = {s: {b: [0, 0] for b in labels} for s in ("rgb", "lidar", "either")}
-    cfg = detector.config
     for frame in KittiDataset(data).frames(split):
         if frame.labels is None:
             raise ValueError(f"frame {frame.frame_id} has no labels")
         cars = frame.labels.select(frame.labels.type == "Car")
-        rgb = detector.proposal_net.propose(
-            frame.image, cfg.proposal_score_threshold, cfg.max_proposals
-        )[0].boxes
-        lidar = detector.lidar_proposals(frame).boxes
-        for box, depth, occluded in zip(cars.bbox, cars.location[:, 2], cars.occluded, strict=True):
-            if box[3] - box[1] < min_height_px or occluded > 1:
-                continue
-            label = labels[int(np.searchsorted(BINS_M, depth, side="right")) - 1]
-            hit_rgb = len(rgb) > 0 and iou_one_to_many(box, rgb).max() >= iou
-            hit_lidar = len(lidar) > 0 and iou_one_to_many(box, lidar).max() >= iou
-            for source, hit in (
-                ("rgb", hit_rgb),
-                ("lidar", hit_lidar),
-                ("either", hit_rgb or hit_lidar),
-            ):
-                counts[source][label][0] += int(hit)
-                counts[source][label][1] += 1
+        keep = (cars.bbox[:, 3] - cars.bbox[:, 1] >= min_height_px) & (cars.occluded <= 1)
+        boxes = cars.bbox[keep]
+        bins = np.searchsorted(BINS_M, cars.location[keep, 2], side="right") - 1
+        found = {
+            name: _found(boxes, proposals.boxes, iou)
+            for name, proposals in (
+                ("rgb", detector.rgb_proposals(frame)),
+                ("lidar", detector.lidar_proposals(frame)),
+            )
+        }
+        found["either"] = found["rgb"] | found["lidar"]
+        for source, hit in found.items():
+            for b, h in zip(bins, hit, strict=True):
+                counts[source][labels[b]][0] += int(h)
+                counts[source][labels[b]][1] += 1
     return counts
+
+
+def _found(cars: np.ndarray, proposals: np.ndarray, iou: float) -> np.ndarray:
+    """(N,) whether each of (N, 4) car boxes has a (M, 4) proposal at 2D IoU >= ``iou``."""
+    if len(cars) == 0 or len(proposals) == 0:
+        return np.zeros(len(cars), dtype=bool)
+    return iou_2d(cars, proposals).max(axis=1) >= iou
 
 
 def table(counts: dict[str, dict[str, list[int]]]) -> str:
