@@ -11,8 +11,11 @@ One run lives in one folder ``DIR``::
 
 A run that was stopped resumes from its latest checkpoint with ``resume=True``
 (the same arguments; the manifest is checked), so that a long budget can be
-spent in pieces. No ``VecNormalize``: the observation is already normalised to
-[-1, 1] by the env, and rewards are O(1) per step.
+spent in pieces. The evaluation history and the best mean return so far are
+restored with it (:func:`restore_eval_history`): ``best_model.zip`` is the
+best of the whole run, not of its last piece. No ``VecNormalize``: the
+observation is already normalised to [-1, 1] by the env, and rewards are O(1)
+per step.
 
 The policy for every algorithm is SB3's ``MultiInputPolicy`` with
 ``agents.features.ObjectSetExtractor``. SAC needs continuous actions, so it
@@ -29,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from stable_baselines3 import DQN, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import (
@@ -222,6 +226,33 @@ def latest_checkpoint(out_dir: Path) -> tuple[Path, int] | None:
     return path, steps
 
 
+def restore_eval_history(callback: EvalCallback, path: Path, resumed_steps: int) -> None:
+    """Give a fresh ``EvalCallback`` the evaluations an earlier piece of the run saved.
+
+    SB3's callback starts empty, so without this a resumed run would overwrite
+    ``evaluations.npz`` with its own evaluations only and replace
+    ``best_model.zip`` at its first evaluation, however poor. Evaluations after
+    ``resumed_steps`` (made by steps that are now done again) leave the history,
+    but the best mean return counts them, since ``best_model.zip`` may be theirs.
+    A missing file leaves the callback as it is.
+    """
+    if not path.is_file():
+        return
+    with np.load(path) as saved:
+        timesteps = saved["timesteps"].astype(int).tolist()
+        results = saved["results"].tolist()
+        lengths = saved["ep_lengths"].astype(int).tolist()
+        successes = saved["successes"].tolist() if "successes" in saved.files else None
+    if results:
+        callback.best_mean_reward = max(float(np.mean(r)) for r in results)
+    keep = [i for i, steps in enumerate(timesteps) if steps <= resumed_steps]
+    callback.evaluations_timesteps = [timesteps[i] for i in keep]
+    callback.evaluations_results = [results[i] for i in keep]
+    callback.evaluations_length = [lengths[i] for i in keep]
+    if successes is not None:
+        callback.evaluations_successes = [successes[i] for i in keep]
+
+
 def _make_envs(config: TrainConfig, n_envs: int, seed: int, vec: str) -> VecEnv:
     cls: type[DummyVecEnv] | type[SubprocVecEnv] = (
         SubprocVecEnv if vec == "subproc" else DummyVecEnv
@@ -334,6 +365,17 @@ def train(config: TrainConfig) -> TrainResult:
 
         # --- callbacks ---------------------------------------------------------------
         per_call = config.n_envs
+        evaluation = EvalCallback(
+            eval_env,
+            n_eval_episodes=config.eval_episodes,
+            eval_freq=max(config.eval_freq // per_call, 1),
+            log_path=str(out / "eval"),
+            best_model_save_path=str(out / "best"),
+            deterministic=True,
+            verbose=0,
+        )
+        if checkpoint is not None:
+            restore_eval_history(evaluation, out / "eval" / "evaluations.npz", done_steps)
         callbacks: list[BaseCallback] = [
             CheckpointCallback(
                 save_freq=max(config.checkpoint_freq // per_call, 1),
@@ -341,15 +383,7 @@ def train(config: TrainConfig) -> TrainResult:
                 name_prefix=CHECKPOINT_PREFIX,
                 save_replay_buffer=config.algo != "ppo",
             ),
-            EvalCallback(
-                eval_env,
-                n_eval_episodes=config.eval_episodes,
-                eval_freq=max(config.eval_freq // per_call, 1),
-                log_path=str(out / "eval"),
-                best_model_save_path=str(out / "best"),
-                deterministic=True,
-                verbose=0,
-            ),
+            evaluation,
         ]
         sb3_bar = config.progress_bar and _sb3_progress_bar_available()
         if config.progress_bar and not sb3_bar:

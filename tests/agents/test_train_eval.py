@@ -23,7 +23,7 @@ from agents.evaluate import (
     t_two_sided_p,
     wilson_interval,
 )
-from agents.train import TrainConfig, latest_checkpoint, train
+from agents.train import TrainConfig, latest_checkpoint, restore_eval_history, train
 
 # Oracle perception, few cars and tiny sensors: the training loop is the point, not the detector.
 ENV_KWARGS: dict[str, Any] = {
@@ -107,6 +107,33 @@ def test_resume_continues_from_latest_checkpoint(tmp_path: Path, run_dir: Path) 
     assert result.resumed_from == out / "checkpoints" / "model_64_steps.zip"
     assert result.num_timesteps == 128
     assert latest_checkpoint(out) == (out / "checkpoints" / "model_128_steps.zip", 128)
+    # The first piece's evaluation survives the resume (SB3's callback alone forgets it).
+    with np.load(out / "eval" / "evaluations.npz") as saved:
+        assert saved["timesteps"].tolist() == [64, 128]
+
+
+def test_restore_eval_history_keeps_the_best_and_drops_redone_steps(tmp_path: Path) -> None:
+    import gymnasium as gym
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    path = tmp_path / "evaluations.npz"
+    np.savez(
+        path,
+        timesteps=[100, 200, 300],
+        results=[[1.0, 3.0], [5.0, 7.0], [9.0, 11.0]],
+        ep_lengths=[[10, 10], [20, 20], [30, 30]],
+    )
+    callback = EvalCallback(gym.make("CartPole-v1"))
+    restore_eval_history(callback, path, resumed_steps=200)
+    assert callback.evaluations_timesteps == [100, 200]
+    assert callback.evaluations_results == [[1.0, 3.0], [5.0, 7.0]]
+    assert callback.evaluations_length == [[10, 10], [20, 20]]
+    # best_model.zip may hold the 300-step policy, so its mean return still counts.
+    assert callback.best_mean_reward == 10.0
+
+    fresh = EvalCallback(gym.make("CartPole-v1"))
+    restore_eval_history(fresh, tmp_path / "missing.npz", resumed_steps=200)
+    assert fresh.evaluations_timesteps == [] and fresh.best_mean_reward == -np.inf
 
 
 def test_agent_eval_is_reproducible(tmp_path: Path, run_dir: Path) -> None:
