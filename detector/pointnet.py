@@ -5,8 +5,9 @@ written as ``nn.Linear`` on the channel axis of (B, N, C), which is the same
 operation), a symmetric max pool over the points, then a small MLP and the
 :class:`~detector.fusion.GaussianHead`.
 
-Frustums come padded to a fixed count with a validity mask (B, N): masked
-points are excluded from the max, so they cannot change the output. The
+Frustums come padded to a fixed count with a validity mask (B, N): only the
+valid points pass through the per-point MLP and the max, so the padding cannot
+change the output. The
 per-point normalisation is LayerNorm over each point's channels - a norm
 across points (BatchNorm / GroupNorm over N) would let the padding leak into
 the valid points' features. The valid-point count over ``num_points`` enters the
@@ -98,16 +99,16 @@ class PointNet(nn.Module):
                 f"mask must be (B, N) = {tuple(points.shape[:2])}, got {tuple(mask.shape)}"
             )
         mask = mask.to(torch.bool)
-        # Zero the padding first so that garbage (even NaN) there cannot reach
-        # the output through the masked max's backward.
-        points = torch.where(mask[..., None], points, torch.zeros_like(points))
-        feats = self.point_mlp(points)  # (B, N, F)
-        feats = feats.masked_fill(~mask[..., None], float("-inf"))
-        pooled = (
-            feats.amax(dim=1)
-            if feats.shape[1] > 0
-            else feats.new_full((feats.shape[0], feats.shape[2]), float("-inf"))
-        )  # (B, F)
+        # Only the valid points go through the per-point MLP (often under half of
+        # the N slots: a far car's frustum is mostly padding), so padding - even
+        # NaN - never reaches the output or its gradient.
+        rows = points[mask]  # (M, C), M valid points of the whole batch
+        feats = self.point_mlp(rows)  # (M, F)
+        owner = mask.nonzero()[:, 0]  # (M,) batch index of each valid point
+        pooled = feats.new_full((points.shape[0], feats.shape[1]), float("-inf"))
+        pooled = pooled.scatter_reduce(
+            0, owner[:, None].expand_as(feats), feats, reduce="amax"
+        )  # (B, F), -inf where a frustum is empty
         has_points = mask.any(dim=1)  # (B,)
         pooled = torch.where(has_points[:, None], pooled, self.empty_feature.expand_as(pooled))
         # Against the configured count, not N: extra padding must change nothing.

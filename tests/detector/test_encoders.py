@@ -145,6 +145,29 @@ def test_pointnet_is_permutation_invariant_and_ignores_masked_points(pointnet: P
         torch.testing.assert_close(other.chol, base.chol, rtol=1e-5, atol=1e-6)
 
 
+def test_pointnet_frustum_in_a_batch_equals_its_valid_points_alone(pointnet: PointNet) -> None:
+    # The valid points of the whole batch are packed together through the MLP:
+    # each frustum must still pool only its own points, whatever its neighbours hold.
+    gen = torch.Generator().manual_seed(5)
+    n = pointnet.config.num_points
+    points = torch.randn(3, n, 4, generator=gen)
+    mask = torch.zeros(3, n, dtype=torch.bool)
+    mask[0, :200] = True
+    mask[1, 10:13] = True
+    mask[2, torch.randperm(n, generator=gen)[:50]] = True
+    with torch.no_grad():
+        batch = pointnet(points, mask)
+        for i in range(3):
+            alone_points = torch.zeros(1, n, 4)
+            alone_mask = torch.zeros(1, n, dtype=torch.bool)
+            valid = points[i, mask[i]]
+            alone_points[0, : len(valid)] = valid
+            alone_mask[0, : len(valid)] = True
+            alone = pointnet(alone_points, alone_mask)
+            torch.testing.assert_close(batch.mu[i], alone.mu[0], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(batch.chol[i], alone.chol[0], rtol=1e-5, atol=1e-6)
+
+
 def test_pointnet_rejects_bad_shapes(pointnet: PointNet) -> None:
     with pytest.raises(ValueError, match="points must be"):
         pointnet(torch.zeros(1, 8, 3), torch.ones(1, 8, dtype=torch.bool))
