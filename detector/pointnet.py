@@ -7,13 +7,13 @@ operation), a symmetric max pool over the points, then a small MLP and the
 
 Frustums come padded to a fixed count with a validity mask (B, N): only the
 valid points pass through the per-point MLP and the max, so the padding cannot
-change the output. The
-per-point normalisation is LayerNorm over each point's channels - a norm
-across points (BatchNorm / GroupNorm over N) would let the padding leak into
-the valid points' features. The valid-point count over ``num_points`` enters the
-post-pool MLP (a max pool cannot count, and point density is what tells a far or
-fogged object from a near, clear one). An all-empty frustum takes a learned
-"no points" feature in place of the pool, never a NaN or an -inf.
+change the output. The per-point normalisation is LayerNorm over each point's
+channels - a norm across points (BatchNorm / GroupNorm over N) would let the
+padding leak into the valid points' features. The valid-point count over
+``num_points`` enters the post-pool MLP (a max pool cannot count, and point
+density is what tells a far or fogged object from a near, clear one). An
+all-empty frustum takes a learned "no points" feature in place of the pool,
+never a NaN or an -inf.
 """
 
 from __future__ import annotations
