@@ -102,16 +102,15 @@ class PointNet(nn.Module):
         # Only the valid points go through the per-point MLP (often under half of
         # the N slots: a far car's frustum is mostly padding), so padding - even
         # NaN - never reaches the output or its gradient.
-        rows = points[mask]  # (M, C), M valid points of the whole batch
-        feats = self.point_mlp(rows)  # (M, F)
-        owner = mask.nonzero()[:, 0]  # (M,) batch index of each valid point
+        owner, slot = mask.nonzero(as_tuple=True)  # (M,) each: M valid points of the batch
+        feats = self.point_mlp(points[owner, slot])  # (M, F)
         pooled = feats.new_full((points.shape[0], feats.shape[1]), float("-inf"))
         pooled = pooled.scatter_reduce(
             0, owner[:, None].expand_as(feats), feats, reduce="amax"
         )  # (B, F), -inf where a frustum is empty
-        has_points = mask.any(dim=1)  # (B,)
-        pooled = torch.where(has_points[:, None], pooled, self.empty_feature.expand_as(pooled))
+        count = mask.sum(dim=1, keepdim=True)  # (B, 1) valid points per frustum
+        pooled = torch.where(count > 0, pooled, self.empty_feature.expand_as(pooled))
         # Against the configured count, not N: extra padding must change nothing.
-        fraction = mask.sum(dim=1, keepdim=True).to(pooled.dtype) / self.config.num_points
+        fraction = count.to(pooled.dtype) / self.config.num_points
         x = self.global_mlp(torch.cat((pooled, fraction), dim=1))  # (B, H)
         return self.head(x)

@@ -122,12 +122,14 @@ def test_restore_eval_history_keeps_the_best_and_drops_redone_steps(tmp_path: Pa
         timesteps=[100, 200, 300],
         results=[[1.0, 3.0], [5.0, 7.0], [9.0, 11.0]],
         ep_lengths=[[10, 10], [20, 20], [30, 30]],
+        successes=[[True, False], [False, False], [True, True]],
     )
     callback = EvalCallback(gym.make("CartPole-v1"))
     restore_eval_history(callback, path, resumed_steps=200)
     assert callback.evaluations_timesteps == [100, 200]
     assert callback.evaluations_results == [[1.0, 3.0], [5.0, 7.0]]
     assert callback.evaluations_length == [[10, 10], [20, 20]]
+    assert callback.evaluations_successes == [[True, False], [False, False]]
     # best_model.zip may hold the 300-step policy, so its mean return still counts.
     assert callback.best_mean_reward == 10.0
 
