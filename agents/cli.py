@@ -74,6 +74,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="discount per decision, in (0, 1] (default: TrainConfig's, 0.9)",
     )
+    train.add_argument(
+        "--cost-limit",
+        type=float,
+        default=None,
+        help="PPO: train with info['cost'] as a constraint, at most this summed cost per "
+        "episode on average (a Lagrangian penalty, agents/lagrangian.py; default: no constraint)",
+    )
+    train.add_argument(
+        "--multiplier-lr",
+        type=float,
+        default=None,
+        help="with --cost-limit: the Lagrange multiplier's step per episode and unit of "
+        "violation (default: CostConstraint's, 0.02)",
+    )
     train.add_argument("--env-arg", type=_env_arg, action="append", help=env_arg_help)
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     train.set_defaults(handler=run_train)
@@ -157,9 +171,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_train(args: argparse.Namespace) -> int:
     """``mcff agent train``: validate, then train (or resume) one run."""
+    from agents.lagrangian import CostConstraint
     from agents.train import TrainConfig, available_cores, train
 
+    if args.multiplier_lr is not None and args.cost_limit is None:
+        return usage_error("agent train", "argument --multiplier-lr needs --cost-limit")
     try:
+        constraint = None
+        if args.cost_limit is not None:
+            constraint = CostConstraint(
+                limit=args.cost_limit,
+                **({} if args.multiplier_lr is None else {"multiplier_lr": args.multiplier_lr}),
+            )
         config = TrainConfig(
             algo=args.algo,
             perception=args.perception,
@@ -177,6 +200,7 @@ def run_train(args: argparse.Namespace) -> int:
             **({} if args.gamma is None else {"gamma": args.gamma}),
             progress_bar=not args.no_progress,
             env_kwargs=_env_kwargs(args.env_arg),
+            cost_constraint=constraint,
         )
     except ValueError as exc:
         return usage_error("agent train", str(exc))

@@ -7,6 +7,7 @@ One run lives in one folder ``DIR``::
     DIR/best/best_model.zip       EvalCallback's best policy on the evaluation env
     DIR/eval/evaluations.npz      EvalCallback's periodic evaluations
     DIR/tb/                       TensorBoard logs
+    DIR/lagrangian.csv            the cost constraint's multiplier per rollout (with one)
     DIR/final_model.zip           the policy after ``timesteps`` steps
 
 A run that was stopped resumes from its latest checkpoint with ``resume=True``
@@ -20,6 +21,8 @@ per step.
 The policy for every algorithm is SB3's ``MultiInputPolicy`` with
 ``agents.features.ObjectSetExtractor``. SAC needs continuous actions, so it
 trains on ``action_type="continuous"``; PPO and DQN on the discrete meta-actions.
+With a ``cost_constraint`` PPO trains on the safety cost as a constraint
+(``agents.lagrangian``).
 """
 
 from __future__ import annotations
@@ -46,6 +49,12 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 from agents.features import ObjectSetExtractor
+from agents.lagrangian import (
+    CostConstraint,
+    CostPenalty,
+    LagrangeMultiplierCallback,
+    restore_multiplier,
+)
 
 ENV_ID = "mcff_gym:MCFFDrive-v0"
 """The env id with its module prefix: subprocess workers import ``mcff_gym`` from it."""
@@ -55,8 +64,9 @@ PERCEPTIONS = ("mcff", "blind", "oracle")
 CHECKPOINT_PREFIX = "model"
 MANIFEST = "manifest.json"
 FINAL_MODEL = "final_model.zip"
+LAGRANGIAN_LOG = "lagrangian.csv"
 
-_RUN_KEYS = ("algo", "perception", "weather", "seed", "env_kwargs")
+_RUN_KEYS = ("algo", "perception", "weather", "seed", "env_kwargs", "cost_constraint")
 """Manifest fields a resumed run must share with the original."""
 
 
@@ -119,9 +129,26 @@ class TrainConfig:
     cores shared with the env workers make every update many times slower."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Further ``gym.make`` keyword arguments (e.g. ``vehicles_count``)."""
+    cost_constraint: CostConstraint | None = None
+    """PPO only: train on ``info["cost"]`` as a constraint (``agents.lagrangian``); None
+    trains on the reward alone. A dict is read as ``CostConstraint`` fields."""
 
     def __post_init__(self) -> None:
         from mcff_gym.degradation import PRESET_NAMES
+
+        if isinstance(self.cost_constraint, dict):
+            object.__setattr__(self, "cost_constraint", CostConstraint(**self.cost_constraint))
+        if self.cost_constraint is not None:
+            if not isinstance(self.cost_constraint, CostConstraint):
+                raise ValueError(
+                    "cost_constraint must be a CostConstraint or None, "
+                    f"got {self.cost_constraint!r}"
+                )
+            if self.algo != "ppo":
+                raise ValueError(
+                    f"cost_constraint needs algo 'ppo', got {self.algo!r}: a replay buffer would "
+                    "keep each reward at the multiplier it was collected with"
+                )
 
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {tuple(ALGORITHMS)}, got {self.algo!r}")
@@ -350,6 +377,16 @@ def train(config: TrainConfig) -> TrainResult:
     env = _make_envs(config, config.n_envs, config.seed + done_steps, config.vec_env)
     # One evaluation env, of the training envs' kind (SB3 warns about mixed kinds).
     eval_env = _make_envs(config, 1, config.seed + 1_000_003 + done_steps, config.vec_env)
+    penalty: CostPenalty | None = None
+    if config.cost_constraint is not None:
+        # Always restored (to 0 steps for a fresh run), so that a log an unsaved run
+        # left behind does not seed this one.
+        multiplier = restore_multiplier(
+            out / LAGRANGIAN_LOG, done_steps, config.cost_constraint.initial_multiplier
+        )
+        env = penalty = CostPenalty(env, multiplier)
+        # The same wrapper with lambda pinned at 0: evaluations score the env's own reward.
+        eval_env = CostPenalty(eval_env, 0.0)
     try:
         # --- model -----------------------------------------------------------------
         if checkpoint is not None:
@@ -385,6 +422,10 @@ def train(config: TrainConfig) -> TrainResult:
             ),
             evaluation,
         ]
+        if penalty is not None and config.cost_constraint is not None:
+            callbacks.append(
+                LagrangeMultiplierCallback(penalty, config.cost_constraint, out / LAGRANGIAN_LOG)
+            )
         sb3_bar = config.progress_bar and _sb3_progress_bar_available()
         if config.progress_bar and not sb3_bar:
             callbacks.append(TqdmProgress())
