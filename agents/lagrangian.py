@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 LOG_FIELDS = ("timesteps", "multiplier", "episodes", "mean_episode_cost")
 """Columns of ``lagrangian.csv``: the multiplier after the update at ``timesteps``."""
@@ -76,7 +76,7 @@ class CostPenalty(VecEnvWrapper):
         self._running = np.zeros(self.num_envs)
         self._finished: list[float] = []
 
-    def reset(self):  # type: ignore[no-untyped-def]
+    def reset(self) -> VecEnvObs:
         self._running[:] = 0.0
         return self.venv.reset()
 

@@ -16,6 +16,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from test_train_eval import ENV_ARGS, _config
 
 from agents.cli import main
@@ -168,6 +169,10 @@ def test_constrained_ppo_run_logs_and_resumes_its_multiplier(tmp_path: Path) -> 
     _check_recurrence(rows, constraint)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["cost_constraint"]["limit"] == 0.05
+    events = next((out / "tb").rglob("events.out.tfevents.*"))
+    accumulator = EventAccumulator(str(events.parent))
+    accumulator.Reload()
+    assert "lagrangian/multiplier" in accumulator.Tags()["scalars"]
 
     with pytest.raises(ValueError, match="cost_constraint"):
         train(_config(out, timesteps=128, resume=True))
