@@ -104,7 +104,13 @@ def read_log(path: Path) -> list[dict[str, float]]:
     if not path.is_file():
         return []
     with path.open(newline="") as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        reader = csv.DictReader(f)
+        if tuple(reader.fieldnames or ()) != LOG_FIELDS:
+            raise ValueError(f"{path}: expected the columns {LOG_FIELDS}, got {reader.fieldnames}")
+        try:
+            return [{k: float(row[k]) for k in LOG_FIELDS} for row in reader]
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: a row is not numbers ({exc})") from None
 
 
 def restore_multiplier(path: Path, resumed_steps: int, initial: float) -> float:

@@ -31,7 +31,7 @@ import json
 import os
 import re
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -136,20 +136,6 @@ class TrainConfig:
     def __post_init__(self) -> None:
         from mcff_gym.degradation import PRESET_NAMES
 
-        if isinstance(self.cost_constraint, dict):
-            object.__setattr__(self, "cost_constraint", CostConstraint(**self.cost_constraint))
-        if self.cost_constraint is not None:
-            if not isinstance(self.cost_constraint, CostConstraint):
-                raise ValueError(
-                    "cost_constraint must be a CostConstraint or None, "
-                    f"got {self.cost_constraint!r}"
-                )
-            if self.algo != "ppo":
-                raise ValueError(
-                    f"cost_constraint needs algo 'ppo', got {self.algo!r}: a replay buffer would "
-                    "keep each reward at the multiplier it was collected with"
-                )
-
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {tuple(ALGORITHMS)}, got {self.algo!r}")
         if self.perception not in PERCEPTIONS:
@@ -188,6 +174,22 @@ class TrainConfig:
         for key in ("weather", "perception", "action_type"):
             if key in self.env_kwargs:
                 raise ValueError(f"env_kwargs must not set {key!r}: the run sets it")
+        if isinstance(self.cost_constraint, dict):
+            unknown = set(self.cost_constraint) - {f.name for f in fields(CostConstraint)}
+            if unknown:
+                raise ValueError(f"cost_constraint has unknown fields {sorted(unknown)}")
+            object.__setattr__(self, "cost_constraint", CostConstraint(**self.cost_constraint))
+        if self.cost_constraint is not None:
+            if not isinstance(self.cost_constraint, CostConstraint):
+                raise ValueError(
+                    "cost_constraint must be a CostConstraint or None, "
+                    f"got {self.cost_constraint!r}"
+                )
+            if self.algo != "ppo":
+                raise ValueError(
+                    f"cost_constraint needs algo 'ppo', got {self.algo!r}: a replay buffer would "
+                    "keep each reward at the multiplier it was collected with"
+                )
         object.__setattr__(self, "out_dir", Path(self.out_dir))
 
     @property
@@ -378,16 +380,16 @@ def train(config: TrainConfig) -> TrainResult:
     # One evaluation env, of the training envs' kind (SB3 warns about mixed kinds).
     eval_env = _make_envs(config, 1, config.seed + 1_000_003 + done_steps, config.vec_env)
     penalty: CostPenalty | None = None
-    if config.cost_constraint is not None:
-        # Always restored (to 0 steps for a fresh run), so that a log an unsaved run
-        # left behind does not seed this one.
-        multiplier = restore_multiplier(
-            out / LAGRANGIAN_LOG, done_steps, config.cost_constraint.initial_multiplier
-        )
-        env = penalty = CostPenalty(env, multiplier)
-        # The same wrapper with lambda pinned at 0: evaluations score the env's own reward.
-        eval_env = CostPenalty(eval_env, 0.0)
     try:
+        if config.cost_constraint is not None:
+            # Always restored (to 0 steps for a fresh run), so that a log an unsaved run
+            # left behind does not seed this one.
+            multiplier = restore_multiplier(
+                out / LAGRANGIAN_LOG, done_steps, config.cost_constraint.initial_multiplier
+            )
+            env = penalty = CostPenalty(env, multiplier)
+            # The same wrapper with lambda pinned at 0: evaluations score the env's own reward.
+            eval_env = CostPenalty(eval_env, 0.0)
         # --- model -----------------------------------------------------------------
         if checkpoint is not None:
             path, steps = checkpoint

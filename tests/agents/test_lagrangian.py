@@ -144,6 +144,8 @@ def test_constraint_config_is_checked() -> None:
     config = TrainConfig(cost_constraint={"limit": 0.5, "multiplier_lr": 0.1})  # type: ignore[arg-type]
     assert config.cost_constraint == CostConstraint(limit=0.5, multiplier_lr=0.1)
     assert config.manifest()["cost_constraint"]["limit"] == 0.5
+    with pytest.raises(ValueError, match="unknown fields \\['lmit'\\]"):
+        TrainConfig(cost_constraint={"lmit": 0.5})  # type: ignore[arg-type]
 
 
 def _check_recurrence(rows: list[dict[str, float]], constraint: CostConstraint) -> None:
@@ -191,3 +193,14 @@ def test_cli_rejects_a_multiplier_step_without_a_limit(
     code = main([*base, "--out", str(tmp_path / "b"), "--cost-limit", "-1"])
     assert code == 2 and "cost limit" in capsys.readouterr().err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_a_corrupt_log_is_named(tmp_path: Path) -> None:
+    log = tmp_path / "lagrangian.csv"
+    log.write_text("steps,lambda\n1,2\n")
+    with pytest.raises(ValueError, match="lagrangian.csv: expected the columns"):
+        restore_multiplier(log, 10, initial=0.0)
+    _write(log, [(256, "x", 6, 1.5)])
+    with pytest.raises(ValueError, match="not numbers"):
+        read_log(log)
+    assert "x" in log.read_text()  # left as it was
