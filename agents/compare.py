@@ -17,6 +17,7 @@ import collections
 import itertools
 import json
 import math
+import statistics
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -192,10 +193,15 @@ def paired_table(rows: list[dict[str, Any]]) -> str:
 
 
 def weather_table(reports: list[tuple[str, dict[str, Any]]]) -> str:
-    """Markdown of crashes / episodes per drawn weather, for presets whose episodes
-    record it (the ``"mix"`` draws; reports written before it was recorded are
-    skipped); '' when no report has it."""
-    rows: list[tuple[str, str, collections.Counter[str], collections.Counter[str]]] = []
+    """Markdown of crashes / episodes and the mean speed (m/s, mean over episodes) per
+    drawn weather, for presets whose episodes record it (the ``"mix"`` draws; reports
+    written before it was recorded are skipped); '' when no report has it.
+
+    The speed is what says whether a policy slows down where perception degrades.
+    """
+    rows: list[
+        tuple[str, str, collections.Counter[str], collections.Counter[str], dict[str, float]]
+    ] = []
     for label, report in reports:
         for preset, entry in report["presets"].items():
             episodes = entry.get("episodes", [])
@@ -205,18 +211,24 @@ def weather_table(reports: list[tuple[str, dict[str, Any]]]) -> str:
             if preset != "mix" and set(drawn) == {preset}:
                 continue  # one preset: the main table already says it
             crashed = collections.Counter(e["weather"] for e in episodes if e["crashed"])
-            rows.append((label, preset, drawn, crashed))
+            speed = {
+                w: statistics.fmean(e["mean_speed_mps"] for e in episodes if e["weather"] == w)
+                for w in drawn
+            }
+            rows.append((label, preset, drawn, crashed, speed))
     if not rows:
         return ""
-    weathers = sorted({w for _, _, drawn, _ in rows for w in drawn})
+    weathers = sorted({w for _, _, drawn, _, _ in rows for w in drawn})
     lines = [
-        "Collisions by the weather drawn (crashed / episodes):",
+        "Collisions and mean speed by the weather drawn (crashed / episodes, m/s):",
         "",
         "| policy | preset | " + " | ".join(weathers) + " |",
         "|" + "---|" * (2 + len(weathers)),
     ]
-    for label, preset, drawn, crashed in rows:
-        cells = [f"{crashed[w]} / {drawn[w]}" if drawn[w] else "-" for w in weathers]
+    for label, preset, drawn, crashed, speed in rows:
+        cells = [
+            f"{crashed[w]} / {drawn[w]}, {speed[w]:.1f}" if drawn[w] else "-" for w in weathers
+        ]
         lines.append(f"| {label} | {preset} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

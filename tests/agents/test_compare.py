@@ -59,10 +59,14 @@ def test_repeated_labels_get_their_file_stem() -> None:
 def test_weather_table_counts_crashes_per_drawn_weather() -> None:
     a = report([True, False, True, False], [1, 2, 3, 4])
     weathers = ["fog", "fog", "clear", "rain"]
-    for episode, weather in zip(a["presets"]["mix"]["episodes"], weathers, strict=True):
+    speeds = [10.0, 13.0, 20.0, 18.0]
+    for episode, weather, speed in zip(
+        a["presets"]["mix"]["episodes"], weathers, speeds, strict=True
+    ):
         episode["weather"] = weather
+        episode["mean_speed_mps"] = speed
     table = weather_table([("A", a), ("old", report([True], [1]))])  # "old" records no weather
     assert "| policy | preset | clear | fog | rain |" in table
-    assert "| A | mix | 1 / 1 | 1 / 2 | 0 / 1 |" in table
+    assert "| A | mix | 1 / 1, 20.0 | 1 / 2, 11.5 | 0 / 1, 18.0 |" in table
     assert "old" not in table
     assert weather_table([("old", report([True], [1]))]) == ""
