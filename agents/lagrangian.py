@@ -150,9 +150,10 @@ class LagrangeMultiplierCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         costs = self.penalty.pop_finished_costs()
         self.penalty.multiplier = self.constraint.update(self.penalty.multiplier, costs)
-        mean_cost = float(np.mean(costs)) if len(costs) else float("nan")
         self.logger.record("lagrangian/multiplier", self.penalty.multiplier)
+        mean_cost = float("nan")
         if len(costs):
+            mean_cost = float(np.mean(costs))
             self.logger.record("lagrangian/episode_cost", mean_cost)
         new_file = not self.log_path.is_file()
         with self.log_path.open("a", newline="") as f:

@@ -379,15 +379,17 @@ def train(config: TrainConfig) -> TrainResult:
     env = _make_envs(config, config.n_envs, config.seed + done_steps, config.vec_env)
     # One evaluation env, of the training envs' kind (SB3 warns about mixed kinds).
     eval_env = _make_envs(config, 1, config.seed + 1_000_003 + done_steps, config.vec_env)
-    penalty: CostPenalty | None = None
+    multiplier_callback: LagrangeMultiplierCallback | None = None
     try:
         if config.cost_constraint is not None:
             # Always restored (to 0 steps for a fresh run), so that a log an unsaved run
             # left behind does not seed this one.
-            multiplier = restore_multiplier(
-                out / LAGRANGIAN_LOG, done_steps, config.cost_constraint.initial_multiplier
+            log = out / LAGRANGIAN_LOG
+            penalty = CostPenalty(
+                env, restore_multiplier(log, done_steps, config.cost_constraint.initial_multiplier)
             )
-            env = penalty = CostPenalty(env, multiplier)
+            multiplier_callback = LagrangeMultiplierCallback(penalty, config.cost_constraint, log)
+            env = penalty
             # The same wrapper with lambda pinned at 0: evaluations score the env's own reward.
             eval_env = CostPenalty(eval_env, 0.0)
         # --- model -----------------------------------------------------------------
@@ -424,10 +426,8 @@ def train(config: TrainConfig) -> TrainResult:
             ),
             evaluation,
         ]
-        if penalty is not None and config.cost_constraint is not None:
-            callbacks.append(
-                LagrangeMultiplierCallback(penalty, config.cost_constraint, out / LAGRANGIAN_LOG)
-            )
+        if multiplier_callback is not None:
+            callbacks.append(multiplier_callback)
         sb3_bar = config.progress_bar and _sb3_progress_bar_available()
         if config.progress_bar and not sb3_bar:
             callbacks.append(TqdmProgress())
