@@ -88,6 +88,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="with --cost-limit: the Lagrange multiplier's step per episode and unit of "
         "violation (default: CostConstraint's, 0.02)",
     )
+    train.add_argument(
+        "--multiplier-warmup",
+        type=non_negative_int,
+        default=None,
+        help="with --cost-limit: env steps before the multiplier starts to move (default: 0)",
+    )
     train.add_argument("--env-arg", type=_env_arg, action="append", help=env_arg_help)
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     train.set_defaults(handler=run_train)
@@ -174,15 +180,15 @@ def run_train(args: argparse.Namespace) -> int:
     from agents.lagrangian import CostConstraint
     from agents.train import TrainConfig, available_cores, train
 
-    if args.multiplier_lr is not None and args.cost_limit is None:
-        return usage_error("agent train", "argument --multiplier-lr needs --cost-limit")
+    constraint_args = {"multiplier_lr": args.multiplier_lr, "warmup_steps": args.multiplier_warmup}
+    given = {k: v for k, v in constraint_args.items() if v is not None}
+    if given and args.cost_limit is None:
+        flag = "--multiplier-lr" if "multiplier_lr" in given else "--multiplier-warmup"
+        return usage_error("agent train", f"argument {flag} needs --cost-limit")
     try:
         constraint = None
         if args.cost_limit is not None:
-            constraint = CostConstraint(
-                limit=args.cost_limit,
-                **({} if args.multiplier_lr is None else {"multiplier_lr": args.multiplier_lr}),
-            )
+            constraint = CostConstraint(limit=args.cost_limit, **given)
         config = TrainConfig(
             algo=args.algo,
             perception=args.perception,

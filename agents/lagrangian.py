@@ -12,7 +12,12 @@ by training the policy on the penalised reward ``r - lambda c`` while
 
 over the episodes ``i`` finished in a rollout, ``C_i`` each one's summed
 cost. ``lambda`` is held fixed within a rollout so that PPO's advantages are
-computed on one reward. Only PPO trains this way here: an off-policy replay
+computed on one reward. An optional warm-up holds ``lambda`` at its initial
+value for the first steps: the untrained policy's crashes say nothing about
+whether a trained one can meet the limit, yet with many short episodes in a
+rollout they lift ``lambda`` by about 2 in one update (the cost of speed
+goes from 0 to more than the speed reward before the policy has learnt to
+drive). Only PPO trains this way here: an off-policy replay
 buffer would keep each transition's reward at the ``lambda`` it was
 collected with.
 
@@ -50,6 +55,9 @@ class CostConstraint:
     """Step of ``lambda`` per episode and unit of violation, > 0."""
     initial_multiplier: float = 0.0
     """``lambda`` at the start of training, >= 0."""
+    warmup_steps: int = 0
+    """Env steps (summed over envs) during which ``lambda`` stays at ``initial_multiplier``,
+    >= 0; the first update is after the first rollout that ends past them."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.limit) and self.limit >= 0):
@@ -60,9 +68,14 @@ class CostConstraint:
             raise ValueError(
                 f"initial_multiplier must be a finite number >= 0, got {self.initial_multiplier}"
             )
+        if not (isinstance(self.warmup_steps, int) and self.warmup_steps >= 0):
+            raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
 
-    def update(self, multiplier: float, episode_costs: np.ndarray) -> float:
-        """``lambda`` after the (E,) summed costs of E finished episodes (unchanged for E = 0)."""
+    def update(self, multiplier: float, episode_costs: np.ndarray, timesteps: int) -> float:
+        """``lambda`` after a rollout ending at ``timesteps`` env steps, given the (E,)
+        summed costs of its E finished episodes (unchanged for E = 0 or in the warm-up)."""
+        if timesteps <= self.warmup_steps:
+            return multiplier
         violation = float(np.sum(np.asarray(episode_costs, dtype=float) - self.limit))
         return max(0.0, multiplier + self.multiplier_lr * violation)
 
@@ -149,7 +162,9 @@ class LagrangeMultiplierCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         costs = self.penalty.pop_finished_costs()
-        self.penalty.multiplier = self.constraint.update(self.penalty.multiplier, costs)
+        self.penalty.multiplier = self.constraint.update(
+            self.penalty.multiplier, costs, self.num_timesteps
+        )
         self.logger.record("lagrangian/multiplier", self.penalty.multiplier)
         mean_cost = float("nan")
         if len(costs):

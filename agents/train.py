@@ -342,6 +342,12 @@ def _check_manifest(config: TrainConfig) -> None:
         return  # a run that stopped before its first checkpoint: start it again
     previous = json.loads(path.read_text())
     ours = config.manifest()
+    if isinstance(previous.get("cost_constraint"), dict):
+        # Fields added since a run was made take their defaults, so that it still resumes.
+        try:
+            previous["cost_constraint"] = asdict(CostConstraint(**previous["cost_constraint"]))
+        except (TypeError, ValueError):
+            pass  # not a constraint this version reads: the comparison below names it
     for key in _RUN_KEYS:
         if previous.get(key) != ours[key]:
             raise ValueError(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -56,9 +57,17 @@ class CostlyEnv(gym.Env):
 def test_update_is_projected_dual_ascent() -> None:
     c = CostConstraint(limit=0.5, multiplier_lr=0.1)
     # 0.5 + 0.1 * ((1 - 0.5) + (0 - 0.5) + (3 - 0.5))
-    assert c.update(0.5, np.array([1.0, 0.0, 3.0])) == pytest.approx(0.75)
-    assert c.update(0.01, np.array([0.0, 0.0])) == 0.0  # projected onto lambda >= 0
-    assert c.update(0.3, np.array([])) == 0.3
+    assert c.update(0.5, np.array([1.0, 0.0, 3.0]), timesteps=256) == pytest.approx(0.75)
+    assert c.update(0.01, np.array([0.0, 0.0]), timesteps=256) == 0.0  # projected onto >= 0
+    assert c.update(0.3, np.array([]), timesteps=256) == 0.3
+
+
+def test_warmup_holds_the_multiplier_until_its_last_step() -> None:
+    c = CostConstraint(limit=0.5, multiplier_lr=0.1, warmup_steps=512)
+    costs = np.array([1.0, 0.0, 3.0])
+    assert c.update(0.0, costs, timesteps=256) == 0.0
+    assert c.update(0.0, costs, timesteps=512) == 0.0  # a rollout ending on the last warm-up step
+    assert c.update(0.0, costs, timesteps=768) == pytest.approx(0.25)
 
 
 @given(
@@ -70,7 +79,7 @@ def test_multiplier_stays_nonnegative_and_moves_with_the_violation(
     multiplier: float, costs: list[float], limit: float
 ) -> None:
     c = CostConstraint(limit=limit, multiplier_lr=0.05)
-    after = c.update(multiplier, np.array(costs))
+    after = c.update(multiplier, np.array(costs), timesteps=1)
     assert after >= 0.0
     violation = sum(costs) - limit * len(costs)
     if violation > 1e-9:
@@ -86,6 +95,8 @@ def test_multiplier_stays_nonnegative_and_moves_with_the_violation(
         ({"limit": math.nan}, "cost limit"),
         ({"limit": 1.0, "multiplier_lr": 0.0}, "multiplier_lr"),
         ({"limit": 1.0, "initial_multiplier": -0.1}, "initial_multiplier"),
+        ({"limit": 1.0, "warmup_steps": -1}, "warmup_steps"),
+        ({"limit": 1.0, "warmup_steps": 2.5}, "warmup_steps"),
     ],
 )
 def test_bad_constraint_names_its_field(kwargs: dict[str, float], field: str) -> None:
@@ -151,7 +162,7 @@ def test_constraint_config_is_checked() -> None:
 def _check_recurrence(rows: list[dict[str, float]], constraint: CostConstraint) -> None:
     previous = constraint.initial_multiplier
     for row in rows:
-        if row["episodes"]:
+        if row["episodes"] and row["timesteps"] > constraint.warmup_steps:
             violation = row["episodes"] * (row["mean_episode_cost"] - constraint.limit)
             expected = max(0.0, previous + constraint.multiplier_lr * violation)
         else:
@@ -161,13 +172,16 @@ def _check_recurrence(rows: list[dict[str, float]], constraint: CostConstraint) 
 
 
 def test_constrained_ppo_run_logs_and_resumes_its_multiplier(tmp_path: Path) -> None:
-    # Any mean episode cost but 0.05 moves lambda (6-step episodes: ~10 per rollout).
-    constraint = CostConstraint(limit=0.05, multiplier_lr=0.5, initial_multiplier=1.0)
+    # Any mean episode cost but 0.05 moves lambda (6-step episodes: ~10 per rollout),
+    # once the warm-up (the first rollout: 32 steps x 2 envs) is over.
+    constraint = CostConstraint(
+        limit=0.05, multiplier_lr=0.5, initial_multiplier=1.0, warmup_steps=64
+    )
     out = tmp_path / "run"
     train(_config(out, cost_constraint=constraint))
     rows = read_log(out / LAGRANGIAN_LOG)
-    assert [row["timesteps"] for row in rows] == [64]  # one rollout of 32 steps x 2 envs
-    assert rows[0]["episodes"] >= 8 and rows[0]["multiplier"] != 1.0
+    assert [row["timesteps"] for row in rows] == [64]
+    assert rows[0]["episodes"] >= 8 and rows[0]["multiplier"] == 1.0
     _check_recurrence(rows, constraint)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["cost_constraint"]["limit"] == 0.05
@@ -181,7 +195,23 @@ def test_constrained_ppo_run_logs_and_resumes_its_multiplier(tmp_path: Path) -> 
     train(_config(out, timesteps=128, resume=True, cost_constraint=constraint))
     rows = read_log(out / LAGRANGIAN_LOG)
     assert [row["timesteps"] for row in rows] == [64, 128]
+    assert rows[1]["episodes"] >= 8 and rows[1]["multiplier"] != 1.0
     _check_recurrence(rows, constraint)
+
+
+def test_a_run_from_before_the_warmup_field_resumes(tmp_path: Path) -> None:
+    constraint = CostConstraint(limit=0.05, multiplier_lr=0.5)
+    out = tmp_path / "run"
+    train(_config(out, cost_constraint=constraint))
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    del manifest["cost_constraint"]["warmup_steps"]  # as runs made before it wrote it
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="cost_constraint"):
+        warmed = replace(constraint, warmup_steps=64)
+        train(_config(out, timesteps=128, resume=True, cost_constraint=warmed))
+    train(_config(out, timesteps=128, resume=True, cost_constraint=constraint))
+    assert [row["timesteps"] for row in read_log(out / LAGRANGIAN_LOG)] == [64, 128]
 
 
 def test_cli_rejects_a_multiplier_step_without_a_limit(
@@ -190,6 +220,8 @@ def test_cli_rejects_a_multiplier_step_without_a_limit(
     base = ["agent", "train", "--perception", "oracle", "--timesteps", "8", *ENV_ARGS]
     code = main([*base, "--out", str(tmp_path / "a"), "--multiplier-lr", "0.1"])
     assert code == 2 and "--cost-limit" in capsys.readouterr().err
+    code = main([*base, "--out", str(tmp_path / "a"), "--multiplier-warmup", "100"])
+    assert code == 2 and "--multiplier-warmup needs --cost-limit" in capsys.readouterr().err
     code = main([*base, "--out", str(tmp_path / "b"), "--cost-limit", "-1"])
     assert code == 2 and "cost limit" in capsys.readouterr().err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
