@@ -15,9 +15,8 @@ cost. ``lambda`` is held fixed within a rollout so that PPO's advantages are
 computed on one reward. An optional warm-up holds ``lambda`` at its initial
 value for the first steps: the untrained policy's crashes say nothing about
 whether a trained one can meet the limit, yet with many short episodes in a
-rollout they lift ``lambda`` by about 2 in one update (the cost of speed
-goes from 0 to more than the speed reward before the policy has learnt to
-drive). Only PPO trains this way here: an off-policy replay
+rollout they lift ``lambda`` by 1-2.4 in the first update (docs/agents.md),
+before the policy has learnt to drive. Only PPO trains this way here: an off-policy replay
 buffer would keep each transition's reward at the ``lambda`` it was
 collected with.
 
