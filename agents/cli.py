@@ -180,10 +180,14 @@ def run_train(args: argparse.Namespace) -> int:
     from agents.lagrangian import CostConstraint
     from agents.train import TrainConfig, available_cores, train
 
-    constraint_args = {"multiplier_lr": args.multiplier_lr, "warmup_steps": args.multiplier_warmup}
-    given = {k: v for k, v in constraint_args.items() if v is not None}
+    # CostConstraint field -> (its flag, the value given); unset flags keep the field's default.
+    constraint_flags = {
+        "multiplier_lr": ("--multiplier-lr", args.multiplier_lr),
+        "warmup_steps": ("--multiplier-warmup", args.multiplier_warmup),
+    }
+    given = {name: value for name, (_, value) in constraint_flags.items() if value is not None}
     if given and args.cost_limit is None:
-        flag = "--multiplier-lr" if "multiplier_lr" in given else "--multiplier-warmup"
+        flag = constraint_flags[next(iter(given))][0]
         return usage_error("agent train", f"argument {flag} needs --cost-limit")
     try:
         constraint = None

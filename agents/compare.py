@@ -192,6 +192,13 @@ def paired_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _weather_cell(episodes: list[dict[str, Any]]) -> str:
+    """``crashed / episodes, mean speed`` of one weather's episodes."""
+    crashed = sum(bool(e["crashed"]) for e in episodes)
+    speed = statistics.fmean(e["mean_speed_mps"] for e in episodes)
+    return f"{crashed} / {len(episodes)}, {speed:.1f}"
+
+
 def weather_table(reports: list[tuple[str, dict[str, Any]]]) -> str:
     """Markdown of crashes / episodes and the mean speed (m/s, mean over episodes) per
     drawn weather, for presets whose episodes record it (the ``"mix"`` draws; reports
@@ -199,36 +206,29 @@ def weather_table(reports: list[tuple[str, dict[str, Any]]]) -> str:
 
     The speed is what says whether a policy slows down where perception degrades.
     """
-    rows: list[
-        tuple[str, str, collections.Counter[str], collections.Counter[str], dict[str, float]]
-    ] = []
+    rows: list[tuple[str, str, dict[str, list[dict[str, Any]]]]] = []
     for label, report in reports:
         for preset, entry in report["presets"].items():
             episodes = entry.get("episodes", [])
             if not episodes or any(e.get("weather") is None for e in episodes):
                 continue
-            drawn = collections.Counter(e["weather"] for e in episodes)
-            if preset != "mix" and set(drawn) == {preset}:
+            by_weather: dict[str, list[dict[str, Any]]] = collections.defaultdict(list)
+            for episode in episodes:
+                by_weather[episode["weather"]].append(episode)
+            if preset != "mix" and set(by_weather) == {preset}:
                 continue  # one preset: the main table already says it
-            crashed = collections.Counter(e["weather"] for e in episodes if e["crashed"])
-            speed = {
-                w: statistics.fmean(e["mean_speed_mps"] for e in episodes if e["weather"] == w)
-                for w in drawn
-            }
-            rows.append((label, preset, drawn, crashed, speed))
+            rows.append((label, preset, by_weather))
     if not rows:
         return ""
-    weathers = sorted({w for _, _, drawn, _, _ in rows for w in drawn})
+    weathers = sorted({w for _, _, by_weather in rows for w in by_weather})
     lines = [
         "Collisions and mean speed by the weather drawn (crashed / episodes, m/s):",
         "",
         "| policy | preset | " + " | ".join(weathers) + " |",
         "|" + "---|" * (2 + len(weathers)),
     ]
-    for label, preset, drawn, crashed, speed in rows:
-        cells = [
-            f"{crashed[w]} / {drawn[w]}, {speed[w]:.1f}" if drawn[w] else "-" for w in weathers
-        ]
+    for label, preset, by_weather in rows:
+        cells = [_weather_cell(by_weather[w]) if w in by_weather else "-" for w in weathers]
         lines.append(f"| {label} | {preset} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -16,9 +16,9 @@ computed on one reward. An optional warm-up holds ``lambda`` at its initial
 value for the first steps: the untrained policy's crashes say nothing about
 whether a trained one can meet the limit, yet with many short episodes in a
 rollout they lift ``lambda`` by 1-2.4 in the first update (docs/agents.md),
-before the policy has learnt to drive. Only PPO trains this way here: an off-policy replay
-buffer would keep each transition's reward at the ``lambda`` it was
-collected with.
+before the policy has learnt to drive. Only PPO trains this way here: an
+off-policy replay buffer would keep each transition's reward at the
+``lambda`` it was collected with.
 
 The learner sees the penalised reward; SB3's ``Monitor`` sits below this
 wrapper, so ``rollout/ep_rew_mean`` and every evaluation report the env's own

@@ -207,8 +207,8 @@ def test_a_run_from_before_the_warmup_field_resumes(tmp_path: Path) -> None:
     manifest = json.loads(manifest_path.read_text())
     del manifest["cost_constraint"]["warmup_steps"]  # as runs made before it wrote it
     manifest_path.write_text(json.dumps(manifest))
+    warmed = replace(constraint, warmup_steps=64)
     with pytest.raises(ValueError, match="cost_constraint"):
-        warmed = replace(constraint, warmup_steps=64)
         train(_config(out, timesteps=128, resume=True, cost_constraint=warmed))
     train(_config(out, timesteps=128, resume=True, cost_constraint=constraint))
     assert [row["timesteps"] for row in read_log(out / LAGRANGIAN_LOG)] == [64, 128]
