@@ -1,0 +1,352 @@
+"""Does one perception crash less than another *at the same speed*? Over training runs.
+
+A policy that drives slower crashes less whatever it sees, so a lower
+collision rate alone does not show that a perception helps (docs/agents.md).
+Each training run is one point: its mean speed ``v`` and its crashes in its
+evaluation episodes. The model is a binomial logistic regression over runs,
+
+    logit P(an episode of run r crashes) = b0 + b1 (v_r - v_ref) + b2 [r sees perception A],
+
+one speed slope for both perceptions and an offset ``b2``: ``exp(b2)`` is A's
+odds of a crash relative to B's at equal mean speed. Two tests of ``b2 = 0``:
+
+- the likelihood-ratio test, which takes every episode as independent and so
+  trusts 150 episodes of one run as much as 150 runs;
+- an exact sign-flip test over paired runs (A and B trained with the same seed
+  and constraint): under the null, swapping the two labels within a pair is as
+  likely as not, so it needs no assumption that runs of one perception share a
+  crash rate at a given speed (the seed-to-seed spread is large).
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+MAX_EXACT_PAIRS = 16
+"""Up to this many pairs the sign-flip test enumerates all 2^pairs relabellings."""
+
+
+@dataclass(frozen=True)
+class TradeoffRun:
+    """One training run's evaluation, pooled over its episodes."""
+
+    perception: str
+    limit: str
+    """The cost limit it was trained under, as written (``"0.1"``), or ``"none"``."""
+    seed: int
+    """Training seed."""
+    episodes: int
+    crashes: int
+    mean_speed_mps: float
+    mean_return: float
+    source: str
+    """Where the figures come from (an evaluation JSON, or a table in docs/)."""
+
+    def __post_init__(self) -> None:
+        if not self.perception:
+            raise ValueError("perception must be a non-empty name, got ''")
+        if not self.limit:
+            raise ValueError("limit must be a cost limit or 'none', got ''")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if not 0 <= self.crashes <= self.episodes:
+            raise ValueError(
+                f"crashes must be in [0, episodes={self.episodes}], got {self.crashes}"
+            )
+        if not math.isfinite(self.mean_speed_mps) or self.mean_speed_mps < 0:
+            raise ValueError(f"mean_speed_mps must be finite and >= 0, got {self.mean_speed_mps}")
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        return self.perception, self.limit, self.seed
+
+
+_COLUMNS = tuple(f.name for f in fields(TradeoffRun))
+_TYPES = {
+    "seed": int,
+    "episodes": int,
+    "crashes": int,
+    "mean_speed_mps": float,
+    "mean_return": float,
+}
+
+
+def read_runs(path: Path) -> list[TradeoffRun]:
+    """The runs of a CSV written by ``write_runs`` (header: the fields of ``TradeoffRun``)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"run table {path} does not exist")
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        if tuple(reader.fieldnames or ()) != _COLUMNS:
+            raise ValueError(
+                f"{path}: header must be {','.join(_COLUMNS)}, got {reader.fieldnames}"
+            )
+        runs = []
+        for line, row in enumerate(reader, start=2):
+            try:
+                runs.append(TradeoffRun(**{k: _TYPES.get(k, str)(v) for k, v in row.items()}))  # type: ignore[arg-type]
+            except ValueError as error:
+                raise ValueError(f"{path}, line {line}: {error}") from error
+    check_unique(runs)
+    return runs
+
+
+def write_runs(runs: Sequence[TradeoffRun], path: Path) -> None:
+    """Write ``runs`` as CSV, replacing ``path`` only once the new file is complete."""
+    check_unique(runs)
+    partial = path.with_name(path.name + ".partial")
+    with partial.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=_COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for run in runs:
+            writer.writerow(asdict(run))
+    partial.replace(path)
+
+
+def check_unique(runs: Sequence[TradeoffRun]) -> None:
+    """ValueError if two runs share perception, limit and seed (one would be counted twice)."""
+    seen: set[tuple[str, str, int]] = set()
+    for run in runs:
+        if run.key in seen:
+            raise ValueError(f"two runs with perception, limit, seed = {run.key}")
+        seen.add(run.key)
+
+
+# --- the logistic regression ----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LogisticFit:
+    """A binomial logistic regression's maximum-likelihood fit."""
+
+    coef: np.ndarray
+    """(n_coef,) on the logit scale."""
+    covariance: np.ndarray
+    """(n_coef, n_coef): the inverse Fisher information at ``coef`` (inf where it is singular)."""
+    log_likelihood: float
+    """In nats, without the binomial coefficients (they cancel in likelihood ratios)."""
+
+
+def _log_likelihood(eta: np.ndarray, crashes: np.ndarray, episodes: np.ndarray) -> float:
+    return float(np.sum(crashes * eta - episodes * np.logaddexp(0.0, eta)))
+
+
+def fit_logistic(
+    design: np.ndarray,
+    crashes: np.ndarray,
+    episodes: np.ndarray,
+    max_iter: int = 200,
+    tol: float = 1e-10,
+) -> LogisticFit:
+    """Maximum-likelihood ``logit p = design @ coef`` for ``crashes ~ Binomial(episodes, p)``.
+
+    ``design`` (n, n_coef); ``crashes`` and ``episodes`` (n,). Newton's method
+    with step halving, so the log-likelihood never falls. Where the data are
+    separated (e.g. a group with no crash) the maximum lies at infinity: the
+    iterations then stop at ``max_iter`` with a large coefficient, a
+    log-likelihood within ``tol``-ish of its supremum, and a huge variance.
+    """
+    x = np.asarray(design, dtype=np.float64)
+    k = np.asarray(crashes, dtype=np.float64)
+    n = np.asarray(episodes, dtype=np.float64)
+    if x.ndim != 2 or k.shape != (x.shape[0],) or n.shape != k.shape:
+        raise ValueError(
+            f"design must be (n, p) and counts (n,), got {x.shape}, {k.shape}, {n.shape}"
+        )
+    if np.any(n < 1) or np.any(k < 0) or np.any(k > n):
+        raise ValueError("counts must satisfy 0 <= crashes <= episodes, episodes >= 1")
+    beta = np.zeros(x.shape[1])
+    ll = _log_likelihood(x @ beta, k, n)
+    for _ in range(max_iter):
+        p = 1.0 / (1.0 + np.exp(-(x @ beta)))
+        gradient = x.T @ (k - n * p)
+        information = x.T @ ((n * p * (1.0 - p))[:, None] * x)
+        step = np.linalg.lstsq(information, gradient, rcond=None)[0]
+        t = 1.0
+        while t > 1e-10:
+            candidate = beta + t * step
+            ll_new = _log_likelihood(x @ candidate, k, n)
+            if ll_new >= ll - 1e-12:
+                break
+            t *= 0.5
+        else:
+            break
+        beta, gain, ll = candidate, ll_new - ll, ll_new
+        if gain < tol:
+            break
+    p = 1.0 / (1.0 + np.exp(-(x @ beta)))
+    information = x.T @ ((n * p * (1.0 - p))[:, None] * x)
+    try:
+        covariance = np.linalg.inv(information)
+    except np.linalg.LinAlgError:
+        covariance = np.full_like(information, np.inf)
+    return LogisticFit(coef=beta, covariance=covariance, log_likelihood=ll)
+
+
+def chi2_1_sf(statistic: float) -> float:
+    """P(X >= statistic) for a chi-squared variable with one degree of freedom."""
+    return math.erfc(math.sqrt(max(statistic, 0.0) / 2.0))
+
+
+# --- the trade-off ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TradeoffResult:
+    """``b2``, A's offset on B at equal speed, with its tests (see the module docstring)."""
+
+    a: str
+    b: str
+    reference_speed_mps: float
+    coef: tuple[float, float, float]
+    """(b0, b1 per m/s, b2)."""
+    se: tuple[float, float, float]
+    odds_ratio: float
+    """exp(b2)."""
+    odds_ratio_ci: tuple[float, float]
+    """Wald 95 % interval of exp(b2) (0 or inf where the fit is separated)."""
+    lr_statistic: float
+    lr_p: float
+    pairs: int
+    sign_flip_p: float
+    """NaN without pairs."""
+    sign_flip_exact: bool
+
+    def crash_rate(self, perception: str, speed_mps: float) -> float:
+        """The fitted probability that an episode crashes, for ``perception`` at ``speed_mps``."""
+        if perception not in (self.a, self.b):
+            raise ValueError(f"perception must be {self.a!r} or {self.b!r}, got {perception!r}")
+        b0, b1, b2 = self.coef
+        eta = (
+            b0 + b1 * (speed_mps - self.reference_speed_mps) + (b2 if perception == self.a else 0.0)
+        )
+        return 1.0 / (1.0 + math.exp(-eta))
+
+
+def _design(speeds: np.ndarray, is_a: np.ndarray, reference: float) -> np.ndarray:
+    return np.column_stack([np.ones_like(speeds), speeds - reference, is_a.astype(np.float64)])
+
+
+def _lr(
+    speeds: np.ndarray, is_a: np.ndarray, k: np.ndarray, n: np.ndarray, ref: float, null_ll: float
+) -> tuple[LogisticFit, float]:
+    full = fit_logistic(_design(speeds, is_a, ref), k, n)
+    return full, max(0.0, 2.0 * (full.log_likelihood - null_ll))
+
+
+def fit_tradeoff(
+    runs: Sequence[TradeoffRun],
+    a: str = "mcff",
+    b: str = "blind",
+    rng: np.random.Generator | None = None,
+    flips: int = 4096,
+) -> TradeoffResult:
+    """Fit the module's model to the runs of perceptions ``a`` and ``b``.
+
+    Runs of other perceptions are left out. Pairs are an ``a`` and a ``b`` run
+    with the same limit and seed. With more than ``MAX_EXACT_PAIRS`` pairs the
+    sign-flip test draws ``flips`` random relabellings from ``rng`` (required then),
+    with p = (hits + 1) / (flips + 1).
+    """
+    if a == b:
+        raise ValueError(f"a and b must be two perceptions, got {a!r} twice")
+    chosen = [run for run in runs if run.perception in (a, b)]
+    check_unique(chosen)
+    for side in (a, b):
+        if not any(run.perception == side for run in chosen):
+            raise ValueError(f"no run of perception {side!r}")
+    speeds = np.array([run.mean_speed_mps for run in chosen])
+    k = np.array([run.crashes for run in chosen], dtype=np.float64)
+    n = np.array([run.episodes for run in chosen], dtype=np.float64)
+    is_a = np.array([run.perception == a for run in chosen])
+    reference = float(speeds.mean())
+    null = fit_logistic(_design(speeds, is_a, reference)[:, :2], k, n)
+    full, lr = _lr(speeds, is_a, k, n, reference, null.log_likelihood)
+
+    index = {run.key: i for i, run in enumerate(chosen)}
+    pairs = [
+        (i, index[(b, run.limit, run.seed)])
+        for i, run in enumerate(chosen)
+        if run.perception == a and (b, run.limit, run.seed) in index
+    ]
+    if pairs:
+        exact = len(pairs) <= MAX_EXACT_PAIRS
+        if exact:
+            patterns: Sequence[Sequence[bool]] = list(
+                itertools.product((False, True), repeat=len(pairs))
+            )
+        elif rng is None:
+            raise ValueError(
+                f"{len(pairs)} pairs > {MAX_EXACT_PAIRS}: pass rng for a random sign-flip test"
+            )
+        else:
+            patterns = (rng.random((flips, len(pairs))) < 0.5).tolist()
+        at_least = 0
+        for pattern in patterns:
+            labels = is_a.copy()
+            for swap, (i, j) in zip(pattern, pairs, strict=True):
+                if swap:
+                    labels[i], labels[j] = labels[j], labels[i]
+            # The null model has no label, so its likelihood is the same for every relabelling.
+            _, statistic = _lr(speeds, labels, k, n, reference, null.log_likelihood)
+            at_least += statistic >= lr - 1e-9
+        # A random test counts the observed labelling once more, so p is never 0.
+        sign_flip_p = at_least / len(patterns) if exact else (at_least + 1) / (len(patterns) + 1)
+    else:
+        exact, sign_flip_p = True, math.nan
+
+    se = np.sqrt(np.clip(np.diag(full.covariance), 0.0, np.inf))
+    b2, se2 = float(full.coef[2]), float(se[2])
+    low, high = (
+        (math.exp(b2 - 1.96 * se2), math.exp(b2 + 1.96 * se2))
+        if math.isfinite(se2)
+        else (0.0, math.inf)
+    )
+    return TradeoffResult(
+        a=a,
+        b=b,
+        reference_speed_mps=reference,
+        coef=(float(full.coef[0]), float(full.coef[1]), b2),
+        se=(float(se[0]), float(se[1]), se2),
+        odds_ratio=math.exp(b2),
+        odds_ratio_ci=(low, high),
+        lr_statistic=lr,
+        lr_p=chi2_1_sf(lr),
+        pairs=len(pairs),
+        sign_flip_p=sign_flip_p,
+        sign_flip_exact=exact,
+    )
+
+
+def speed_bands(
+    runs: Sequence[TradeoffRun], edges: Sequence[float], perceptions: Sequence[str]
+) -> list[dict[str, tuple[int, int, int]]]:
+    """Per band ``[edges[i], edges[i+1])`` of run mean speed (m/s): perception -> counts.
+
+    The counts are (runs, crashes, episodes).
+    The first band starts at 0 and the last ends at infinity, so every run falls in one.
+    """
+    bounds = [0.0, *edges, math.inf]
+    if any(low >= high for low, high in itertools.pairwise(bounds)):
+        raise ValueError(f"edges must be increasing and > 0, got {list(edges)}")
+    bands = []
+    for low, high in itertools.pairwise(bounds):
+        band = {}
+        for perception in perceptions:
+            inside = [
+                r for r in runs if r.perception == perception and low <= r.mean_speed_mps < high
+            ]
+            band[perception] = (
+                len(inside),
+                sum(r.crashes for r in inside),
+                sum(r.episodes for r in inside),
+            )
+        bands.append(band)
+    return bands
