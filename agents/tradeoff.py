@@ -52,8 +52,8 @@ class TradeoffRun:
     def __post_init__(self) -> None:
         if not self.perception:
             raise ValueError("perception must be a non-empty name, got ''")
-        if not self.limit:
-            raise ValueError("limit must be a cost limit or 'none', got ''")
+        if self.limit != "none" and not _is_limit(self.limit):
+            raise ValueError(f"limit must be a cost limit >= 0 or 'none', got {self.limit!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if not 0 <= self.crashes <= self.episodes:
@@ -66,6 +66,13 @@ class TradeoffRun:
     @property
     def key(self) -> tuple[str, str, int]:
         return self.perception, self.limit, self.seed
+
+
+def _is_limit(text: str) -> bool:
+    try:
+        return math.isfinite(float(text)) and float(text) >= 0
+    except ValueError:
+        return False
 
 
 _COLUMNS = tuple(f.name for f in fields(TradeoffRun))

@@ -19,7 +19,6 @@ interval, the two fitted curves).
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import numpy as np
@@ -171,8 +170,6 @@ def main() -> None:
     args = parser.parse_args()
 
     if args.command == "add":
-        if args.limit != "none" and not math.isfinite(float(args.limit)):
-            raise SystemExit(f"--limit must be a number or 'none', got {args.limit}")
         old = read_runs(args.runs) if args.runs.exists() else []
         new = collect(
             args.eval,

@@ -177,6 +177,10 @@ def test_run_fields_are_checked() -> None:
         run("mcff", 0, 0, 15.0, episodes=0)
     with pytest.raises(ValueError, match="mean_speed_mps"):
         run("mcff", 0, 0, math.nan)
+    with pytest.raises(ValueError, match="limit must be"):
+        run("mcff", 0, 0, 15.0, limit="loose")
+    with pytest.raises(ValueError, match="limit must be"):
+        run("mcff", 0, 0, 15.0, limit="-0.1")
 
 
 def test_run_table_round_trip_and_errors(tmp_path: Path) -> None:
