@@ -8,10 +8,12 @@ evaluation episodes. The model is a binomial logistic regression over runs,
     logit P(an episode of run r crashes) = b0 + b1 (v_r - v_ref) + b2 [r sees perception A],
 
 one speed slope for both perceptions and an offset ``b2``: ``exp(b2)`` is A's
-odds of a crash relative to B's at equal mean speed. Two tests of ``b2 = 0``:
+odds of a crash relative to B's at equal mean speed. Three tests of ``b2 = 0``:
 
 - the likelihood-ratio test, which takes every episode as independent and so
   trusts 150 episodes of one run as much as 150 runs;
+- the same test with its statistic divided by the runs' Pearson dispersion
+  (quasi-binomial), which widens it by how far the runs spread beyond binomial noise;
 - an exact sign-flip test over paired runs (A and B trained with the same seed
   and constraint): under the null, swapping the two labels within a pair is as
   likely as not, so it needs no assumption that runs of one perception share a
@@ -221,6 +223,10 @@ class TradeoffResult:
     """Wald 95 % interval of exp(b2) (0 or inf where the fit is separated)."""
     lr_statistic: float
     lr_p: float
+    dispersion: float
+    """Pearson chi2 / (runs - 3), at least 1: how much more the runs spread than binomial."""
+    quasi_p: float
+    """The likelihood-ratio test with the statistic divided by ``dispersion`` (quasi-binomial)."""
     pairs: int
     sign_flip_p: float
     """NaN without pairs."""
@@ -309,6 +315,11 @@ def fit_tradeoff(
     else:
         exact, sign_flip_p = True, math.nan
 
+    # Runs of one perception at one speed differ by more than binomial noise (the seed-to-seed
+    # spread); the Pearson statistic measures by how much, and the quasi-binomial test widens by it.
+    fitted = 1.0 / (1.0 + np.exp(-(_design(speeds, is_a, reference) @ full.coef)))
+    pearson = float(np.sum((k - n * fitted) ** 2 / (n * fitted * (1.0 - fitted))))
+    dispersion = max(1.0, pearson / (len(chosen) - 3)) if len(chosen) > 3 else math.inf
     se = np.sqrt(np.clip(np.diag(full.covariance), 0.0, np.inf))
     b2, se2 = float(full.coef[2]), float(se[2])
     low, high = (
@@ -326,6 +337,8 @@ def fit_tradeoff(
         odds_ratio_ci=(low, high),
         lr_statistic=lr,
         lr_p=chi2_1_sf(lr),
+        dispersion=dispersion,
+        quasi_p=chi2_1_sf(lr / dispersion),
         pairs=len(pairs),
         sign_flip_p=sign_flip_p,
         sign_flip_exact=exact,

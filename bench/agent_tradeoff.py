@@ -91,6 +91,8 @@ def fit_lines(result: TradeoffResult, speeds: list[float]) -> list[str]:
         f" (Wald 95 % [{low:.2f}, {high:.2f}])",
         f"- likelihood-ratio test of no offset: chi2 = {result.lr_statistic:.2f},"
         f" p = {result.lr_p:.3g}",
+        f"- the same, quasi-binomial (dispersion {result.dispersion:.2f}):"
+        f" p = {result.quasi_p:.3g}",
         f"- sign-flip test over {result.pairs} pairs ({flip}): p = {result.sign_flip_p:.3g}",
         "",
         table(["mean speed (m/s)", f"fitted P(crash), {result.a}", f"{result.b}"], rows),

@@ -257,3 +257,29 @@ def test_bench_script_adds_runs_from_reports_and_reports_the_fit(tmp_path: Path)
     text = (out / "tradeoff.md").read_text()
     assert "sign-flip test over 2 pairs (exact)" in text
     assert (out / "tradeoff.png").stat().st_size > 10_000
+
+
+def test_dispersion_is_the_pearson_statistic_per_residual_degree_of_freedom() -> None:
+    # Two seeds of each perception at one speed, one careful and one reckless:
+    # far more spread than binomial noise around one rate.
+    runs = [run("mcff", 0, 1, 17.0), run("mcff", 1, 40, 17.0), run("mcff", 2, 3, 15.0)]
+    runs += [run("blind", 0, 30, 17.0), run("blind", 1, 2, 17.0), run("blind", 2, 1, 15.0)]
+    result = fit_tradeoff(runs)
+    pearson = 0.0
+    for r in runs:
+        p = result.crash_rate(r.perception, r.mean_speed_mps)
+        pearson += (r.crashes - r.episodes * p) ** 2 / (r.episodes * p * (1 - p))
+    assert result.dispersion == pytest.approx(pearson / (6 - 3), rel=1e-6)
+    assert result.dispersion > 5
+    assert result.quasi_p == pytest.approx(chi2_1_sf(result.lr_statistic / result.dispersion))
+    assert result.quasi_p > result.lr_p
+    # Binomial-looking runs are not narrowed below the plain test: dispersion is at least 1.
+    tidy = fit_tradeoff(
+        [
+            run("mcff", 0, 2, 15.0),
+            run("mcff", 1, 3, 16.0),
+            run("blind", 0, 2, 15.0),
+            run("blind", 1, 3, 16.0),
+        ]
+    )
+    assert tidy.dispersion == 1.0 and tidy.quasi_p == pytest.approx(tidy.lr_p)
