@@ -143,6 +143,11 @@ class LogisticFit:
     """In nats, without the binomial coefficients (they cancel in likelihood ratios)."""
 
 
+def _sigmoid(eta: np.ndarray) -> np.ndarray:
+    # exp(-softplus(-eta)): no overflow warning for a separated fit's large |eta|.
+    return np.exp(-np.logaddexp(0.0, -eta))
+
+
 def _log_likelihood(eta: np.ndarray, crashes: np.ndarray, episodes: np.ndarray) -> float:
     return float(np.sum(crashes * eta - episodes * np.logaddexp(0.0, eta)))
 
@@ -159,8 +164,8 @@ def fit_logistic(
     ``design`` (n, n_coef); ``crashes`` and ``episodes`` (n,). Newton's method
     with step halving, so the log-likelihood never falls. Where the data are
     separated (e.g. a group with no crash) the maximum lies at infinity: the
-    iterations then stop at ``max_iter`` with a large coefficient, a
-    log-likelihood within ``tol``-ish of its supremum, and a huge variance.
+    iterations then stop once a step gains less than ``tol``, with a large
+    coefficient, a log-likelihood close to its supremum, and a huge variance.
     """
     x = np.asarray(design, dtype=np.float64)
     k = np.asarray(crashes, dtype=np.float64)
@@ -174,7 +179,7 @@ def fit_logistic(
     beta = np.zeros(x.shape[1])
     ll = _log_likelihood(x @ beta, k, n)
     for _ in range(max_iter):
-        p = 1.0 / (1.0 + np.exp(-(x @ beta)))
+        p = _sigmoid(x @ beta)
         gradient = x.T @ (k - n * p)
         information = x.T @ ((n * p * (1.0 - p))[:, None] * x)
         step = np.linalg.lstsq(information, gradient, rcond=None)[0]
@@ -190,7 +195,7 @@ def fit_logistic(
         beta, gain, ll = candidate, ll_new - ll, ll_new
         if gain < tol:
             break
-    p = 1.0 / (1.0 + np.exp(-(x @ beta)))
+    p = _sigmoid(x @ beta)
     information = x.T @ ((n * p * (1.0 - p))[:, None] * x)
     try:
         covariance = np.linalg.inv(information)
@@ -240,7 +245,7 @@ class TradeoffResult:
         eta = (
             b0 + b1 * (speed_mps - self.reference_speed_mps) + (b2 if perception == self.a else 0.0)
         )
-        return 1.0 / (1.0 + math.exp(-eta))
+        return float(_sigmoid(np.asarray(eta)))
 
 
 def _design(speeds: np.ndarray, is_a: np.ndarray, reference: float) -> np.ndarray:
@@ -317,7 +322,7 @@ def fit_tradeoff(
 
     # Runs of one perception at one speed differ by more than binomial noise (the seed-to-seed
     # spread); the Pearson statistic measures by how much, and the quasi-binomial test widens by it.
-    fitted = 1.0 / (1.0 + np.exp(-(_design(speeds, is_a, reference) @ full.coef)))
+    fitted = _sigmoid(_design(speeds, is_a, reference) @ full.coef)
     pearson = float(np.sum((k - n * fitted) ** 2 / (n * fitted * (1.0 - fitted))))
     dispersion = max(1.0, pearson / (len(chosen) - 3)) if len(chosen) > 3 else math.inf
     se = np.sqrt(np.clip(np.diag(full.covariance), 0.0, np.inf))
