@@ -252,11 +252,8 @@ def _design(speeds: np.ndarray, is_a: np.ndarray, reference: float) -> np.ndarra
     return np.column_stack([np.ones_like(speeds), speeds - reference, is_a.astype(np.float64)])
 
 
-def _lr(
-    speeds: np.ndarray, is_a: np.ndarray, k: np.ndarray, n: np.ndarray, ref: float, null_ll: float
-) -> tuple[LogisticFit, float]:
-    full = fit_logistic(_design(speeds, is_a, ref), k, n)
-    return full, max(0.0, 2.0 * (full.log_likelihood - null_ll))
+def _lr_statistic(fit: LogisticFit, null_ll: float) -> float:
+    return max(0.0, 2.0 * (fit.log_likelihood - null_ll))
 
 
 def fit_tradeoff(
@@ -285,8 +282,10 @@ def fit_tradeoff(
     n = np.array([run.episodes for run in chosen], dtype=np.float64)
     is_a = np.array([run.perception == a for run in chosen])
     reference = float(speeds.mean())
-    null = fit_logistic(_design(speeds, is_a, reference)[:, :2], k, n)
-    full, lr = _lr(speeds, is_a, k, n, reference, null.log_likelihood)
+    design = _design(speeds, is_a, reference)
+    null = fit_logistic(design[:, :2], k, n)
+    full = fit_logistic(design, k, n)
+    lr = _lr_statistic(full, null.log_likelihood)
 
     index = {run.key: i for i, run in enumerate(chosen)}
     pairs = [
@@ -313,8 +312,8 @@ def fit_tradeoff(
                 if swap:
                     labels[i], labels[j] = labels[j], labels[i]
             # The null model has no label, so its likelihood is the same for every relabelling.
-            _, statistic = _lr(speeds, labels, k, n, reference, null.log_likelihood)
-            at_least += statistic >= lr - 1e-9
+            relabelled = fit_logistic(_design(speeds, labels, reference), k, n)
+            at_least += _lr_statistic(relabelled, null.log_likelihood) >= lr - 1e-9
         # A random test counts the observed labelling once more, so p is never 0.
         sign_flip_p = at_least / len(patterns) if exact else (at_least + 1) / (len(patterns) + 1)
     else:
@@ -322,7 +321,7 @@ def fit_tradeoff(
 
     # Runs of one perception at one speed differ by more than binomial noise (the seed-to-seed
     # spread); the Pearson statistic measures by how much, and the quasi-binomial test widens by it.
-    fitted = _sigmoid(_design(speeds, is_a, reference) @ full.coef)
+    fitted = _sigmoid(design @ full.coef)
     pearson = float(np.sum((k - n * fitted) ** 2 / (n * fitted * (1.0 - fitted))))
     dispersion = max(1.0, pearson / (len(chosen) - 3)) if len(chosen) > 3 else math.inf
     se = np.sqrt(np.clip(np.diag(full.covariance), 0.0, np.inf))

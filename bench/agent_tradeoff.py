@@ -11,7 +11,7 @@
 bench/agent_seeds.py does) into one row per perception, limit and seed, and
 refuses a row the table already has, or a missing report, before it writes
 anything. ``report`` writes ``tradeoff.md`` (the logistic fit of
-``agents.tradeoff`` with both tests, fitted crash rates at a few speeds, the
+``agents.tradeoff`` with its three tests, fitted crash rates at a few speeds, the
 runs per speed band) and ``tradeoff.png`` (each run a point with its Wilson
 interval, the two fitted curves).
 """
@@ -29,7 +29,6 @@ from agents.evaluate import wilson_interval
 from agents.tradeoff import (
     TradeoffResult,
     TradeoffRun,
-    check_unique,
     fit_tradeoff,
     read_runs,
     speed_bands,
@@ -49,11 +48,12 @@ def collect(
             paths = [
                 eval_dir / (p.format(perception=perception, seed=seed) + ".json") for p in patterns
             ]
-            missing = [str(path) for path in paths if not path.is_file()]
+            loaded = [load(path) for path in paths]
+            missing = [str(path) for path, r in zip(paths, loaded, strict=True) if r is None]
             if missing:
                 raise FileNotFoundError(f"missing evaluation report(s): {', '.join(missing)}")
-            report = merge([load(path) for path in paths])
-            assert report is not None  # every path exists
+            report = merge(loaded)
+            assert report is not None  # every report loaded
             episodes = only_preset(report)["episodes"]
             runs.append(
                 TradeoffRun(
@@ -180,8 +180,7 @@ def main() -> None:
             [int(s) for s in args.seeds.split(",")],
             args.limit,
         )
-        check_unique(old + new)
-        write_runs(old + new, args.runs)
+        write_runs(old + new, args.runs)  # refuses a duplicate before it writes
         for run in new:
             print(
                 f"{run.perception} limit {run.limit} seed {run.seed}:"
