@@ -126,6 +126,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--json", type=Path, default=None, help="write the report here")
     evaluate.add_argument("--label", default=None, help="the policy's name in reports")
     evaluate.add_argument("--env-arg", type=_env_arg, action="append", help=env_arg_help)
+    evaluate.add_argument(
+        "--stochastic",
+        action="store_true",
+        help="draw a PPO policy's actions from its distribution, as in training, with a "
+        "generator seeded per episode (default: its deterministic mode)",
+    )
     evaluate.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     evaluate.set_defaults(handler=run_eval)
 
@@ -230,6 +236,7 @@ def run_eval(args: argparse.Namespace) -> int:
     import torch
 
     from agents.evaluate import EvalConfig, evaluate, load_policy, write_json
+    from agents.sampled_policy import SampledPolicy
 
     # Small policy networks: one thread is fastest, and the env's detector uses its own.
     torch.set_num_threads(1)
@@ -242,6 +249,12 @@ def run_eval(args: argparse.Namespace) -> int:
         return 1
     except ValueError as exc:
         return usage_error("agent eval", str(exc))
+    policy = loaded.policy
+    if args.stochastic:
+        try:
+            policy = SampledPolicy(policy)
+        except ValueError as exc:
+            return usage_error("agent eval", f"argument --stochastic: {exc}")
     env_kwargs = _env_kwargs(args.env_arg)
     if loaded.continuous:
         env_kwargs.setdefault("action_type", "continuous")
@@ -252,6 +265,7 @@ def run_eval(args: argparse.Namespace) -> int:
             seed=args.seed,
             perception=args.perception or loaded.perception or "mcff",
             env_kwargs=env_kwargs,
+            stochastic=args.stochastic,
         )
     except ValueError as exc:
         return usage_error("agent eval", str(exc))
@@ -268,9 +282,7 @@ def run_eval(args: argparse.Namespace) -> int:
             bar.update(1)
 
     try:
-        report = evaluate(
-            loaded.policy, config, label=args.label or loaded.label, progress=progress
-        )
+        report = evaluate(policy, config, label=args.label or loaded.label, progress=progress)
     finally:
         if bar is not None:
             bar.close()

@@ -24,7 +24,9 @@ bounds are written as null.
 A policy is anything with SB3's ``predict(obs, state, episode_start,
 deterministic) -> (action, state)``. With a fixed seed the output is
 reproducible: the env is reset with seeds drawn from ``seed``, and policies are
-run deterministically.
+run deterministically, or with ``stochastic`` their actions are drawn as in
+training by :class:`agents.sampled_policy.SampledPolicy` from a generator
+reseeded with each episode's seed.
 """
 
 from __future__ import annotations
@@ -216,11 +218,16 @@ saw (with the ``info`` of the same frame) and the action it chose."""
 
 
 def run_episode(
-    env: Any, policy: Policy, seed: int, observer: StepObserver | None = None
+    env: Any,
+    policy: Policy,
+    seed: int,
+    observer: StepObserver | None = None,
+    deterministic: bool = True,
 ) -> EpisodeStats:
     """Run one episode of ``env`` (a Gymnasium env) with ``policy``, reset with ``seed``.
 
-    ``observer``, if given, sees every decision (``StepObserver``).
+    ``observer``, if given, sees every decision (``StepObserver``);
+    ``deterministic`` is passed to every ``policy.predict``.
     """
     from gymnasium import spaces
 
@@ -239,7 +246,7 @@ def run_episode(
     done = False
     while not done:
         action, state = policy.predict(
-            observation, state=state, episode_start=episode_start, deterministic=True
+            observation, state=state, episode_start=episode_start, deterministic=deterministic
         )
         episode_start = np.zeros((1,), dtype=bool)
         env_action = to_env_action(action, discrete)
@@ -332,6 +339,8 @@ class EvalConfig:
     """Level of every interval, in (0, 1)."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Further ``gym.make`` keyword arguments (e.g. ``vehicles_count``, ``action_type``)."""
+    stochastic: bool = False
+    """Draw actions from the policy's distribution (PPO only) instead of taking its mode."""
 
     def __post_init__(self) -> None:
         from mcff_gym.degradation import PRESET_NAMES
@@ -364,11 +373,18 @@ def evaluate(
     """Evaluate ``policy`` on every preset of ``config``; returns the JSON-ready report.
 
     ``progress(preset, done, total)`` is called after each episode, if given.
-    Layout: ``{"policy", "perception", "seed", "episodes", "confidence", "intervals",
+    Layout: ``{"policy", "perception", "seed", "episodes", "confidence", "actions", "intervals",
     "env_kwargs", "presets": {preset: {"metrics": {name: Estimate}, "episodes": [...]}}}``.
     """
     import gymnasium as gym
 
+    from agents.sampled_policy import SampledPolicy
+
+    sampler = None
+    if config.stochastic:
+        # Refuses a policy without an actor-critic distribution before any episode runs.
+        sampler = policy if isinstance(policy, SampledPolicy) else SampledPolicy(policy)
+        policy = sampler
     seeds = episode_seeds(config.seed, config.episodes)
     presets: dict[str, Any] = {}
     for preset in config.presets:
@@ -376,7 +392,9 @@ def evaluate(
         try:
             stats = []
             for index, seed in enumerate(seeds):
-                stats.append(run_episode(env, policy, seed))
+                if sampler is not None:
+                    sampler.reseed(seed)
+                stats.append(run_episode(env, policy, seed, deterministic=sampler is None))
                 if progress is not None:
                     progress(preset, index + 1, len(seeds))
         finally:
@@ -391,6 +409,7 @@ def evaluate(
         "seed": config.seed,
         "episodes": config.episodes,
         "confidence": config.confidence,
+        "actions": "sampled" if config.stochastic else "deterministic",
         "intervals": {"collision_rate": "wilson", "other metrics": "student t over episodes"},
         "env_kwargs": config.env_kwargs,
         "presets": presets,

@@ -153,12 +153,39 @@ def test_agent_eval_is_reproducible(tmp_path: Path, run_dir: Path) -> None:
     clear = reports[0]["presets"]["clear"]
     assert len(clear["episodes"]) == 2
     assert reports[0]["perception"] == "oracle"  # from the run's manifest
+    assert reports[0]["actions"] == "deterministic"
     for metric in evaluate_module.METRICS:
         estimate = clear["metrics"][metric]
         assert estimate["low"] is None or estimate["low"] <= estimate["value"] <= estimate["high"]
     # A different seed gives other episodes.
     other = run(8, "c.json")["presets"]["clear"]["episodes"]
     assert [e["seed"] for e in other] != [e["seed"] for e in clear["episodes"]]
+
+
+def test_stochastic_eval_is_reproducible_per_episode(tmp_path: Path, run_dir: Path) -> None:
+    def run(episodes: int, name: str) -> dict:
+        argv = [
+            "agent", "eval", "--policy", str(run_dir / "final_model.zip"), "--weather", "clear",
+            "--episodes", str(episodes), "--seed", "7", "--stochastic", "--json",
+            str(tmp_path / name), "--no-progress", *ENV_ARGS,
+        ]  # fmt: skip
+        assert main(argv) == 0
+        return dict(json.loads((tmp_path / name).read_text()))
+
+    two, again, one = run(2, "a.json"), run(2, "b.json"), run(1, "c.json")
+    assert two == again
+    assert two["actions"] == "sampled"
+    # Draws are reseeded from each episode's seed: episode 1 does not depend on how many follow.
+    assert one["presets"]["clear"]["episodes"][0] == two["presets"]["clear"]["episodes"][0]
+
+
+def test_stochastic_eval_refuses_a_rule_policy_before_running(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "rule.json"
+    argv = ["agent", "eval", "--policy", "cautious-rule", "--stochastic", "--json", str(out)]
+    assert main(argv) == 2
+    assert "--stochastic" in capsys.readouterr().err and not out.exists()
 
 
 def test_evaluate_rule_and_constant_policies_and_compare(tmp_path: Path) -> None:
