@@ -20,8 +20,9 @@ in the corridor within ``match_m`` of its true distance. Each crash gets one
 - ``"none_ahead"``: nothing was ahead in the corridor at the last decision
   (a crash while changing lanes, or hit from the side or behind).
 
-The replays run the evaluation's own env arguments and episode seeds, so a
-deterministic policy crashes again; ``replayed`` records whether it did (a
+The replays run the evaluation's own env arguments and episode seeds (and its
+actions: a sampled evaluation is replayed with the same draws), so the policy
+crashes again; ``replayed`` records whether it did (a
 different renderer or detector can change an episode).
 """
 
@@ -36,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from agents.evaluate import ENV_ID, Policy, run_episode
+from agents.sampled_policy import sampled
 from mcff_gym.observation import (
     DX_SCALE_M,
     DY_SCALE_M,
@@ -170,7 +172,7 @@ def classify_crash(traces: Sequence[StepTrace], lookback: int) -> tuple[str, int
 def replay(
     env: Any, policy: Policy, seed: int, config: CrashConfig
 ) -> tuple[list[StepTrace], bool]:
-    """Run one episode of ``env`` with ``policy`` (deterministic) -> (its traces, crashed)."""
+    """Run one episode of ``env`` with ``policy`` (as ``run_episode``) -> (its traces, crashed)."""
     traces: list[StepTrace] = []
 
     def observe(observation: dict[str, Any], info: dict[str, Any], action: Any) -> None:
@@ -202,6 +204,14 @@ def crash_causes(
     presets = report.get("presets")
     if not isinstance(presets, dict) or not presets:
         raise ValueError("the evaluation report has no 'presets': not an mcff agent eval JSON")
+    # Reports from before sampled evaluation existed carry no "actions": deterministic.
+    actions = report.get("actions", "deterministic")
+    if actions == "sampled":
+        policy = sampled(policy)
+    elif actions != "deterministic":
+        raise ValueError(
+            f"the report's 'actions' must be 'deterministic' or 'sampled', got {actions!r}"
+        )
     todo = [
         (preset, int(e["seed"]))
         for preset, entry in presets.items()

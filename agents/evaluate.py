@@ -218,18 +218,21 @@ saw (with the ``info`` of the same frame) and the action it chose."""
 
 
 def run_episode(
-    env: Any,
-    policy: Policy,
-    seed: int,
-    observer: StepObserver | None = None,
-    deterministic: bool = True,
+    env: Any, policy: Policy, seed: int, observer: StepObserver | None = None
 ) -> EpisodeStats:
     """Run one episode of ``env`` (a Gymnasium env) with ``policy``, reset with ``seed``.
 
-    ``observer``, if given, sees every decision (``StepObserver``);
-    ``deterministic`` is passed to every ``policy.predict``.
+    The policy acts deterministically, except a :class:`SampledPolicy`: its
+    draws are reseeded from ``seed``, so the episode replays exactly.
+    ``observer``, if given, sees every decision (``StepObserver``).
     """
     from gymnasium import spaces
+
+    from agents.sampled_policy import SampledPolicy
+
+    deterministic = not isinstance(policy, SampledPolicy)
+    if isinstance(policy, SampledPolicy):
+        policy.reseed(seed)
 
     discrete = isinstance(env.action_space, spaces.Discrete)
     observation, first = env.reset(seed=seed)
@@ -378,13 +381,11 @@ def evaluate(
     """
     import gymnasium as gym
 
-    from agents.sampled_policy import SampledPolicy
+    from agents.sampled_policy import sampled
 
-    sampler = None
     if config.stochastic:
         # Refuses a policy without an actor-critic distribution before any episode runs.
-        sampler = policy if isinstance(policy, SampledPolicy) else SampledPolicy(policy)
-        policy = sampler
+        policy = sampled(policy)
     seeds = episode_seeds(config.seed, config.episodes)
     presets: dict[str, Any] = {}
     for preset in config.presets:
@@ -392,9 +393,7 @@ def evaluate(
         try:
             stats = []
             for index, seed in enumerate(seeds):
-                if sampler is not None:
-                    sampler.reseed(seed)
-                stats.append(run_episode(env, policy, seed, deterministic=sampler is None))
+                stats.append(run_episode(env, policy, seed))
                 if progress is not None:
                     progress(preset, index + 1, len(seeds))
         finally:

@@ -86,6 +86,11 @@ class SampledPolicy:
         )
 
 
+def sampled(policy: Any) -> SampledPolicy:
+    """``policy`` as a :class:`SampledPolicy` (itself if it is one already)."""
+    return policy if isinstance(policy, SampledPolicy) else SampledPolicy(policy)
+
+
 def sample_categorical(probs: np.ndarray, u: float) -> int:
     """Inverse-CDF draw: the first index whose cumulative probability exceeds ``u``.
 

@@ -162,6 +162,29 @@ def test_oracle_crashes_replay_and_are_never_missed() -> None:
     assert set(result["summary"]["by_cause"]) == set(CAUSES)
 
 
+def test_a_sampled_evaluation_replays_with_the_same_draws() -> None:
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    from agents.evaluate import ENV_ID
+
+    env = gym.make(ENV_ID, perception="oracle", **DENSE)
+    model = PPO("MultiInputPolicy", env, seed=0, device="cpu")
+    env.close()
+    config = EvalConfig(
+        presets=("clear",), episodes=6, seed=0, perception="oracle", env_kwargs=DENSE,
+        stochastic=True,
+    )  # fmt: skip
+    report = evaluate(model, config)
+    crashed = [e for e in report["presets"]["clear"]["episodes"] if e["crashed"]]
+    assert crashed, "random actions in dense traffic should crash"
+    rows = crash_causes(model, report)["crashes"]
+    assert all(r["replayed"] for r in rows)
+    assert [r["steps"] for r in rows] == [e["steps"] for e in crashed]
+    with pytest.raises(ValueError, match="'actions'"):
+        crash_causes(model, {**report, "actions": "greedy"})
+
+
 def test_an_untrained_detector_misses_the_car_ahead(untrained_checkpoint: Path) -> None:
     policy = ConstantPolicy("FASTER")
     kwargs = {**DENSE, "detector_checkpoint": str(untrained_checkpoint)}
