@@ -4,7 +4,10 @@
         --pattern 'ppo_{perception}_mix_g99_s{seed}_25000' [--pattern ...] [--a mcff] [--b blind]
 
 Reads ``EVAL/<pattern>.json`` (``mcff agent eval``) for perceptions A and B
-and every seed; a missing file is a row of dashes, never a number from
+and every seed (``--a LABEL=TEXT`` puts TEXT in place of ``{perception}`` and
+names the side LABEL, so that the same runs can be compared across another
+part of the file name, e.g. ``--a sampled=_stoch --b deterministic=`` on
+``..._s{seed}_25000{perception}``); a missing file is a row of dashes, never a number from
 elsewhere. Several ``--pattern`` pool evaluations of the same runs on
 disjoint episode sets (e.g. two evaluation seeds) into one report per run.
 Per seed: each side's collision rate, mean speed and return, and the paired
@@ -75,12 +78,27 @@ def fmt(value: float, spec: str) -> str:
     return format(value, spec) if math.isfinite(value) else "-"
 
 
-def seeds_report(eval_dir: Path, patterns: list[str], seeds: list[int], a: str, b: str) -> str:
-    """The per-seed table and the over-seeds table, as markdown."""
+def seeds_report(
+    eval_dir: Path,
+    patterns: list[str],
+    seeds: list[int],
+    a: str,
+    b: str,
+    stems: dict[str, str] | None = None,
+) -> str:
+    """The per-seed table and the over-seeds table, as markdown.
+
+    ``stems`` maps a side's label to the text put in place of ``{perception}``
+    (default: the label itself).
+    """
+    stems = stems or {}
     reports = {
         (side, seed): merge(
             [
-                load(eval_dir / (pattern.format(perception=side, seed=seed) + ".json"))
+                load(
+                    eval_dir
+                    / (pattern.format(perception=stems.get(side, side), seed=seed) + ".json")
+                )
                 for pattern in patterns
             ]
         )
@@ -166,9 +184,15 @@ def main() -> None:
         help="file stem with {perception} and {seed}; repeat to pool disjoint evaluations",
     )
     parser.add_argument("--seeds", required=True, help="training seeds, e.g. 0,1,2")
-    parser.add_argument("--a", default="mcff", help="perception A (default mcff)")
-    parser.add_argument("--b", default="blind", help="perception B (default blind)")
+    parser.add_argument(
+        "--a", default="mcff", help="side A: a perception, or LABEL=TEXT for {perception} (mcff)"
+    )
+    parser.add_argument("--b", default="blind", help="side B, as --a (default blind)")
     args = parser.parse_args()
+    sides = [spec.split("=", 1) if "=" in spec else [spec, spec] for spec in (args.a, args.b)]
+    (a, a_stem), (b, b_stem) = sides
+    if not a or not b or a == b:
+        parser.error(f"--a and --b need two different non-empty labels, got {a!r} and {b!r}")
     try:
         seeds = [int(x) for x in args.seeds.split(",") if x]
     except ValueError:
@@ -181,7 +205,8 @@ def main() -> None:
     if not args.eval.is_dir():
         parser.error(f"--eval {str(args.eval)!r} is not a folder")
     try:
-        print(seeds_report(args.eval, args.pattern, seeds, args.a, args.b), end="")
+        stems = {a: a_stem, b: b_stem}
+        print(seeds_report(args.eval, args.pattern, seeds, a, b, stems), end="")
     except ValueError as exc:
         parser.error(str(exc))
 
