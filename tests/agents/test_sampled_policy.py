@@ -10,7 +10,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from stable_baselines3 import DQN, PPO
+from stable_baselines3 import DQN, PPO, SAC
 
 from agents.constant_policy import ConstantPolicy
 from agents.sampled_policy import SampledPolicy, sample_categorical
@@ -112,6 +112,7 @@ def test_continuous_draws_have_the_gaussian_moments_and_stay_in_the_space() -> N
 
 
 @pytest.mark.parametrize("make", [lambda: DQN("MlpPolicy", gym.make("CartPole-v1"), device="cpu"),
+                                  lambda: SAC("MlpPolicy", gym.make("Pendulum-v1"), device="cpu"),
                                   lambda: ConstantPolicy("IDLE")])  # fmt: skip
 def test_policies_without_an_actor_critic_distribution_are_refused(make: object) -> None:
     with pytest.raises(ValueError, match="actor-critic"):
