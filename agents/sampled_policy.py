@@ -70,6 +70,12 @@ class SampledPolicy:
         obs_tensor, _ = self.policy.obs_to_tensor(observation)
         with torch.no_grad():
             distribution = self.policy.get_distribution(obs_tensor).distribution
+        if not isinstance(distribution, list) and distribution.batch_shape[:1] != (1,):
+            # One generator draw per step would be shared across a batch's rows.
+            raise ValueError(
+                f"SampledPolicy takes one observation at a time, got a batch of "
+                f"{tuple(distribution.batch_shape)[:1]}"
+            )
         if isinstance(distribution, torch.distributions.Categorical):
             probs = distribution.probs.double().numpy().reshape(-1)  # (n,)
             return np.asarray(sample_categorical(probs, self.rng.random())), state

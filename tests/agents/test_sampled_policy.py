@@ -79,6 +79,12 @@ def test_discrete_draws_follow_the_policy_distribution_and_the_seed() -> None:
     assert int(sampler.predict(obs, deterministic=True)[0]) == int(mode)
 
 
+def test_a_batch_of_observations_is_refused() -> None:
+    sampler = SampledPolicy(_ppo("CartPole-v1"))
+    with pytest.raises(ValueError, match="one observation"):
+        sampler.predict(np.zeros((3, 4), dtype=np.float32))
+
+
 def test_torch_global_generator_is_left_alone() -> None:
     sampler = SampledPolicy(_ppo("CartPole-v1"))
     obs = np.zeros(4, dtype=np.float32)
