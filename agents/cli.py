@@ -236,7 +236,7 @@ def run_eval(args: argparse.Namespace) -> int:
     import torch
 
     from agents.evaluate import EvalConfig, evaluate, load_policy, write_json
-    from agents.sampled_policy import SampledPolicy
+    from agents.sampled_policy import sampled
 
     # Small policy networks: one thread is fastest, and the env's detector uses its own.
     torch.set_num_threads(1)
@@ -252,7 +252,7 @@ def run_eval(args: argparse.Namespace) -> int:
     policy = loaded.policy
     if args.stochastic:
         try:
-            policy = SampledPolicy(policy)
+            policy = sampled(policy)
         except ValueError as exc:
             return usage_error("agent eval", f"argument --stochastic: {exc}")
     env_kwargs = _env_kwargs(args.env_arg)

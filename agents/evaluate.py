@@ -230,9 +230,10 @@ def run_episode(
 
     from agents.sampled_policy import SampledPolicy
 
-    deterministic = not isinstance(policy, SampledPolicy)
+    deterministic = True
     if isinstance(policy, SampledPolicy):
         policy.reseed(seed)
+        deterministic = False
 
     discrete = isinstance(env.action_space, spaces.Discrete)
     observation, first = env.reset(seed=seed)
