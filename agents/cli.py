@@ -10,7 +10,6 @@ failed, 2 bad arguments (argparse's convention).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,19 +17,7 @@ from typing import Any
 
 import detector.cli
 import mcff_gym.cli
-from detector.arguments import folder, non_negative_int, positive_int, usage_error
-
-
-def _env_arg(text: str) -> tuple[str, Any]:
-    """``KEY=VALUE`` with VALUE parsed as JSON where it is JSON (numbers, dicts), else a string."""
-    key, sep, raw = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    return key, value
+from detector.arguments import folder, key_value, non_negative_int, positive_int, usage_error
 
 
 def _env_kwargs(pairs: list[tuple[str, Any]] | None) -> dict[str, Any]:
@@ -94,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="with --cost-limit: env steps before the multiplier starts to move (default: 0)",
     )
-    train.add_argument("--env-arg", type=_env_arg, action="append", help=env_arg_help)
+    train.add_argument("--env-arg", type=key_value, action="append", help=env_arg_help)
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     train.set_defaults(handler=run_train)
 
@@ -125,7 +112,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--seed", type=non_negative_int, default=0)
     evaluate.add_argument("--json", type=Path, default=None, help="write the report here")
     evaluate.add_argument("--label", default=None, help="the policy's name in reports")
-    evaluate.add_argument("--env-arg", type=_env_arg, action="append", help=env_arg_help)
+    evaluate.add_argument("--env-arg", type=key_value, action="append", help=env_arg_help)
     evaluate.add_argument(
         "--stochastic",
         action="store_true",
@@ -171,7 +158,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     crashes.add_argument(
         "--env-arg",
-        type=_env_arg,
+        type=key_value,
         action="append",
         help="override an eval JSON's gym.make argument (e.g. road_renderer=tinyrenderer "
         "for a report written before it was recorded); repeatable",

@@ -26,6 +26,7 @@ import os
 import tempfile
 import types
 import typing
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
@@ -99,6 +100,95 @@ def config_from_dict(cls: type[T], data: dict[str, Any], where: str = "") -> T:
             # torch.save keeps tuples, but configs written by hand (JSON) use lists.
             kwargs[name] = _to_tuple(value) if typing.get_origin(hint) is tuple else value
     return cls(**kwargs)
+
+
+def config_with(config: T, overrides: Mapping[str, Any]) -> T:
+    """A copy of a (nested) frozen config dataclass with fields replaced by dotted path.
+
+    ``{"model.camera.crop_size_px": 32}`` replaces ``config.model.camera.crop_size_px``;
+    a dict value stands for the dotted paths below it (``{"model.camera":
+    {"crop_size_px": 32}}`` is the same). Lists become
+    tuples where the field is a tuple, ints become floats where it is a float;
+    a value of another type is refused. Each touched dataclass is rebuilt once
+    with all its changes, so its ``__post_init__`` checks them together. Raises
+    ``ValueError`` naming the field for an unknown name, a path through a
+    non-config, a wrong type, or a value the config rejects.
+    """
+    tree: dict[str, Any] = {}
+    for path, value in _flatten(overrides).items():
+        node = tree
+        *parents, leaf = path.split(".")
+        for name in parents:
+            node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"{path}: a value was also given for a field above it")
+        if isinstance(node.get(leaf), dict):
+            raise ValueError(f"{path}: a value was also given for a field below it")
+        node[leaf] = value
+    return _with_changes(config, tree, type(config).__name__)
+
+
+def _flatten(overrides: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}, "a.c": 2}`` -> ``{"a.b": 1, "a.c": 2}``; a path given twice is refused."""
+    flat: dict[str, Any] = {}
+    for key, value in overrides.items():
+        items = (
+            _flatten(value, f"{prefix}{key}.")
+            if isinstance(value, dict)
+            else {f"{prefix}{key}": value}
+        )
+        for path, leaf in items.items():
+            if path in flat:
+                raise ValueError(f"{path}: given twice")
+            flat[path] = leaf
+    return flat
+
+
+def _with_changes(config: Any, changes: dict[str, Any], where: str) -> Any:
+    names = {f.name for f in dataclasses.fields(config)}
+    hints = typing.get_type_hints(type(config))
+    kwargs: dict[str, Any] = {}
+    for name, value in changes.items():
+        field = f"{where}.{name}"
+        if name not in names:
+            raise ValueError(f"{where} has no field {name!r} (fields: {', '.join(sorted(names))})")
+        current = getattr(config, name)
+        if isinstance(value, dict):
+            if not dataclasses.is_dataclass(current):
+                raise ValueError(f"{field} is not a config (it holds {current!r})")
+            kwargs[name] = _with_changes(current, value, field)
+        elif dataclasses.is_dataclass(current):
+            raise ValueError(f"{field} is a config: set its fields, got {value!r}")
+        else:
+            kwargs[name] = _coerce(value, _unwrap_optional(hints[name]), field)
+    try:
+        return dataclasses.replace(config, **kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(str(exc)) from None
+
+
+def _coerce(value: Any, hint: Any, field: str) -> Any:
+    """``value`` as the type ``hint`` of ``field`` asks, or ``ValueError``."""
+    if typing.get_origin(hint) is typing.Literal:
+        if value not in typing.get_args(hint):
+            raise ValueError(f"{field} must be one of {typing.get_args(hint)}, got {value!r}")
+        return value
+    if typing.get_origin(hint) is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{field} must be a list, got {value!r}")
+        return _to_tuple(value)
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    checks = {
+        bool: isinstance(value, bool),
+        int: isinstance(value, int) and not isinstance(value, bool),
+        float: is_number,
+        str: isinstance(value, str),
+    }
+    if hint in checks:
+        if not checks[hint]:
+            raise ValueError(f"{field} must be of type {hint.__name__}, got {value!r}")
+        return float(value) if hint is float else value
+    return value
 
 
 def _arrays_to_tensors(value: Any) -> Any:

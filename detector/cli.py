@@ -38,6 +38,7 @@ from typing import Any
 
 from detector.arguments import (
     float_list,
+    key_value,
     non_negative_int,
     positive_int,
     positive_int_list,
@@ -290,6 +291,14 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         default=None,
         help="output stride of the RGB proposal net's heatmap, pixels (ProposalNetConfig.stride)",
     )
+    tr.add_argument(
+        "--set",
+        type=key_value,
+        action="append",
+        metavar="FIELD=VALUE",
+        help="any TrainConfig field by dotted path, VALUE as JSON, applied after the flags above "
+        "(e.g. model.camera.crop_size_px=32, proposal_net.widths=[8,16,24,32]); repeatable",
+    )
     tr.add_argument("--resume", action="store_true", help="continue CKPT")
     _add_progress(tr)
     _add_json(tr)
@@ -445,7 +454,7 @@ def run_train(args: argparse.Namespace) -> int:
     """
     import dataclasses
 
-    from detector.checkpoint import CheckpointError, config_from_dict, load_checkpoint
+    from detector.checkpoint import CheckpointError, config_from_dict, config_with, load_checkpoint
 
     try:
         from detector.train import TrainConfig, check_data_dir, check_out_path, train
@@ -473,6 +482,12 @@ def run_train(args: argparse.Namespace) -> int:
                 config.proposal_net, stride=args.proposal_stride
             )
         config = dataclasses.replace(config, **changes)
+        if args.set:
+            keys = [key for key, _ in args.set]
+            twice = sorted({key for key in keys if keys.count(key) > 1})
+            if twice:
+                raise ValueError(f"--set {', '.join(twice)} given more than once")
+            config = config_with(config, dict(args.set))
     except (CheckpointError, KeyError) as exc:
         return usage_error("detector train", f"--resume {args.out}: {exc}")
     except ValueError as exc:

@@ -182,6 +182,36 @@ def test_train_takes_the_proposal_stride(tmp_path, data):
     )
 
 
+def test_train_sets_any_config_field_and_the_detector_is_built_from_it(tmp_path, data, capsys):
+    out = tmp_path / "small.pt"
+    args = ["detector", "train", "--data", str(data), "--out", str(out), "--no-progress"]
+    args += ["--epochs", "1", "--proposal-epochs", "1", "--batch-size", "8"]
+    blocks = "[[1,16,1,1],[6,24,1,2],[6,32,1,2],[6,64,1,2]]"
+    for bad, message in [
+        ("model.camera.crop=32", "has no field 'crop'"),
+        ("model.camera.crop_size_px=8", "crop_size_px must lie in [16, 256]"),
+        ("proposal_net.widths=wide", "widths must be a list"),
+    ]:
+        assert main([*args, "--set", bad]) == 2
+        assert message in capsys.readouterr().err
+    assert main([*args, "--set", "seed=1", "--set", "seed=2"]) == 2
+    assert "--set seed given more than once" in capsys.readouterr().err
+    assert not out.exists()  # refused before any work
+
+    sets = ["model.camera.crop_size_px=32", f"model.camera.blocks={blocks}"]
+    sets += ["proposal_net.widths=[8,16,24,32]"]
+    assert main([*args, *(a for s in sets for a in ("--set", s))]) == 0
+    configs = load_checkpoint(out)["configs"]
+    assert configs["train"]["model"]["camera"]["crop_size_px"] == 32
+    built = detect.MCFFDetector.from_checkpoint(out, detect.DetectorConfig(calibration="none"))
+    assert built.model.config.camera.crop_size_px == 32
+    assert len(built.model.config.camera.blocks) == 4
+    assert built.proposal_net.config.widths == (8, 16, 24, 32)
+    frame = kitti_io.KittiDataset(data).frame(kitti_io.read_split(data, "test")[0])
+    # The smaller crops flow through RoI extraction and the network.
+    assert np.isfinite(built.raw(frame, frame.labels.bbox[:2]).boxes).all()
+
+
 @pytest.mark.filterwarnings("ignore::detector.conformal.SmallCalibrationSetWarning")
 def test_calibrate_places_equal_count_nmi_bins_from_another_split(tmp_path, data, checkpoint):
     out = tmp_path / "binned.pt"
