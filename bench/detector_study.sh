@@ -10,6 +10,10 @@
 # EPOCHS and PROPOSAL_EPOCHS (default 8 each) set the schedule; any other
 # schedule adds _e<EPOCHS>p<PROPOSAL_EPOCHS> to the names. PROPOSAL_STRIDE=4
 # trains the RGB proposal net at stride 4 (the default is 8) and adds _ps4.
+# VARIANT=NAME SETS="FIELD=VALUE ..." passes each pair to the training as --set
+# (any TrainConfig field, e.g. model.camera.crop_size_px=32) and adds _NAME.
+# NMI_BINS=3 places the mondrian edges at the train split's NMI terciles, as the
+# shipped checkpoint's calibration did.
 set -euo pipefail
 ROOT=${1:-/work}; shift || true
 RUNS=${*:-shipped fusion lidar camera fixednmi}
@@ -18,6 +22,8 @@ mkdir -p "$OUT" "$EVAL" "$PRED"
 export OMP_NUM_THREADS=1
 SEED=${SEED:-0}; EPOCHS=${EPOCHS:-8}; PROPOSAL_EPOCHS=${PROPOSAL_EPOCHS:-8}
 PROPOSAL_STRIDE=${PROPOSAL_STRIDE:-}
+VARIANT=${VARIANT:-}; SETS=${SETS:-}
+if [ -n "$SETS" ] && [ -z "$VARIANT" ]; then echo "SETS needs VARIANT=NAME" >&2; exit 2; fi
 
 gen() {  # folder frames seed weather [splits]
   [ -f "$DATA/$1/ImageSets/test.txt" ] && return 0
@@ -56,6 +62,11 @@ for run in $RUNS; do
   if [ -n "$PROPOSAL_STRIDE" ]; then
     extra+=(--proposal-stride "$PROPOSAL_STRIDE"); run=${run}_ps$PROPOSAL_STRIDE
   fi
+  if [ -n "$VARIANT" ]; then
+    read -r -a pairs <<< "$SETS"  # split on spaces without globbing the JSON brackets
+    for pair in "${pairs[@]}"; do extra+=(--set "$pair"); done
+    run=${run}_$VARIANT
+  fi
   [ "$SEED" = 0 ] || run=${run}_s$SEED
   ckpt=$OUT/mcff_$run.pt
   # --resume continues a run a stopped session left behind (and starts afresh without one).
@@ -65,7 +76,7 @@ for run in $RUNS; do
   # NMI_EDGES sets the mondrian calibrator's interior bin edges (default
   # 0.25,0.5,0.75); the shipped checkpoint used NMI_EDGES=0.7132,0.7173.
   mcff detector calibrate --data "$DATA/train_mix" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
-    ${NMI_EDGES:+--nmi-edges $NMI_EDGES} --no-progress --json "$EVAL/${run}_calibrate.json"
+    ${NMI_EDGES:+--nmi-edges $NMI_EDGES} ${NMI_BINS:+--nmi-bins $NMI_BINS} --no-progress --json "$EVAL/${run}_calibrate.json"
   for test in clear mix; do
     for cal in coordinate boxwise mondrian; do
       p=$PRED/${run}_${test}_$cal
