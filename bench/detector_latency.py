@@ -1,0 +1,95 @@
+"""Latency of several detector checkpoints side by side, on the same frames.
+
+    OMP_NUM_THREADS=1 python bench/detector_latency.py --data /work/data/test_clear \
+        --checkpoint default --checkpoint /work/runs/mcff_fast_cal.pt --rounds 3 --json OUT
+
+Each round runs ``mcff detector bench``'s measurement (:func:`detector.bench.run_bench`,
+one torch thread, coordinate calibration where stored) once per checkpoint, in
+turn, so that a slow spell of a shared machine falls on every checkpoint alike.
+The table gives, per checkpoint and K, the median over rounds of each stage's
+per-round median, and the whole frame's ratio to the first checkpoint
+(computed round by round, then the median taken). Timings are noisy; compare
+the ratios, not the milliseconds of different runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from detector import kitti_io
+from detector.arguments import positive_int, positive_int_list
+from detector.bench import BenchConfig, run_bench
+from detector.detect import STAGES, DetectorConfig, MCFFDetector
+
+
+def load(checkpoint: str) -> MCFFDetector:
+    detector = MCFFDetector.from_checkpoint(checkpoint, DetectorConfig(calibration="none"))
+    if "coordinate" not in detector.calibrators:
+        return detector
+    return detector.with_config(DetectorConfig(calibration="coordinate"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, required=True, help="KITTI-layout folder")
+    parser.add_argument("--split", default="test", help="the frames' split list")
+    parser.add_argument("--checkpoint", action="append", required=True, help="repeatable")
+    parser.add_argument("--objects", type=positive_int_list, default=(1, 5, 10))
+    parser.add_argument("--rounds", type=positive_int, default=3)
+    parser.add_argument("--repeats", type=positive_int, default=20, help="passes per frame")
+    parser.add_argument("--frames", type=positive_int, default=5)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    if len(set(args.checkpoint)) != len(args.checkpoint):
+        parser.error("--checkpoint: each checkpoint once")
+    detectors = [load(c) for c in args.checkpoint]  # bad files fail before any timing
+    dataset = kitti_io.KittiDataset(args.data)
+    frames = [dataset.frame(i) for i in kitti_io.read_split(args.data, args.split)[: args.frames]]
+    config = BenchConfig(objects=args.objects, threads=(1,), repeats=args.repeats)
+
+    # medians[c][k][stage]: one per-round median per round
+    medians: list[dict[int, dict[str, list[float]]]] = [
+        {k: {s: [] for s in STAGES} for k in args.objects} for _ in detectors
+    ]
+    for round_ in range(args.rounds):
+        for c, detector in enumerate(detectors):
+            result = run_bench(detector, frames, config)
+            for k in args.objects:
+                for stage in STAGES:
+                    medians[c][k][stage].append(result.get(k, 1, stage).median_ms)
+            print(f"round {round_ + 1}/{args.rounds}: {args.checkpoint[c]} done", flush=True)
+
+    rows = []
+    for c, name in enumerate(args.checkpoint):
+        for k in args.objects:
+            ratio = np.asarray(medians[c][k]["total"]) / np.asarray(medians[0][k]["total"])
+            rows.append(
+                {
+                    "checkpoint": name,
+                    "objects": k,
+                    "median_ms": {s: float(np.median(v)) for s, v in medians[c][k].items()},
+                    "round_medians_ms": {s: list(map(float, v)) for s, v in medians[c][k].items()},
+                    "total_ratio_to_first": float(np.median(ratio)),
+                }
+            )
+    header = "| checkpoint | K | " + " | ".join(STAGES) + " | total / first |"
+    print(header)
+    print("|" + "---|" * (len(STAGES) + 3))
+    for row in rows:
+        cells = " | ".join(f"{row['median_ms'][s]:.2f}" for s in STAGES)
+        print(
+            f"| {row['checkpoint']} | {row['objects']} | {cells} | "
+            f"{row['total_ratio_to_first']:.3f} |"
+        )
+    if args.json is not None:
+        payload = {"rows": rows, "frames": [f.frame_id for f in frames], "rounds": args.rounds}
+        args.json.write_text(json.dumps(payload, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
