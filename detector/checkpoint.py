@@ -107,12 +107,12 @@ def config_with(config: T, overrides: Mapping[str, Any]) -> T:
 
     ``{"model.camera.crop_size_px": 32}`` replaces ``config.model.camera.crop_size_px``;
     a dict value stands for the dotted paths below it (``{"model.camera":
-    {"crop_size_px": 32}}`` is the same). Lists become
-    tuples where the field is a tuple, ints become floats where it is a float;
-    a value of another type is refused. Each touched dataclass is rebuilt once
-    with all its changes, so its ``__post_init__`` checks them together. Raises
-    ``ValueError`` naming the field for an unknown name, a path through a
-    non-config, a wrong type, or a value the config rejects.
+    {"crop_size_px": 32}}`` is the same). Lists become tuples where the field
+    is a tuple, ints become floats where it is a float; a value of another type
+    is refused. Each touched dataclass is rebuilt once with all its changes, so
+    its ``__post_init__`` checks them together. Raises ``ValueError`` naming the
+    field for an unknown name, a path through a non-config, a wrong type, or a
+    value the config rejects.
     """
     tree: dict[str, Any] = {}
     for path, value in _flatten(overrides).items():
