@@ -316,10 +316,23 @@ class MCFFDetector:
             frame.image, cfg.proposal_score_threshold, cfg.max_proposals
         )[0]
 
-    def lidar_proposals(self, frame: Frame, ground: np.ndarray | None = None) -> Proposals:
-        """Image boxes of the car-sized non-ground LiDAR clusters."""
+    def lidar_proposals(
+        self,
+        frame: Frame,
+        ground: np.ndarray | None = None,
+        non_ground: np.ndarray | None = None,
+    ) -> Proposals:
+        """Image boxes of the car-sized non-ground LiDAR clusters.
+
+        ``ground`` (3,) the frame's road plane and ``non_ground`` (M, 4) its points
+        above it (:func:`~detector.roi.non_ground_points`), each found here when None.
+        """
+        if ground is None:
+            ground = estimate_ground(frame.points, self.lidar_config)
+        if non_ground is None:
+            non_ground = non_ground_points(frame.points, self.lidar_config, ground)
         return lidar_proposals(
-            frame.points, frame.calib, frame.image.shape[:2], self.lidar_config, ground
+            non_ground, frame.calib, frame.image.shape[:2], self.lidar_config, ground
         )
 
     def raw(self, frame: Frame, boxes: Proposals | np.ndarray) -> RawOutput:
@@ -403,8 +416,10 @@ class MCFFDetector:
         cfg = self.config
         start = _timer()
         t_rgb = t_lidar = 0.0
-        # One road-plane fit per frame, shared by the LiDAR proposals and the frustums.
+        # One road-plane fit and one ground removal per frame, shared by the LiDAR
+        # proposals and the frustums (clustering only ever looks above the plane).
         ground = estimate_ground(frame.points, self.lidar_config)
+        non_ground = non_ground_points(frame.points, self.lidar_config, ground)
         if given is not None:
             proposals = given
         elif cfg.proposals == "oracle":
@@ -416,7 +431,7 @@ class MCFFDetector:
             rgb = self.rgb_proposals(frame) if cfg.proposals in ("merged", "rgb") else None
             t1 = _timer()
             lidar = (
-                self.lidar_proposals(frame, ground)
+                self.lidar_proposals(frame, ground, non_ground)
                 if cfg.proposals in ("merged", "lidar")
                 else None
             )
@@ -437,7 +452,7 @@ class MCFFDetector:
             return TimedDetections(Detections.empty(), timings)
         batch = build_roi_batch(
             frame.image,
-            non_ground_points(frame.points, self.lidar_config, ground),
+            non_ground,
             frame.calib,
             proposals.boxes,
             self.model.config.camera.crop_size_px,

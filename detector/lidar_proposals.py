@@ -334,6 +334,8 @@ def cluster_points(
 
     ``ground`` is the road plane from :func:`estimate_ground`, estimated here when
     not given (a caller that also needs it elsewhere passes it to fit it once).
+    Only points above the plane count, so the whole cloud and its part above
+    that plane (:func:`detector.roi.non_ground_points`) give the same clusters.
     """
     ground = estimate_ground(points, config) if ground is None else ground
     x, y, z = _columns(points)

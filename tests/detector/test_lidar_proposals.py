@@ -19,6 +19,7 @@ from detector.lidar_proposals import (
     lidar_proposals,
 )
 from detector.proposals import SOURCE_LIDAR
+from detector.roi import above_ground
 
 IMAGE_HW = (128, 416)
 SENSOR_HEIGHT_M = 1.73
@@ -84,6 +85,31 @@ def test_two_cars_give_two_proposals_containing_their_points() -> None:
     # where the ground band cut its lowest 0.45 m of points off.
     road_v = 250.0 * SENSOR_HEIGHT_M / 12.9 + IMAGE_HW[0] / 2
     assert proposals.boxes[:, 3].max() == pytest.approx(road_v, abs=1.0)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), slope=st.floats(-0.03, 0.03), cars=st.integers(0, 4))
+def test_clusters_of_the_non_ground_points_equal_those_of_the_whole_cloud(
+    seed: int, slope: float, cars: int
+) -> None:
+    # The detector removes the ground once per frame and clusters what is left;
+    # that must give exactly the clusters of the whole cloud.
+    rng = np.random.default_rng(seed)
+    parts = [ground_points(rng, slope_x=slope)]
+    parts += [car_points(rng, (rng.uniform(8, 50), rng.uniform(-12, 12))) for _ in range(cars)]
+    points = np.concatenate(parts)
+    config = LidarProposalConfig()
+    ground = estimate_ground(points, config)
+    above = points[above_ground(points, ground, config.ground_clearance_m)]
+    assert len(above) < len(points)
+    whole, part = cluster_points(points, config, ground), cluster_points(above, config, ground)
+    for a, b in zip(whole, part, strict=True):
+        np.testing.assert_array_equal(a, b)
+    calib = pinhole()
+    whole_boxes = lidar_proposals(points, calib, IMAGE_HW, config, ground)
+    part_boxes = lidar_proposals(above, calib, IMAGE_HW, config, ground)
+    np.testing.assert_array_equal(whole_boxes.boxes, part_boxes.boxes)
+    np.testing.assert_array_equal(whole_boxes.scores, part_boxes.scores)
 
 
 def test_ground_alone_gives_no_proposals_even_on_a_slope() -> None:
