@@ -60,12 +60,15 @@ def test_config_with_replaces_nested_fields_and_leaves_the_original():
     assert changed.learning_rate == 1.0 and isinstance(changed.learning_rate, float)
     # Everything else is the base's, and the base is untouched.
     assert changed.model.pointnet == base.model.pointnet
-    assert dataclasses.replace(
-        changed,
-        model=base.model,
-        proposal_net=base.proposal_net,
-        learning_rate=base.learning_rate,
-    ) == base
+    assert (
+        dataclasses.replace(
+            changed,
+            model=base.model,
+            proposal_net=base.proposal_net,
+            learning_rate=base.learning_rate,
+        )
+        == base
+    )
     assert base.model.camera.crop_size_px == 48
     assert config_with(base, {}) == base
 
