@@ -3,10 +3,10 @@
 For each object count K (default 1, 5, 10) and torch thread count (default
 1, 2) the benchmark times, on every benchmark frame:
 
-- the RGB proposal network and the LiDAR proposals (+ merge) on the whole
-  frame, as :meth:`MCFFDetector.detect_timed` would run them, and
-- the rest of the pipeline (ground removal and RoI batch, network, score and
-  BEV NMS, calibration) on exactly K proposals: the frame's ground-truth car
+- the RGB proposal network and the LiDAR proposals (road fit, ground removal,
+  clustering) on the whole frame, and
+- the rest of the pipeline (RoI batch, network, score and BEV NMS,
+  calibration) on exactly K proposals: the frame's ground-truth car
   boxes when it has at least K, else its boxes repeated (with a one-pixel
   jitter from the seeded generator) up to K, so that the network sees K
   objects whatever the traffic. ``replicated`` reports how often that happened.

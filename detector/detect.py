@@ -8,8 +8,10 @@ Pipeline of :meth:`MCFFDetector.detect_timed` (each stage timed, see
 2. ``lidar_proposals``: clusters of non-ground LiDAR points projected into the
    image, merged with the RGB ones (:func:`detector.proposals.merge_proposals`),
    so that a camera failure still yields objects (SPEC 2, "Proposals");
-3. ``roi``: ground removal (:func:`detector.roi.non_ground_points`, as in
-   training) and the deterministic RoI batch (``rng=None``);
+3. ``roi``: the deterministic RoI batch (``rng=None``) on the frame's
+   non-ground points (:func:`detector.roi.non_ground_points`, as in training;
+   the road fit and the ground removal run once per frame before the stages,
+   for the LiDAR proposals and the frustums alike, and count in ``total`` only);
 4. ``network``: :class:`~detector.model.MCFFNet` in eval mode under
    ``torch.inference_mode`` (``z = mu_joint``, Monte-Carlo free);
 5. ``nms``: score, score threshold and greedy BEV NMS between the 3D boxes;
