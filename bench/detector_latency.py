@@ -22,15 +22,8 @@ import numpy as np
 
 from detector import kitti_io
 from detector.arguments import positive_int, positive_int_list
-from detector.bench import BenchConfig, run_bench
-from detector.detect import STAGES, DetectorConfig, MCFFDetector
-
-
-def load(checkpoint: str) -> MCFFDetector:
-    detector = MCFFDetector.from_checkpoint(checkpoint, DetectorConfig(calibration="none"))
-    if "coordinate" not in detector.calibrators:
-        return detector
-    return detector.with_config(DetectorConfig(calibration="coordinate"))
+from detector.bench import BenchConfig, load_bench_detector, run_bench
+from detector.detect import STAGES
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,7 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if len(set(args.checkpoint)) != len(args.checkpoint):
         parser.error("--checkpoint: each checkpoint once")
-    detectors = [load(c) for c in args.checkpoint]  # bad files fail before any timing
+    # Bad files fail before any timing.
+    detectors = [load_bench_detector(c) for c in args.checkpoint]
     dataset = kitti_io.KittiDataset(args.data)
     frames = [dataset.frame(i) for i in kitti_io.read_split(args.data, args.split)[: args.frames]]
     config = BenchConfig(objects=args.objects, threads=(1,), repeats=args.repeats)

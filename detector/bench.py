@@ -25,11 +25,12 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import torch
 
-from detector.detect import STAGES, DetectorConfig, MCFFDetector
+from detector.detect import STAGES, CalibrationKind, DetectorConfig, MCFFDetector
 from detector.frames import Calibration, Frame, FrameMeta, ObjectLabels
 from detector.geometry import alpha_from_box, boxes_to_corners, corners_to_bbox2d
 from detector.proposals import SOURCE_ORACLE, Proposals
@@ -122,6 +123,16 @@ class BenchResult:
                     cells.append(f"{s.median_ms:>8.2f}/{s.p90_ms:<8.2f}")
                 lines.append(f"{k:>3} {t:>3}  " + "  ".join(cells))
         return "\n".join(lines)
+
+
+def load_bench_detector(checkpoint: str, calibration: str = "auto") -> MCFFDetector:
+    """The detector of ``checkpoint`` with ``calibration`` (``"auto"``: ``coordinate``
+    where the checkpoint stores it, else ``none``), as ``mcff detector bench`` times it."""
+    detector = MCFFDetector.from_checkpoint(checkpoint, DetectorConfig(calibration="none"))
+    if calibration == "auto":
+        calibration = "coordinate" if "coordinate" in detector.calibrators else "none"
+    # DetectorConfig checks the name: a kind the checkpoint lacks is a CheckpointError.
+    return detector.with_config(DetectorConfig(calibration=cast(CalibrationKind, calibration)))
 
 
 def synthetic_calibration() -> Calibration:

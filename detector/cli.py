@@ -641,10 +641,9 @@ def run_predict(args: argparse.Namespace) -> int:
 def run_bench(args: argparse.Namespace) -> int:
     """Handler of ``mcff detector bench``."""
     from detector import kitti_io
-    from detector.bench import BenchConfig
+    from detector.bench import BenchConfig, load_bench_detector
     from detector.bench import run_bench as bench
     from detector.checkpoint import CheckpointError
-    from detector.detect import DetectorConfig, MCFFDetector
 
     # --- check the input ------------------------------------------------------
     try:
@@ -658,11 +657,8 @@ def run_bench(args: argparse.Namespace) -> int:
             max_frames=args.frames,
             seed=args.seed,
         )
-        detector = MCFFDetector.from_checkpoint(args.checkpoint, DetectorConfig(calibration="none"))
-        calibration = args.calibration
-        if calibration == "auto":
-            calibration = "coordinate" if "coordinate" in detector.calibrators else "none"
-        detector = detector.with_config(DetectorConfig(calibration=calibration))
+        detector = load_bench_detector(args.checkpoint, args.calibration)
+        calibration = detector.config.calibration
     except (InputError, CheckpointError, ValueError) as exc:
         return usage_error("detector bench", exc)
 
