@@ -3,6 +3,9 @@
     OMP_NUM_THREADS=1 python bench/detector_latency.py --data /work/data/test_clear \
         --checkpoint default --checkpoint /work/runs/mcff_fast_cal.pt --rounds 3 --json OUT
 
+``--eager`` adds, after each checkpoint, the same checkpoint with its eager
+networks (``DetectorConfig.frozen_graphs=False``).
+
 Each round runs ``mcff detector bench``'s measurement (:func:`detector.bench.run_bench`,
 one torch thread, coordinate calibration where stored) once per checkpoint, in
 turn, so that a slow spell of a shared machine falls on every checkpoint alike.
@@ -35,12 +38,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=positive_int, default=3)
     parser.add_argument("--repeats", type=positive_int, default=20, help="passes per frame")
     parser.add_argument("--frames", type=positive_int, default=5)
+    parser.add_argument(
+        "--eager",
+        action="store_true",
+        help="also time each checkpoint's eager networks, a row 'NAME (eager)' after its own",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if len(set(args.checkpoint)) != len(args.checkpoint):
         parser.error("--checkpoint: each checkpoint once")
     # Bad files fail before any timing.
-    detectors = [load_bench_detector(c) for c in args.checkpoint]
+    names, detectors = [], []
+    for checkpoint in args.checkpoint:
+        names.append(checkpoint)
+        detectors.append(load_bench_detector(checkpoint))
+        if args.eager:
+            names.append(f"{checkpoint} (eager)")
+            detectors.append(load_bench_detector(checkpoint, frozen_graphs=False))
     dataset = kitti_io.KittiDataset(args.data)
     frames = [dataset.frame(i) for i in kitti_io.read_split(args.data, args.split)[: args.frames]]
     config = BenchConfig(objects=args.objects, threads=(1,), repeats=args.repeats)
@@ -55,10 +69,10 @@ def main(argv: list[str] | None = None) -> int:
             for k in args.objects:
                 for stage in STAGES:
                     medians[c][k][stage].append(result.get(k, 1, stage).median_ms)
-            print(f"round {round_ + 1}/{args.rounds}: {args.checkpoint[c]} done", flush=True)
+            print(f"round {round_ + 1}/{args.rounds}: {names[c]} done", flush=True)
 
     rows = []
-    for c, name in enumerate(args.checkpoint):
+    for c, name in enumerate(names):
         for k in args.objects:
             ratio = np.asarray(medians[c][k]["total"]) / np.asarray(medians[0][k]["total"])
             rows.append(

@@ -125,14 +125,21 @@ class BenchResult:
         return "\n".join(lines)
 
 
-def load_bench_detector(checkpoint: str, calibration: str = "auto") -> MCFFDetector:
+def load_bench_detector(
+    checkpoint: str, calibration: str = "auto", frozen_graphs: bool = True
+) -> MCFFDetector:
     """The detector of ``checkpoint`` with ``calibration`` (``"auto"``: ``coordinate``
-    where the checkpoint stores it, else ``none``), as ``mcff detector bench`` times it."""
-    detector = MCFFDetector.from_checkpoint(checkpoint, DetectorConfig(calibration="none"))
+    where the checkpoint stores it, else ``none``), as ``mcff detector bench`` times it;
+    ``frozen_graphs`` as in :class:`~detector.detect.DetectorConfig`."""
+    detector = MCFFDetector.from_checkpoint(
+        checkpoint, DetectorConfig(calibration="none", frozen_graphs=frozen_graphs)
+    )
     if calibration == "auto":
         calibration = "coordinate" if "coordinate" in detector.calibrators else "none"
     # DetectorConfig checks the name: a kind the checkpoint lacks is a CheckpointError.
-    return detector.with_config(DetectorConfig(calibration=cast(CalibrationKind, calibration)))
+    return detector.with_config(
+        DetectorConfig(calibration=cast(CalibrationKind, calibration), frozen_graphs=frozen_graphs)
+    )
 
 
 def synthetic_calibration() -> Calibration:

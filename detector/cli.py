@@ -390,6 +390,11 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     be.add_argument("--warmup", type=non_negative_int, default=3, help="untimed passes")
     be.add_argument("--frames", type=positive_int, default=5, help="frames to time on")
     be.add_argument("--seed", type=non_negative_int, default=0)
+    be.add_argument(
+        "--eager",
+        action="store_true",
+        help="time the eager networks, not their frozen graphs (DetectorConfig.frozen_graphs)",
+    )
     _add_json(be)
     be.set_defaults(handler=run_bench)
 
@@ -657,7 +662,9 @@ def run_bench(args: argparse.Namespace) -> int:
             max_frames=args.frames,
             seed=args.seed,
         )
-        detector = load_bench_detector(args.checkpoint, args.calibration)
+        detector = load_bench_detector(
+            args.checkpoint, args.calibration, frozen_graphs=not args.eager
+        )
         calibration = detector.config.calibration
     except (InputError, CheckpointError, ValueError) as exc:
         return usage_error("detector bench", exc)
@@ -668,11 +675,12 @@ def run_bench(args: argparse.Namespace) -> int:
         dataset = kitti_io.KittiDataset(args.data)
         frames = [dataset.frame(i) for i in ids[: config.max_frames]]
     where = f"{len(frames)} frames of {args.data}" if frames else "synthetic frames"
-    print(f"bench {detector.source} (calibration {calibration!r}) on {where}")
+    networks = "eager" if args.eager else "frozen"
+    print(f"bench {detector.source} (calibration {calibration!r}, {networks}) on {where}")
     result = bench(detector, frames, config, progress=print)
     print(result.table())
     payload = result.to_dict()
-    payload.update(checkpoint=detector.source, calibration=calibration)
+    payload.update(checkpoint=detector.source, calibration=calibration, networks=networks)
     _write_json(args.json, payload)
     return 0
 

@@ -32,12 +32,18 @@ infinite conformal offset (a calibration set too small for alpha) is capped at
 finite; such bounds carry no information and the calibrator warned at fit time.
 Rows with any non-finite network output are dropped (counted in
 ``StageTimings.dropped_nonfinite``), so the result never holds NaN.
+
+Both networks run as frozen TorchScript graphs by default
+(``DetectorConfig.frozen_graphs``, :mod:`detector.frozen`): bit-identical to
+the eager modules, with less Python dispatch per frame. They are copies made
+at construction; ``MCFFDetector.model`` stays the eager network.
 """
 
 from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import dataclass, fields
 from typing import Any, Literal, NamedTuple
 
@@ -52,10 +58,11 @@ from detector.conformal import (
     load_calibrator,
 )
 from detector.frames import Detections, Frame
+from detector.frozen import FreezeError, FrozenProposalHeads
 from detector.lidar_proposals import LidarProposalConfig, estimate_ground, lidar_proposals
 from detector.model import MCFFNet, ModelConfig
 from detector.nms import nms_bev
-from detector.proposal_net import ProposalNet, ProposalNetConfig
+from detector.proposal_net import ProposalHeads, ProposalNet, ProposalNetConfig
 from detector.proposals import Proposals, merge_proposals, oracle_proposals
 from detector.roi import build_roi_batch, non_ground_points
 
@@ -98,6 +105,9 @@ class DetectorConfig:
     """Cap on ``|bound - mean corner|``, metres, > 0 (only reached by infinite offsets)."""
     num_threads: int | None = None
     """torch intra-op threads while detecting (a process-wide setting); None leaves it."""
+    frozen_graphs: bool = True
+    """Run the networks as frozen TorchScript graphs (:mod:`detector.frozen`; the
+    same outputs, less dispatch per frame); False runs the eager modules."""
 
     def __post_init__(self) -> None:
         if self.proposals not in PROPOSAL_SOURCES:
@@ -134,6 +144,10 @@ class DetectorConfig:
         ):
             raise ValueError(
                 f"DetectorConfig.num_threads must be None or an int >= 1, got {self.num_threads}"
+            )
+        if not isinstance(self.frozen_graphs, bool):
+            raise ValueError(
+                f"DetectorConfig.frozen_graphs must be True or False, got {self.frozen_graphs!r}"
             )
 
 
@@ -236,7 +250,31 @@ class MCFFDetector:
         self.lidar_config = lidar_config
         self.calibrators = dict(calibrators or {})
         self.calibrator = self._pick_calibrator(self.config.calibration)
+        self._set_networks()
         self.last_timings = StageTimings()
+
+    def _set_networks(self) -> None:
+        """What ``detect`` runs: the frozen copies (``config.frozen_graphs``) or the
+        eager modules; a network that cannot be frozen runs eager, with a warning."""
+        self._mcff: MCFFNet = self.model
+        self._proposal_heads: FrozenProposalHeads | None = None
+        if not self.config.frozen_graphs:
+            return
+        try:
+            self._mcff = self.model.frozen()
+        except FreezeError as exc:
+            warnings.warn(f"{self.source}: {exc}; running it eager", RuntimeWarning, stacklevel=3)
+        self._proposal_heads = FrozenProposalHeads(self.proposal_net, ProposalHeads)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # TorchScript graphs do not pickle: dropped here, rebuilt from the eager modules.
+        state = self.__dict__.copy()
+        del state["_mcff"], state["_proposal_heads"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._set_networks()
 
     def _pick_calibrator(self, kind: str) -> CoordinateCQR | BoxwiseCQR | MondrianCQR | None:
         if kind == "none":
@@ -306,6 +344,8 @@ class MCFFDetector:
         out.__dict__.update(self.__dict__)
         out.config = config
         out.calibrator = self._pick_calibrator(config.calibration)
+        if config.frozen_graphs != self.config.frozen_graphs:
+            out._set_networks()
         out.last_timings = StageTimings()
         return out
 
@@ -315,7 +355,7 @@ class MCFFDetector:
         """The proposal network's boxes on ``frame.image`` (none for a blank image)."""
         cfg = self.config
         return self.proposal_net.propose(
-            frame.image, cfg.proposal_score_threshold, cfg.max_proposals
+            frame.image, cfg.proposal_score_threshold, cfg.max_proposals, self._proposal_heads
         )[0]
 
     def lidar_proposals(
@@ -364,10 +404,10 @@ class MCFFDetector:
                 np.zeros((0, 7)), empty3, empty3, empty3, np.zeros(0), np.zeros(0), np.zeros(0)
             )
         # eval() walks every submodule (~3 ms a frame): only when someone switched it back.
-        if self.model.training:
-            self.model.eval()
+        if self._mcff.training:
+            self._mcff.eval()
         with torch.inference_mode():
-            out = self.model(batch)
+            out = self._mcff(batch)
         dec = out.decoder
         return RawOutput(
             boxes=dec.boxes.double().numpy(),

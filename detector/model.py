@@ -9,6 +9,10 @@ to mean and quantile corners.
 
 ``modalities`` selects the ablations of issue 4: ``"camera"`` or ``"lidar"``
 use one branch (the joint is that branch; MI = NMI = 0).
+
+:meth:`MCFFNet.frozen` is the inference copy the detector runs: the branches and
+the decoder as frozen TorchScript graphs (:mod:`detector.frozen`), the fusion
+eager (its eigenvalue fallback is data-dependent control flow).
 """
 
 from __future__ import annotations
@@ -20,8 +24,9 @@ import torch
 from torch import nn
 
 from detector.camera_encoder import CameraEncoder, CameraEncoderConfig
-from detector.decoder import BoxDecoder, DecoderConfig, DecoderOutput
-from detector.fusion import FusionOutput, gaussian_product, sample_latent
+from detector.decoder import GEOMETRY_FEATURES, BoxDecoder, DecoderConfig, DecoderOutput
+from detector.frozen import FrozenBranch, freeze
+from detector.fusion import FusionOutput, GaussianLatent, gaussian_product, sample_latent
 from detector.pointnet import PointNet, PointNetConfig
 from detector.roi import RoiBatch
 
@@ -58,6 +63,11 @@ class MCFFOutput(NamedTuple):
 class MCFFNet(nn.Module):
     """:class:`RoiBatch` -> :class:`MCFFOutput`."""
 
+    # nn.Module, not the eager classes: frozen() puts graphs in their place.
+    camera: nn.Module
+    lidar: nn.Module
+    decoder: nn.Module
+
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         self.config = config or ModelConfig()
@@ -75,3 +85,35 @@ class MCFFNet(nn.Module):
         z = sample_latent(fusion, generator=generator, training=self.training)  # (B, 4)
         decoded = self.decoder(z, batch.geometry, batch.centroid, batch.angle)
         return MCFFOutput(decoded, fusion, z)
+
+    def frozen(self) -> MCFFNet:
+        """An eval-mode copy whose used branches and decoder run as frozen graphs.
+
+        Bit-identical outputs on CPU, less dispatch per frame; for inference only
+        (the copy does not follow later changes to ``self``). Raises
+        :class:`~detector.frozen.FreezeError` where a graph cannot be made.
+        """
+        copy = MCFFNet(self.config)
+        copy.load_state_dict(self.state_dict())
+        copy.eval()
+        cfg = self.config
+        # Two example objects, the second with an empty frustum; values from a
+        # private generator (the trace is of the ops, not of these numbers).
+        gen = torch.Generator().manual_seed(0)
+        crop, n = cfg.camera.crop_size_px, cfg.pointnet.num_points
+        mask = torch.rand(2, n, generator=gen) < 0.5
+        mask[1] = False
+        if cfg.modalities in ("fusion", "camera"):
+            crops = torch.rand(2, 3, crop, crop, generator=gen)
+            copy.camera = FrozenBranch(freeze(copy.camera, (crops,)), GaussianLatent)
+        if cfg.modalities in ("fusion", "lidar"):
+            points = torch.randn(2, n, cfg.pointnet.in_channels, generator=gen)
+            copy.lidar = FrozenBranch(freeze(copy.lidar, (points, mask)), GaussianLatent)
+        decoder_inputs = (
+            torch.rand(2, cfg.camera.latent_dim, generator=gen) * 2.0,
+            torch.randn(2, GEOMETRY_FEATURES, generator=gen),
+            torch.randn(2, 3, generator=gen),
+            torch.randn(2, generator=gen),
+        )
+        copy.decoder = FrozenBranch(freeze(copy.decoder, decoder_inputs), DecoderOutput)
+        return copy

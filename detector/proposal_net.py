@@ -34,7 +34,7 @@ in pixels of those images.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -452,12 +452,18 @@ class ProposalNet(nn.Module):
         return out
 
     def propose(
-        self, images: np.ndarray, score_threshold: float = 0.3, max_proposals: int = 20
+        self,
+        images: np.ndarray,
+        score_threshold: float = 0.3,
+        max_proposals: int = 20,
+        network: Callable[[torch.Tensor], ProposalHeads] | None = None,
     ) -> list[Proposals]:
         """(B, H, W, 3) or (H, W, 3) uint8 RGB images -> per-image RGB proposals (eval mode).
 
         Images whose pixel standard deviation is below ``config.blank_std``
-        (a blacked-out or frozen-grey camera) get none.
+        (a blacked-out or frozen-grey camera) get none. ``network`` runs in place
+        of this net's forward (the detector passes its frozen graphs of it,
+        :class:`~detector.frozen.FrozenProposalHeads`).
         """
         array = np.asarray(images)
         if array.ndim == 3:
@@ -471,7 +477,7 @@ class ProposalNet(nn.Module):
             # Contiguous NCHW: a permuted view would run every convolution channels-last.
             x = torch.from_numpy(np.ascontiguousarray(array.transpose(0, 3, 1, 2)))
             x = x.float().div_(255.0)
-            heads = self(x)
+            heads = self(x) if network is None else network(x)
             flat = x.flatten(1)
             mean = flat.mean(dim=1)
             std = ((flat * flat).mean(dim=1) - mean * mean).clamp_min(0.0).sqrt()

@@ -109,6 +109,26 @@ def test_bench_writes_every_stage(tmp_path, checkpoint, data):
     total = {r["objects"]: r["median_ms"] for r in rows if r["stage"] == "total"}
     network = {r["objects"]: r["median_ms"] for r in rows if r["stage"] == "network"}
     assert all(total[k] >= network[k] for k in total)
+    assert payload["networks"] == "frozen"
+
+
+def test_bench_eager_times_the_eager_networks(tmp_path, checkpoint, monkeypatch):
+    from detector import bench
+
+    seen = []
+    real = bench.load_bench_detector
+
+    def spy(*args, **kwargs):
+        detector = real(*args, **kwargs)
+        seen.append(detector.config.frozen_graphs)
+        return detector
+
+    monkeypatch.setattr(bench, "load_bench_detector", spy)
+    out = tmp_path / "bench.json"
+    args = ["detector", "bench", "--checkpoint", str(checkpoint), "--objects", "1"]
+    args += ["--threads", "1", "--repeats", "1", "--warmup", "0", "--frames", "1"]
+    assert main([*args, "--eager", "--json", str(out)]) == 0
+    assert seen == [False] and json.loads(out.read_text())["networks"] == "eager"
 
 
 @pytest.mark.parametrize("command", ["calibrate", "predict"])

@@ -59,3 +59,21 @@ def test_a_checkpoint_named_twice_is_refused(tmp_path: Path) -> None:
     cmd += ["--checkpoint", "default"]
     done = subprocess.run(cmd, capture_output=True, text=True)
     assert done.returncode == 2 and "each checkpoint once" in done.stderr
+
+
+def test_eager_adds_each_checkpoints_eager_row(tmp_path: Path, write_untrained_checkpoint) -> None:
+    from mcff_gym.sandbox import SandboxConfig, generate
+
+    data = tmp_path / "data"
+    generate(data, SandboxConfig(frames=1, seed=4, frames_per_episode=1), progress=False)
+    ids = sorted(p.stem for p in (data / "training" / "label_2").glob("*.txt"))
+    kitti_io.write_split(data, "test", ids)
+    small = write_untrained_checkpoint(tmp_path / "small.pt", small=True)
+    out = tmp_path / "latency.json"
+    cmd = [sys.executable, str(SCRIPT), "--data", str(data), "--checkpoint", str(small), "--eager"]
+    cmd += ["--objects", "2", "--rounds", "1", "--repeats", "1", "--frames", "1"]
+    cmd += ["--json", str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["checkpoint"] for r in rows] == [str(small), f"{small} (eager)"]
+    assert rows[0]["total_ratio_to_first"] == 1.0

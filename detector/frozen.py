@@ -1,0 +1,114 @@
+"""Frozen TorchScript graphs of the detector's networks, for CPU inference.
+
+At K = 5 objects a frame runs a few hundred small tensor ops through the
+camera encoder, the PointNet, the decoder and the proposal network; on one CPU
+thread each op's Python dispatch costs about as much as its kernel. A traced
+and frozen graph (``torch.jit.trace`` then ``torch.jit.freeze`` with
+``optimize_numerics=False``, so no fold changes the arithmetic) runs the same
+ATen kernels from C++: the outputs are bit-identical to the eager modules'
+(tested for batch sizes 1-17 and empty frustums), and a frame takes less time
+(docs/performance.md).
+
+Tracing records one path through the Python code. The branches traced here
+have no data-dependent control flow (their only ``if`` checks static shapes,
+which trace time sees as they will always be), with one exception handled by
+the caller: the proposal network pads images whose sides are not multiples of
+4, so its graph is traced per image size (:class:`FrozenProposalHeads`).
+
+torch 2.13 marks ``torch.jit`` deprecated in favour of ``torch.compile``; on
+this project's CPUs inductor took 70 s to compile the camera encoder and ran
+no faster (docs/performance.md), so the traced graphs stay, behind
+``DetectorConfig.frozen_graphs``, with the eager modules as the fallback.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+
+class FreezeError(RuntimeError):
+    """A network could not be traced, or its graph disagreed with the eager module."""
+
+
+def freeze(module: nn.Module, example_inputs: tuple[Tensor, ...]) -> torch.jit.ScriptModule:
+    """The eval-mode ``module`` traced on ``example_inputs`` and frozen.
+
+    The graph's outputs on the example are checked against the eager module's,
+    bit for bit; a mismatch or a tracing failure raises :class:`FreezeError`.
+    ``module`` itself is left as it was (its training flag included).
+    """
+    was_training = module.training
+    module.eval()
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            # The deprecation notice (see the module docstring) and the tracer's notes
+            # on the static shape checks, which are what the trace should bake in.
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            traced = torch.jit.trace(module, example_inputs, check_trace=False)
+            graph = torch.jit.freeze(traced, optimize_numerics=False)
+            expected = _flat(module(*example_inputs))
+            got = _flat(graph(*example_inputs))
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise FreezeError(f"cannot freeze {type(module).__name__}: {exc}") from exc
+    finally:
+        module.train(was_training)
+    if len(expected) != len(got) or not all(
+        torch.equal(a, b) for a, b in zip(expected, got, strict=True)
+    ):
+        raise FreezeError(f"the frozen {type(module).__name__} differs from the eager one")
+    return graph
+
+
+def _flat(output: Any) -> list[Tensor]:
+    if isinstance(output, Tensor):
+        return [output]
+    return [t for item in output for t in _flat(item)]
+
+
+class FrozenBranch(nn.Module):
+    """A frozen graph that returns its outputs as ``output_type`` (a NamedTuple),
+    as the eager module did (a traced graph returns plain tuples)."""
+
+    def __init__(self, graph: torch.jit.ScriptModule, output_type: Callable[..., Any]) -> None:
+        super().__init__()
+        self.graph = graph
+        self.output_type = output_type
+
+    def forward(self, *inputs: Tensor) -> Any:
+        return self.output_type(*self.graph(*inputs))
+
+
+class FrozenProposalHeads(nn.Module):
+    """The proposal network's forward as frozen graphs, one per input shape.
+
+    (B, 3, H, W) images -> ``output_type(*heads)``. The first batch of a new
+    shape traces its graph (a fraction of a second); where that fails, that
+    shape runs the eager network, with a warning.
+    """
+
+    def __init__(self, network: nn.Module, output_type: Callable[..., Any]) -> None:
+        super().__init__()
+        self.network = network
+        self.output_type = output_type
+        self.graphs: dict[tuple[int, ...], Callable[..., Any]] = {}
+
+    def forward(self, images: Tensor) -> Any:
+        key = tuple(images.shape)
+        graph = self.graphs.get(key)
+        if graph is None:
+            try:
+                graph = freeze(self.network, (images,))
+            except FreezeError as exc:
+                warnings.warn(f"{exc}; running it eager", RuntimeWarning, stacklevel=2)
+                graph = self.network
+            self.graphs[key] = graph
+        return self.output_type(*graph(images))
+
+
+__all__ = ["FreezeError", "FrozenBranch", "FrozenProposalHeads", "freeze"]
