@@ -2,7 +2,8 @@
 
 At K = 5 objects a frame runs a few hundred small tensor ops through the
 camera encoder, the PointNet, the decoder and the proposal network; on one CPU
-thread each op's Python dispatch costs about as much as its kernel. A traced
+thread each op pays microseconds of Python dispatch, a large share of these
+small kernels' own time (the eager path takes 1.10-1.22 times as long). A traced
 and frozen graph (``torch.jit.trace`` then ``torch.jit.freeze`` with
 ``optimize_numerics=False``, so no fold changes the arithmetic) runs the same
 ATen kernels from C++: the outputs are bit-identical to the eager modules'
