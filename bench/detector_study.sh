@@ -14,6 +14,8 @@
 # (any TrainConfig field, e.g. model.camera.crop_size_px=32) and adds _NAME.
 # NMI_BINS=3 places the mondrian edges at the train split's NMI terciles, as the
 # shipped checkpoint's calibration did.
+# TRAIN_FRAMES=N (default 1500) generates the training data with N frames (same
+# seed and weather) in train_mix_fN, trains and calibrates on it, and adds _fN.
 set -euo pipefail
 ROOT=${1:-/work}; shift || true
 RUNS=${*:-shipped fusion lidar camera fixednmi}
@@ -23,6 +25,8 @@ export OMP_NUM_THREADS=1
 SEED=${SEED:-0}; EPOCHS=${EPOCHS:-8}; PROPOSAL_EPOCHS=${PROPOSAL_EPOCHS:-8}
 PROPOSAL_STRIDE=${PROPOSAL_STRIDE:-}
 VARIANT=${VARIANT:-}; SETS=${SETS:-}
+TRAIN_FRAMES=${TRAIN_FRAMES:-1500}
+TRAIN=train_mix; [ "$TRAIN_FRAMES" = 1500 ] || TRAIN=train_mix_f$TRAIN_FRAMES
 if [ -n "$SETS" ] && [ -z "$VARIANT" ]; then echo "SETS needs VARIANT=NAME" >&2; exit 2; fi
 
 gen() {  # folder frames seed weather [splits]
@@ -33,7 +37,7 @@ gen() {  # folder frames seed weather [splits]
     ${5:+--splits $5} --lidar-caster pybullet --road-renderer tinyrenderer --no-progress \
     --json "$DATA/$1.json"
 }
-gen train_mix 1500 1 mix
+gen "$TRAIN" "$TRAIN_FRAMES" 1 mix
 gen test_clear 300 1001 clear 0,0,1
 gen test_mix 300 1002 mix 0,0,1
 
@@ -67,15 +71,16 @@ for run in $RUNS; do
     for pair in "${pairs[@]}"; do extra+=(--set "$pair"); done
     run=${run}_$VARIANT
   fi
+  [ "$TRAIN_FRAMES" = 1500 ] || run=${run}_f$TRAIN_FRAMES
   [ "$SEED" = 0 ] || run=${run}_s$SEED
   ckpt=$OUT/mcff_$run.pt
   # --resume continues a run a stopped session left behind (and starts afresh without one).
-  [ -f "$OUT/mcff_${run}_train.json" ] || mcff detector train --data "$DATA/train_mix" --out "$ckpt" \
+  [ -f "$OUT/mcff_${run}_train.json" ] || mcff detector train --data "$DATA/$TRAIN" --out "$ckpt" \
     --epochs "$EPOCHS" --proposal-epochs "$PROPOSAL_EPOCHS" --seed "$SEED" "${extra[@]}" --resume \
     --no-progress --json "$OUT/mcff_${run}_train.json"
   # NMI_EDGES sets the mondrian calibrator's interior bin edges (default
   # 0.25,0.5,0.75); the shipped checkpoint used NMI_EDGES=0.7132,0.7173.
-  mcff detector calibrate --data "$DATA/train_mix" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
+  mcff detector calibrate --data "$DATA/$TRAIN" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
     ${NMI_EDGES:+--nmi-edges $NMI_EDGES} ${NMI_BINS:+--nmi-bins $NMI_BINS} --no-progress --json "$EVAL/${run}_calibrate.json"
   for test in clear mix; do
     for cal in coordinate boxwise mondrian; do
