@@ -24,7 +24,7 @@ from __future__ import annotations
 import platform
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import cast
 
 import numpy as np
@@ -138,7 +138,7 @@ def load_bench_detector(
         calibration = "coordinate" if "coordinate" in detector.calibrators else "none"
     # DetectorConfig checks the name: a kind the checkpoint lacks is a CheckpointError.
     return detector.with_config(
-        DetectorConfig(calibration=cast(CalibrationKind, calibration), frozen_graphs=frozen_graphs)
+        replace(detector.config, calibration=cast(CalibrationKind, calibration))
     )
 
 

@@ -97,19 +97,19 @@ class FrozenProposalHeads(nn.Module):
         super().__init__()
         self.network = network
         self.output_type = output_type
-        self.graphs: dict[tuple[int, ...], Callable[..., Any]] = {}
+        self.graphs: dict[tuple[int, ...], nn.Module] = {}
 
     def forward(self, images: Tensor) -> Any:
         key = tuple(images.shape)
         graph = self.graphs.get(key)
         if graph is None:
             try:
-                graph = freeze(self.network, (images,))
+                graph = FrozenBranch(freeze(self.network, (images,)), self.output_type)
             except FreezeError as exc:
                 warnings.warn(f"{exc}; running it eager", RuntimeWarning, stacklevel=2)
                 graph = self.network
             self.graphs[key] = graph
-        return self.output_type(*graph(images))
+        return graph(images)
 
 
 __all__ = ["FreezeError", "FrozenBranch", "FrozenProposalHeads", "freeze"]

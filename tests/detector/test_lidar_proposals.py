@@ -19,7 +19,7 @@ from detector.lidar_proposals import (
     lidar_proposals,
 )
 from detector.proposals import SOURCE_LIDAR
-from detector.roi import above_ground
+from detector.roi import non_ground_points
 
 IMAGE_HW = (128, 416)
 SENSOR_HEIGHT_M = 1.73
@@ -100,7 +100,7 @@ def test_clusters_of_the_non_ground_points_equal_those_of_the_whole_cloud(
     points = np.concatenate(parts)
     config = LidarProposalConfig()
     ground = estimate_ground(points, config)
-    above = points[above_ground(points, ground, config.ground_clearance_m)]
+    above = non_ground_points(points, config, ground)
     assert len(above) < len(points)
     whole, part = cluster_points(points, config, ground), cluster_points(above, config, ground)
     for a, b in zip(whole, part, strict=True):
