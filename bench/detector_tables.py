@@ -1,13 +1,15 @@
 """Markdown tables of docs/detector.md from the JSON that bench/detector_study.sh writes.
 
     python bench/detector_tables.py --eval /work/eval [--runs fusion,lidar,camera,fixednmi]
-        [--seeds 0,1,2]
+        [--seeds 0,1,2] [--weather]
 
 Reads ``EVAL/<run>_<test>_<calibration>.json`` (``mcff detector eval``) and
 ``EVAL/<run>_fig2.json`` (``mcff detector plot``); a missing file is a row of
 dashes, never a number from elsewhere. With ``--seeds``, a last table puts
 the training seeds of each run side by side (``SEED=S bench/detector_study.sh``
-names seed S's files ``<run>_s<S>_...``; seed 0's carry no suffix).
+names seed S's files ``<run>_s<S>_...``; seed 0's carry no suffix). With
+``--weather``, a table of the mix test set by the weather each frame drew, from
+``EVAL/weather/<run>_mix_<preset>.json`` (``mcff detector eval --weather``).
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import json
 import statistics
 from pathlib import Path
 from typing import Any
+
+from mcff_gym.degradation import WEATHER_PRESETS
 
 DIFFICULTIES = ("easy", "moderate", "hard")
 RUN_NAMES = {
@@ -88,6 +92,25 @@ def fig2_table(eval_dir: Path, runs: list[str]) -> str:
     return table(["model", "Pearson r (per-epoch U, NMI)", "epochs"], rows)
 
 
+def weather_table(eval_dir: Path, runs: list[str]) -> str:
+    """Per preset of the mix test set: each run's moderate AP3D (R40), then each run's MAU."""
+    names = [RUN_NAMES.get(run, run) for run in runs]
+    header = ["weather (frames)", *(f"AP3D moderate, {n}" for n in names)]
+    header += [f"MAU (m), {n}" for n in names]
+    rows = []
+    for preset in WEATHER_PRESETS:
+        found = [load(eval_dir / "weather" / f"{run}_mix_{preset}.json") for run in runs]
+        frames = {f["num_frames"] for f in found if f is not None}
+        if len(frames) > 1:
+            raise ValueError(f"the runs' {preset} files count different frames: {sorted(frames)}")
+        label = f"{preset} ({frames.pop()})" if frames else preset
+        rows.append(
+            [label, *(number(f, "Car_3d/moderate_R40", ".2f") for f in found)]
+            + [number(f, "MAU") for f in found]
+        )
+    return table(header, rows)
+
+
 def seeded(run: str, seed: int) -> str:
     """The file stem of one training seed of a run (seed 0 has no suffix)."""
     return run if seed == 0 else f"{run}_s{seed}"
@@ -138,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         "--runs", default="shipped,fusion,lidar,camera,fixednmi", help="comma-separated"
     )
     parser.add_argument("--seeds", default="", help="training seeds to compare, e.g. 0,1,2")
+    parser.add_argument(
+        "--weather", action="store_true", help="also the mix test set by weather (EVAL/weather/)"
+    )
     args = parser.parse_args(argv)
     if not args.eval.is_dir():
         parser.error(f"--eval {args.eval} is not a folder")
@@ -158,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
         for test in ("clear", "mix"):
             print(f"\n### Test set `test_{test}`: training seeds {args.seeds}\n")
             print(seeds_table(args.eval, trained, seeds, test))
+    if args.weather:
+        print("\n### Test set `test_mix` by weather (coordinate calibration)\n")
+        print(weather_table(args.eval, runs))
     return 0
 
 
