@@ -13,7 +13,8 @@
 # VARIANT=NAME SETS="FIELD=VALUE ..." passes each pair to the training as --set
 # (any TrainConfig field, e.g. model.camera.crop_size_px=32) and adds _NAME.
 # NMI_BINS=3 places the mondrian edges at the train split's NMI terciles, as the
-# shipped checkpoint's calibration did.
+# shipped checkpoint's calibration did (fused runs only: a single modality's
+# NMI is constant, so the lidar and camera runs keep the fixed edges).
 # TRAIN_FRAMES=N (default 1500) generates the training data with N frames (same
 # seed and weather) in train_mix_fN, trains and calibrates on it, and adds _fN.
 set -euo pipefail
@@ -56,10 +57,10 @@ for run in $RUNS; do
     continue
   fi
   case $run in
-    fusion) extra=() ;;
-    lidar) extra=(--modalities lidar) ;;
-    camera) extra=(--modalities camera) ;;
-    fixednmi) extra=(--fixed-nmi 0.5) ;;
+    fusion) extra=(); bins=${NMI_BINS:-} ;;
+    lidar) extra=(--modalities lidar); bins= ;;
+    camera) extra=(--modalities camera); bins= ;;
+    fixednmi) extra=(--fixed-nmi 0.5); bins=${NMI_BINS:-} ;;
     *) echo "unknown run $run" >&2; exit 2 ;;
   esac
   [ "$EPOCHS/$PROPOSAL_EPOCHS" = 8/8 ] || run=${run}_e${EPOCHS}p$PROPOSAL_EPOCHS
@@ -81,7 +82,7 @@ for run in $RUNS; do
   # NMI_EDGES sets the mondrian calibrator's interior bin edges (default
   # 0.25,0.5,0.75); the shipped checkpoint used NMI_EDGES=0.7132,0.7173.
   mcff detector calibrate --data "$DATA/$TRAIN" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
-    ${NMI_EDGES:+--nmi-edges $NMI_EDGES} ${NMI_BINS:+--nmi-bins $NMI_BINS} --no-progress --json "$EVAL/${run}_calibrate.json"
+    ${NMI_EDGES:+--nmi-edges $NMI_EDGES} ${bins:+--nmi-bins $bins} --no-progress --json "$EVAL/${run}_calibrate.json"
   for test in clear mix; do
     for cal in coordinate boxwise mondrian; do
       p=$PRED/${run}_${test}_$cal
