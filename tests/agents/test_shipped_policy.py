@@ -30,9 +30,10 @@ def test_the_default_policy_ships_small_and_loads() -> None:
 
 def test_the_default_policy_drives_the_first_evaluation_episodes() -> None:
     # The first two of docs/agents.md's 50 weather-mix episodes (seed 0), with the
-    # shipped detector: the agent finished both without a crash at returns 16.4 and
-    # 15.0, where always-SLOWER averages 2.35 and the cautious rule 5.95. An
-    # untrained or wrongly loaded network does not drive 40 steps at that speed.
+    # shipped detector: the agent finished both without a crash at returns 17.0 and
+    # 13.4 (19.9 and 18.6 m/s), where always-SLOWER averages 2.35 and the cautious
+    # rule 5.95. An untrained or wrongly loaded network does not drive 40 steps at
+    # that speed.
     policy = load_policy("default").policy
     env = gym.make(ENV_ID, perception="mcff", weather="mix")
     try:
