@@ -38,7 +38,8 @@ gen() {  # folder frames seed weather [splits]
     ${5:+--splits $5} --lidar-caster pybullet --road-renderer tinyrenderer --no-progress \
     --json "$DATA/$1.json"
 }
-gen "$TRAIN" "$TRAIN_FRAMES" 1 mix
+# 'shipped' alone trains nothing, so it needs no training data.
+[ "$RUNS" = shipped ] || gen "$TRAIN" "$TRAIN_FRAMES" 1 mix
 gen test_clear 300 1001 clear 0,0,1
 gen test_mix 300 1002 mix 0,0,1
 
@@ -80,7 +81,7 @@ for run in $RUNS; do
     --epochs "$EPOCHS" --proposal-epochs "$PROPOSAL_EPOCHS" --seed "$SEED" "${extra[@]}" --resume \
     --no-progress --json "$OUT/mcff_${run}_train.json"
   # NMI_EDGES sets the mondrian calibrator's interior bin edges (default
-  # 0.25,0.5,0.75); the shipped checkpoint used NMI_EDGES=0.7132,0.7173.
+  # 0.25,0.5,0.75); the 8-epoch default of 710f2c1 used NMI_EDGES=0.7132,0.7173.
   mcff detector calibrate --data "$DATA/$TRAIN" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
     ${NMI_EDGES:+--nmi-edges $NMI_EDGES} ${bins:+--nmi-bins $bins} --no-progress --json "$EVAL/${run}_calibrate.json"
   for test in clear mix; do
