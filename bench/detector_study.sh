@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The detector study of docs/detector.md: data, the four trainings (fusion,
 # lidar, camera, fixed NMI), calibration, prediction and evaluation on the
-# clear and mix test sets, and Fig. 2. Every figure in the tables is read from
+# clear and mix test sets (the mix also by weather), and Fig. 2. Every figure in the tables is read from
 # the JSON this writes under $ROOT/eval. One core per training: ~2 h in all.
 #   [SEED=S] bench/detector_study.sh [ROOT=/work] [RUN ...]   (RUN: shipped fusion lidar camera fixednmi)
 # 'shipped' evaluates the packaged default checkpoint without training it.
@@ -43,6 +43,16 @@ gen() {  # folder frames seed weather [splits]
 gen test_clear 300 1001 clear 0,0,1
 gen test_mix 300 1002 mix 0,0,1
 
+# The mix test set by the weather each frame drew (bench/detector_tables.py --weather).
+PRESETS=$(python -c "from mcff_gym.degradation import WEATHER_PRESETS; print(*WEATHER_PRESETS)")
+mkdir -p "$EVAL/weather"
+by_weather() {  # run name, folder of its coordinate predictions on test_mix
+  for w in $PRESETS; do
+    mcff detector eval --data "$DATA/test_mix" --pred "$2" --weather "$w" \
+      --json "$EVAL/weather/${1}_mix_$w.json" > /dev/null
+  done
+}
+
 for run in $RUNS; do
   if [ "$run" = shipped ]; then
     # The packaged checkpoint as it is: no training, its stored calibrators and history.
@@ -54,6 +64,7 @@ for run in $RUNS; do
         mcff detector eval --data "$DATA/test_$test" --pred "$p" --json "$EVAL/shipped_${test}_$cal.json" > /dev/null
       done
     done
+    by_weather shipped "$PRED/shipped_mix_coordinate"
     mcff detector plot --log default --out "$EVAL/shipped_fig2.png" --json "$EVAL/shipped_fig2.json"
     continue
   fi
@@ -92,5 +103,6 @@ for run in $RUNS; do
       mcff detector eval --data "$DATA/test_$test" --pred "$p" --json "$EVAL/${run}_${test}_$cal.json" > /dev/null
     done
   done
+  by_weather "$run" "$PRED/${run}_mix_coordinate"
   mcff detector plot --log "$OUT/mcff_${run}_log.csv" --out "$EVAL/${run}_fig2.png" --json "$EVAL/${run}_fig2.json"
 done
