@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The detector study of docs/detector.md: data, the four trainings (fusion,
 # lidar, camera, fixed NMI), calibration, prediction and evaluation on the
-# clear and mix test sets (the mix also by weather), and Fig. 2. Every figure in the tables is read from
+# clear, mix and LiDAR-dropout test sets (the mix also by weather), and Fig. 2. Every figure in the tables is read from
 # the JSON this writes under $ROOT/eval. One core per training: ~2 h in all.
 #   [SEED=S] bench/detector_study.sh [ROOT=/work] [RUN ...]   (RUN: shipped fusion lidar camera fixednmi)
 # 'shipped' evaluates the packaged default checkpoint without training it.
@@ -42,6 +42,10 @@ gen() {  # folder frames seed weather [splits]
 [ "$RUNS" = shipped ] || gen "$TRAIN" "$TRAIN_FRAMES" 1 mix
 gen test_clear 300 1001 clear 0,0,1
 gen test_mix 300 1002 mix 0,0,1
+# The mix holds about 30 LiDAR-dropout frames, too few to tell checkpoints apart
+# in the weather where the agents crash: a test set of that weather alone.
+gen test_lidar_dropout 300 1003 lidar_dropout 0,0,1
+TESTS="clear mix lidar_dropout"
 
 # The mix test set by the weather each frame drew (bench/detector_tables.py --weather).
 PRESETS=$(python -c "from mcff_gym.degradation import WEATHER_PRESETS; print(*WEATHER_PRESETS)")
@@ -56,7 +60,7 @@ by_weather() {  # run name, folder of its coordinate predictions on test_mix
 for run in $RUNS; do
   if [ "$run" = shipped ]; then
     # The packaged checkpoint as it is: no training, its stored calibrators and history.
-    for test in clear mix; do
+    for test in $TESTS; do
       for cal in coordinate boxwise mondrian; do
         p=$PRED/shipped_${test}_$cal
         mcff detector predict --data "$DATA/test_$test" --checkpoint default \
@@ -95,7 +99,7 @@ for run in $RUNS; do
   # 0.25,0.5,0.75); the 8-epoch default of 710f2c1 used NMI_EDGES=0.7132,0.7173.
   mcff detector calibrate --data "$DATA/$TRAIN" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
     ${NMI_EDGES:+--nmi-edges $NMI_EDGES} ${bins:+--nmi-bins $bins} --no-progress --json "$EVAL/${run}_calibrate.json"
-  for test in clear mix; do
+  for test in $TESTS; do
     for cal in coordinate boxwise mondrian; do
       p=$PRED/${run}_${test}_$cal
       mcff detector predict --data "$DATA/test_$test" --checkpoint "$OUT/mcff_${run}_cal.pt" \

@@ -3,7 +3,8 @@
     python bench/detector_tables.py --eval /work/eval [--runs fusion,lidar,camera,fixednmi]
         [--seeds 0,1,2] [--weather]
 
-Reads ``EVAL/<run>_<test>_<calibration>.json`` (``mcff detector eval``) and
+Reads ``EVAL/<run>_<test>_<calibration>.json`` (``mcff detector eval``; tests
+``clear``, ``mix`` and ``lidar_dropout``) and
 ``EVAL/<run>_fig2.json`` (``mcff detector plot``); a missing file is a row of
 dashes, never a number from elsewhere. With ``--seeds``, a last table puts
 the training seeds of each run side by side (``SEED=S bench/detector_study.sh``
@@ -23,6 +24,8 @@ from typing import Any
 from mcff_gym.degradation import WEATHER_PRESETS
 
 DIFFICULTIES = ("easy", "moderate", "hard")
+# The test sets of bench/detector_study.sh (data/test_<name>).
+TESTS = ("clear", "mix", "lidar_dropout")
 RUN_NAMES = {
     "shipped": "fusion, NMI-weighted: the shipped checkpoint",
     "fusion": "fusion, NMI-weighted: retrained here",
@@ -172,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [int(x) for x in args.seeds.split(",") if x]
     except ValueError:
         parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-    for test in ("clear", "mix"):
+    for test in TESTS:
         print(f"### Test set `test_{test}`: accuracy (coordinate calibration)\n")
         print(accuracy_table(args.eval, runs, test) + "\n")
         print(f"### Test set `test_{test}`: bounds\n")
@@ -181,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     print(fig2_table(args.eval, runs))
     if seeds:
         trained = [r for r in runs if r != "shipped"]
-        for test in ("clear", "mix"):
+        for test in TESTS:
             print(f"\n### Test set `test_{test}`: training seeds {args.seeds}\n")
             print(seeds_table(args.eval, trained, seeds, test))
     if args.weather:

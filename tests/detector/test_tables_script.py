@@ -87,3 +87,20 @@ def test_main_prints_the_weather_table_only_when_asked(
     assert "| 50.00 / 71.50 / 50.00 |" in plain and "by weather" not in plain
     assert tables.main(["--eval", str(tmp_path), "--runs", "fusion", "--weather"]) == 0
     assert "| clear (83) | 79.25 | 1.600 |" in capsys.readouterr().out
+
+
+def test_main_tables_the_lidar_dropout_test_set_from_its_own_files(
+    tables: ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    write(tmp_path / "fusion_mix_coordinate.json", figures(55.5, 1.1, 300))
+    write(tmp_path / "fusion_mix_boxwise.json", figures(55.5, 1.1, 300))
+    write(tmp_path / "fusion_lidar_dropout_coordinate.json", figures(27.25, 1.3, 300))
+    assert tables.main(["--eval", str(tmp_path), "--runs", "fusion"]) == 0
+    out = capsys.readouterr().out
+    section = out.split("### Test set `test_lidar_dropout`: accuracy")[1].split("###")[0]
+    assert "| 50.00 / 27.25 / 50.00 |" in section and "55.50" not in section
+    # The mix has a boxwise file and lidar_dropout none: that row is dashes there.
+    bounds = out.split("### Test set `test_lidar_dropout`: bounds")[1].split("###")[0]
+    assert (
+        "| fusion, NMI-weighted: retrained here | boxwise | - | - | - | - / - / - | - |" in bounds
+    )
