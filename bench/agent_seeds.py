@@ -1,7 +1,8 @@
 """The training-seed table of docs/agents.md from the JSON that bench/agent_study.sh writes.
 
     python bench/agent_seeds.py --eval /work/agent_eval --seeds 0,1,2 \\
-        --pattern 'ppo_{perception}_mix_g99_s{seed}_25000' [--pattern ...] [--a mcff] [--b blind]
+        --pattern 'ppo_{perception}_mix_g99_s{seed}_25000' [--pattern ...] [--a mcff] [--b blind] \\
+        [--by-weather]
 
 Reads ``EVAL/<pattern>.json`` (``mcff agent eval``) for perceptions A and B
 and every seed (``--a LABEL=TEXT`` puts TEXT in place of ``{perception}`` and
@@ -15,7 +16,10 @@ crashes on the shared episode seeds (McNemar). Over seeds: the
 mean with a Student-t interval over training seeds, A's collision rate
 relative to B's (the issue's "30 % lower"), its speed relative to B's, the
 paired t-test over seeds of the collision-rate difference, and McNemar on
-all episodes pooled.
+all episodes pooled. ``--by-weather`` adds the seeds' episodes pooled by the
+weather each one drew (weather-mix reports): crashes, mean speed and the
+paired crashes per weather, which shows whether an agent slows down where its
+perception degrades.
 """
 
 from __future__ import annotations
@@ -78,6 +82,43 @@ def fmt(value: float, spec: str) -> str:
     return format(value, spec) if math.isfinite(value) else "-"
 
 
+def weather_table(pairs: list[tuple[dict[str, Any], dict[str, Any]]], a: str, b: str) -> str:
+    """Episodes of paired (A, B) reports pooled by the weather each drew, as markdown.
+
+    Per weather: each side's ``crashed / episodes`` and mean speed over those
+    episodes (m/s), and the paired crashes (only A / only B, exact McNemar).
+    ValueError if an episode lacks its weather, or two paired reports' episodes
+    differ in seed or weather.
+    """
+    by_weather: dict[str, list[tuple[dict[str, Any], dict[str, Any]]]] = {}
+    for ra, rb in pairs:
+        eps_a, eps_b = only_preset(ra)["episodes"], only_preset(rb)["episodes"]
+        if [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
+            raise ValueError("the two reports were not evaluated on the same episode seeds")
+        for ea, eb in zip(eps_a, eps_b, strict=True):
+            if ea.get("weather") is None or ea.get("weather") != eb.get("weather"):
+                raise ValueError(
+                    f"episode seed {ea['seed']}: weather {ea.get('weather')!r} against "
+                    f"{eb.get('weather')!r}; --by-weather needs the weather each episode drew"
+                )
+            by_weather.setdefault(ea["weather"], []).append((ea, eb))
+    header = ["weather", f"{a} crashed", f"{a} speed (m/s)", f"{b} crashed", f"{b} speed (m/s)"]
+    header += [f"only {a} / only {b} crashed", "McNemar p"]
+    rows = []
+    for weather in sorted(by_weather):
+        episodes = by_weather[weather]
+        n = len(episodes)
+        row = [f"{weather}"]
+        for side in (0, 1):
+            crashed = sum(bool(pair[side]["crashed"]) for pair in episodes)
+            speed = statistics.mean(pair[side]["mean_speed_mps"] for pair in episodes)
+            row += [f"{crashed} / {n}", f"{speed:.1f}"]
+        only_a = sum(bool(x["crashed"]) and not y["crashed"] for x, y in episodes)
+        only_b = sum(bool(y["crashed"]) and not x["crashed"] for x, y in episodes)
+        rows.append(row + [f"{only_a} / {only_b}", f"{mcnemar_exact_p(only_a, only_b):.3g}"])
+    return table(header, rows)
+
+
 def seeds_report(
     eval_dir: Path,
     patterns: list[str],
@@ -85,11 +126,13 @@ def seeds_report(
     a: str,
     b: str,
     stems: dict[str, str] | None = None,
+    by_weather: bool = False,
 ) -> str:
     """The per-seed table and the over-seeds table, as markdown.
 
     ``stems`` maps a side's label to the text put in place of ``{perception}``
-    (default: the label itself).
+    (default: the label itself); ``by_weather`` appends ``weather_table`` over
+    the seeds that have both reports.
     """
     stems = stems or {}
     reports = {
@@ -109,6 +152,7 @@ def seeds_report(
     header += [f"{side} {m}" for side in (a, b) for m in ("collisions", "speed (m/s)", "return")]
     header += [f"only {a} / only {b} crashed", "McNemar p"]
     rows, paired = [], []
+    both: list[tuple[dict[str, Any], dict[str, Any]]] = []
     values: dict[tuple[str, str], list[float]] = {}
     pooled = [0, 0]
     for seed in seeds:
@@ -119,6 +163,7 @@ def seeds_report(
                 row.append(fmt(metric(report, m) if report else math.nan, spec))
         ra, rb = reports[(a, seed)], reports[(b, seed)]
         if ra and rb:
+            both.append((ra, rb))
             only_a, only_b = discordant(ra, rb)
             pooled[0] += only_a
             pooled[1] += only_b
@@ -171,6 +216,9 @@ def seeds_report(
         f"- pooled over seeds and episodes: only {a} crashed {pooled[0]}, only {b} {pooled[1]}, "
         f"McNemar p = {mcnemar_exact_p(*pooled):.3g}."
     )
+    if by_weather:
+        out += ["", f"By the weather drawn, the {n} seeds' episodes pooled:", ""]
+        out.append(weather_table(both, a, b))
     return "\n".join(out) + "\n"
 
 
@@ -188,6 +236,11 @@ def main() -> None:
         "--a", default="mcff", help="side A: a perception, or LABEL=TEXT for {perception} (mcff)"
     )
     parser.add_argument("--b", default="blind", help="side B, as --a (default blind)")
+    parser.add_argument(
+        "--by-weather",
+        action="store_true",
+        help="also the episodes pooled by the weather each drew (weather-mix reports)",
+    )
     args = parser.parse_args()
     sides = [spec.split("=", 1) if "=" in spec else [spec, spec] for spec in (args.a, args.b)]
     (a, a_stem), (b, b_stem) = sides
@@ -206,7 +259,8 @@ def main() -> None:
         parser.error(f"--eval {str(args.eval)!r} is not a folder")
     try:
         stems = {a: a_stem, b: b_stem}
-        print(seeds_report(args.eval, args.pattern, seeds, a, b, stems), end="")
+        report = seeds_report(args.eval, args.pattern, seeds, a, b, stems, args.by_weather)
+        print(report, end="")
     except ValueError as exc:
         parser.error(str(exc))
 
