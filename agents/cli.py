@@ -10,6 +10,7 @@ failed, 2 bad arguments (argparse's convention).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -113,6 +114,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--json", type=Path, default=None, help="write the report here")
     evaluate.add_argument("--label", default=None, help="the policy's name in reports")
     evaluate.add_argument("--env-arg", type=key_value, action="append", help=env_arg_help)
+    evaluate.add_argument(
+        "--rule-arg",
+        type=key_value,
+        action="append",
+        help="a CautiousRuleConfig field for --policy cautious-rule, e.g. mau_margin=2; "
+        "repeatable (recorded in the report as rule_config)",
+    )
     evaluate.add_argument(
         "--stochastic",
         action="store_true",
@@ -223,14 +231,25 @@ def run_eval(args: argparse.Namespace) -> int:
     import torch
 
     from agents.evaluate import EvalConfig, evaluate, load_policy, write_json
+    from agents.rule_policy import CautiousRulePolicy, rule_config
     from agents.sampled_policy import sampled
 
     # Small policy networks: one thread is fastest, and the env's detector uses its own.
     torch.set_num_threads(1)
     if args.json is not None and args.json.is_dir():
         return usage_error("agent eval", f"argument --json: {str(args.json)!r} is a folder")
+    rule = None
+    if args.rule_arg:
+        if args.policy != "cautious-rule":
+            return usage_error(
+                "agent eval", f"argument --rule-arg: applies to cautious-rule, not {args.policy!r}"
+            )
+        try:
+            rule = rule_config(dict(args.rule_arg))
+        except ValueError as exc:
+            return usage_error("agent eval", f"argument --rule-arg: {exc}")
     try:
-        loaded = load_policy(args.policy, args.algo)
+        loaded = load_policy(args.policy, args.algo, rule)
     except FileNotFoundError as exc:
         print(f"mcff agent eval: {exc}", file=sys.stderr)
         return 1
@@ -269,7 +288,10 @@ def run_eval(args: argparse.Namespace) -> int:
             bar.update(1)
 
     try:
-        report = evaluate(policy, config, label=args.label or loaded.label, progress=progress)
+        label = args.label or loaded.label
+        if args.label is None and args.rule_arg:
+            label += "".join(f" {key}={value}" for key, value in args.rule_arg)
+        report = evaluate(policy, config, label=label, progress=progress)
     finally:
         if bar is not None:
             bar.close()
@@ -281,6 +303,8 @@ def run_eval(args: argparse.Namespace) -> int:
             f"mean speed {m['mean_speed_mps']['value']:.2f} m/s, "
             f"return {m['return']['value']:.2f}, cost rate {m['cost_rate']['value']:.3f}"
         )
+    if isinstance(loaded.policy, CautiousRulePolicy):
+        report["rule_config"] = dataclasses.asdict(loaded.policy.config)
     if args.json is not None:
         write_json(report, args.json)
     return 0
@@ -308,6 +332,7 @@ def run_crashes(args: argparse.Namespace) -> int:
     from agents.compare import load_report
     from agents.crashes import CrashConfig, causes_table, crash_causes
     from agents.evaluate import load_policy, write_json
+    from agents.rule_policy import rule_config
 
     torch.set_num_threads(1)
     if len(args.eval) != len(args.policy):
@@ -328,7 +353,11 @@ def run_crashes(args: argparse.Namespace) -> int:
             report = load_report(path)
             report["env_kwargs"] = {**report.get("env_kwargs", {}), **_env_kwargs(args.env_arg)}
             reports.append(report)
-            policies.append(load_policy(spec, args.algo))
+            # A rule evaluated with --rule-arg is replayed with the configuration it drove with.
+            rule = None
+            if spec == "cautious-rule" and "rule_config" in report:
+                rule = rule_config(report["rule_config"])
+            policies.append(load_policy(spec, args.algo, rule))
         except FileNotFoundError as exc:
             print(f"mcff agent crashes: {exc}", file=sys.stderr)
             return 1

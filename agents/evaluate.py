@@ -39,9 +39,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from statistics import NormalDist
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from agents.rule_policy import CautiousRuleConfig
 
 ENV_ID = "mcff_gym:MCFFDrive-v0"
 """Gymnasium id with the module prefix, so that the env registers in any process."""
@@ -439,8 +442,13 @@ def _find_manifest(path: Path) -> dict[str, Any] | None:
     return None
 
 
-def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
+def load_policy(
+    spec: str, algo: str = "auto", rule: CautiousRuleConfig | None = None
+) -> LoadedPolicy:
     """A policy from a name in ``BUILTIN_POLICIES`` or a path to an SB3 ``.zip``.
+
+    ``rule`` configures ``cautious-rule`` (default: ``CautiousRuleConfig()``) and is
+    refused, with a ValueError, for any other policy.
 
     ``algo`` ("auto", "ppo", "dqn", "sac") picks the SB3 class; "auto" reads the
     ``manifest.json`` that ``mcff agent train`` writes beside the run (in the
@@ -451,8 +459,10 @@ def load_policy(spec: str, algo: str = "auto") -> LoadedPolicy:
     from agents.constant_policy import ConstantPolicy
     from agents.rule_policy import CautiousRulePolicy
 
+    if rule is not None and spec != "cautious-rule":
+        raise ValueError(f"a rule configuration applies to cautious-rule only, not {spec!r}")
     if spec == "cautious-rule":
-        return LoadedPolicy(CautiousRulePolicy(), spec, None, False)
+        return LoadedPolicy(CautiousRulePolicy(rule), spec, None, False)
     if spec in ("idle", "slower"):
         return LoadedPolicy(ConstantPolicy(spec.upper()), spec, None, False)
     if spec == "default":

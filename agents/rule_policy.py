@@ -36,7 +36,8 @@ plain IDM gap keeping on the detected boxes. Discrete meta-actions only.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -123,6 +124,22 @@ class CautiousRuleConfig:
             raise ValueError(
                 f"CautiousRuleConfig.lanes_count must be an integer >= 1, got {self.lanes_count!r}"
             )
+
+
+def rule_config(overrides: Mapping[str, Any]) -> CautiousRuleConfig:
+    """The default ``CautiousRuleConfig`` with ``overrides`` (field name -> value) applied.
+
+    ValueError naming the unknown fields and the known ones, the field
+    ``__post_init__`` refuses, or a value of the wrong type.
+    """
+    known = [f.name for f in fields(CautiousRuleConfig)]
+    unknown = sorted(set(overrides) - set(known))
+    if unknown:
+        raise ValueError(f"unknown CautiousRuleConfig field(s) {unknown}; the fields: {known}")
+    try:
+        return CautiousRuleConfig(**overrides)
+    except TypeError as exc:  # a value of the wrong type, e.g. a string where a number goes
+        raise ValueError(f"CautiousRuleConfig{dict(overrides)}: {exc}") from exc
 
 
 def desired_gap_m(

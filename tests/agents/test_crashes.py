@@ -228,3 +228,31 @@ def test_crashes_cli_checks_its_inputs_then_writes(tmp_path: Path) -> None:
     episodes = report["presets"]["clear"]["episodes"]
     assert len(written["crashes"]) == sum(e["crashed"] for e in episodes)
     assert written["summary"]["crashes"] == len(written["crashes"])
+
+
+def test_a_rule_report_is_replayed_with_its_recorded_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from agents import evaluate as evaluate_module
+    from agents.rule_policy import CautiousRuleConfig
+
+    report = evaluate(
+        ConstantPolicy("FASTER"),
+        EvalConfig(presets=("clear",), episodes=1, seed=1, perception="oracle", env_kwargs=DENSE),
+    )
+    report["rule_config"] = {"mau_margin": 4.0, "min_gap_m": 9.0}
+    eval_json = tmp_path / "rule.json"
+    write_json(report, eval_json)
+    loaded: list[tuple[str, CautiousRuleConfig | None]] = []
+    real = evaluate_module.load_policy
+
+    def recording(spec: str, algo: str = "auto", rule: CautiousRuleConfig | None = None) -> Any:
+        loaded.append((spec, rule))
+        return real(spec, algo, rule)
+
+    monkeypatch.setattr(evaluate_module, "load_policy", recording)
+    args = ["agent", "crashes", "--eval", str(eval_json), str(eval_json), "--no-progress"]
+    assert main([*args, "--policy", "cautious-rule", "idle"]) == 0
+    assert loaded == [("cautious-rule", CautiousRuleConfig(mau_margin=4.0, min_gap_m=9.0))] + [
+        ("idle", None)
+    ]

@@ -10,7 +10,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.constant_policy import ACTION_INDEX, ConstantPolicy
-from agents.rule_policy import CautiousRuleConfig, CautiousRulePolicy, desired_gap_m
+from agents.rule_policy import (
+    CautiousRuleConfig,
+    CautiousRulePolicy,
+    desired_gap_m,
+    rule_config,
+)
 from mcff_gym.observation import (
     DX_SCALE_M,
     DY_SCALE_M,
@@ -168,6 +173,16 @@ def test_config_rejects_bad_values() -> None:
         CautiousRuleConfig(clear_factor=0.5)
     with pytest.raises(ValueError, match="lanes_count"):
         CautiousRuleConfig(lanes_count=0)
+
+
+def test_rule_config_applies_overrides_and_names_unknown_fields() -> None:
+    config = rule_config({"mau_margin": 2, "blind_hold_steps": 3})
+    assert config == CautiousRuleConfig(mau_margin=2.0, blind_hold_steps=3)
+    assert rule_config({}) == CautiousRuleConfig()
+    with pytest.raises(ValueError, match=r"unknown CautiousRuleConfig field\(s\) \['gap'\]"):
+        rule_config({"gap": 1.0})
+    with pytest.raises(ValueError, match="mau_margin"):
+        rule_config({"mau_margin": "wide"})
 
 
 def test_constant_policy() -> None:

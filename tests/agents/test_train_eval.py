@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from agents.evaluate import (
     t_two_sided_p,
     wilson_interval,
 )
+from agents.rule_policy import CautiousRuleConfig, CautiousRulePolicy
 from agents.train import TrainConfig, latest_checkpoint, restore_eval_history, train
 
 # Oracle perception, few cars and tiny sensors: the training loop is the point, not the detector.
@@ -186,6 +188,45 @@ def test_stochastic_eval_refuses_a_rule_policy_before_running(
     argv = ["agent", "eval", "--policy", "cautious-rule", "--stochastic", "--json", str(out)]
     assert main(argv) == 2
     assert "--stochastic" in capsys.readouterr().err and not out.exists()
+
+
+def test_rule_args_configure_the_rule_and_are_recorded(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "rule.json"
+    base = ["agent", "eval", "--weather", "clear", "--episodes", "1", "--seed", "1",
+            "--perception", "oracle", "--no-progress", *ENV_ARGS, "--json", str(out)]  # fmt: skip
+    # Refused before any episode: another policy, an unknown field, a bad value.
+    assert main([*base, "--policy", "slower", "--rule-arg", "mau_margin=2"]) == 2
+    assert "applies to cautious-rule" in capsys.readouterr().err
+    assert main([*base, "--policy", "cautious-rule", "--rule-arg", "mau=2"]) == 2
+    assert "unknown CautiousRuleConfig field(s) ['mau']" in capsys.readouterr().err
+    assert main([*base, "--policy", "cautious-rule", "--rule-arg", "mau_margin=-1"]) == 2
+    assert "mau_margin must be finite and >= 0" in capsys.readouterr().err
+    assert not out.exists()
+    rule = [
+        "--policy",
+        "cautious-rule",
+        "--rule-arg",
+        "mau_margin=2.5",
+        "--rule-arg",
+        "min_gap_m=7",
+    ]
+    assert main([*base, *rule]) == 0
+    report = json.loads(out.read_text())
+    expected = dataclasses.asdict(CautiousRuleConfig(mau_margin=2.5, min_gap_m=7.0))
+    assert report["rule_config"] == expected
+    assert report["policy"] == "cautious-rule mau_margin=2.5 min_gap_m=7"
+    assert main([*base, "--policy", "cautious-rule"]) == 0
+    assert json.loads(out.read_text())["rule_config"] == dataclasses.asdict(CautiousRuleConfig())
+
+
+def test_load_policy_passes_the_rule_config_to_the_rule_only() -> None:
+    config = CautiousRuleConfig(mau_margin=3.0)
+    policy = load_policy("cautious-rule", rule=config).policy
+    assert isinstance(policy, CautiousRulePolicy) and policy.config is config
+    with pytest.raises(ValueError, match="cautious-rule only"):
+        load_policy("slower", rule=config)
 
 
 def test_evaluate_rule_and_constant_policies_and_compare(tmp_path: Path) -> None:
