@@ -192,13 +192,13 @@ def main() -> None:
     edges = [float(e) for e in args.bands.split(",")]
     args.out.mkdir(parents=True, exist_ok=True)
     result = fit_tradeoff(runs, args.a, args.b, rng=np.random.default_rng(0))
-    constrained = fit_tradeoff(
-        [r for r in runs if r.limit != "none"], args.a, args.b, rng=np.random.default_rng(0)
-    )
     speeds = [14.0, 16.0, 18.0, 20.0]
     lines = [f"# Crashes against speed: {len(runs)} runs from {args.runs}", ""]
     lines += ["## All runs", "", *fit_lines(result, speeds), ""]
-    lines += ["## Constrained runs only", "", *fit_lines(constrained, speeds), ""]
+    constrained_runs = [r for r in runs if r.limit != "none"]
+    if {r.perception for r in constrained_runs} >= {args.a, args.b}:
+        constrained = fit_tradeoff(constrained_runs, args.a, args.b, rng=np.random.default_rng(0))
+        lines += ["## Constrained runs only", "", *fit_lines(constrained, speeds), ""]
     lines += ["## Runs by their mean speed", "", *band_lines(runs, edges, args.a, args.b), ""]
     (args.out / "tradeoff.md").write_text("\n".join(lines))
     plot(runs, result, args.out / "tradeoff.png")

@@ -259,6 +259,25 @@ def test_bench_script_adds_runs_from_reports_and_reports_the_fit(tmp_path: Path)
     assert (out / "tradeoff.png").stat().st_size > 10_000
 
 
+def test_bench_report_of_unconstrained_runs_only_has_no_constrained_fit(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[2] / "bench" / "agent_tradeoff.py"
+    table = tmp_path / "runs.csv"
+    write_runs(
+        [run("mcff", s, 1 + s, 18.0 + s, limit="none") for s in (0, 1)]
+        + [run("blind", s, 3, 19.0 + s, limit="none") for s in (0, 1)],
+        table,
+    )
+    out = tmp_path / "out"
+    report_cmd = [sys.executable, str(script), "report", "--runs", str(table), "--out", str(out)]
+    subprocess.run(report_cmd, check=True, capture_output=True)
+    text = (out / "tradeoff.md").read_text()
+    assert "## All runs" in text and "sign-flip test over 2 pairs" in text
+    assert "Constrained runs only" not in text
+
+
 def test_dispersion_is_the_pearson_statistic_per_residual_degree_of_freedom() -> None:
     # Two seeds of each perception at one speed, one careful and one reckless:
     # far more spread than binomial noise around one rate.
