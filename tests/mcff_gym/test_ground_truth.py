@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from detector.frames import Calibration
@@ -94,6 +94,17 @@ def ray_box_mask(
     t_hi = np.where(d_box == 0, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
     enter = np.maximum(t_lo.max(axis=-1), near)  # t is the depth z along the ray
     return enter <= t_hi.min(axis=-1)
+
+
+def edge_distance_px(points: np.ndarray, polygons: np.ndarray) -> np.ndarray:
+    """(N,) distance of (N, 2) pixel points to the nearest edge of (F, K, 2) polygons."""
+    a = polygons.reshape(-1, 2)
+    b = np.roll(polygons, -1, axis=1).reshape(-1, 2)
+    ab = b - a  # (E, 2); repeated vertices give zero-length edges, i.e. points
+    ap = points[:, None, :] - a[None]  # (N, E, 2)
+    length2 = np.sum(ab**2, axis=-1)
+    t = np.clip(np.sum(ap * ab, axis=-1) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    return np.min(np.linalg.norm(ap - t[..., None] * ab, axis=-1), axis=1)
 
 
 # --- pure pieces ---------------------------------------------------------------------
@@ -241,6 +252,8 @@ def test_scanline_raster_equals_the_half_plane_test(seed, faces, snap):
 
 
 @settings(max_examples=25, deadline=None)
+# A box whose front face's left edge runs exactly along pixel column 152's centres.
+@example(x=0.27, y=0.0, z=0.0, yaw=0.0, half=(0.2, 1.0, 0.2))
 @given(
     x=st.floats(-6.0, 6.0),
     y=st.floats(-0.5, 2.5),
@@ -267,8 +280,18 @@ def test_box_silhouette_matches_ray_casting(x, y, z, yaw, half):
     ours = np.zeros((H, W), dtype=bool)
     if len(rows) and len(cols):
         ours[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1] = sil
-    # Centres within rounding of an edge may go either way.
-    assert np.sum(ours != reference) <= 2
+    # A centre on an edge, to rounding, may go either way (a whole column of them when an
+    # edge runs along one); every other centre must agree.
+    r, c = np.nonzero(ours != reference)
+    if len(r):
+        centres = np.column_stack([c, r]).astype(np.float64)
+        assert edge_distance_px(centres, projection.polygons).max() < 1e-6
+
+
+def test_edge_distance_is_the_distance_to_the_nearest_segment():
+    square = np.array([[[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]]])
+    points = np.array([[2.0, 1.0], [5.0, 5.0], [2.0, 0.0], [-3.0, 2.0]])
+    np.testing.assert_allclose(edge_distance_px(points, square), [1.0, np.sqrt(2.0), 0.0, 3.0])
 
 
 # --- the frame's labels --------------------------------------------------------------
