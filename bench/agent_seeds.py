@@ -90,7 +90,7 @@ def weather_table(pairs: list[tuple[dict[str, Any], dict[str, Any]]], a: str, b:
     ValueError if an episode lacks its weather, or two paired reports' episodes
     differ in seed or weather.
     """
-    by_weather: dict[str, list[tuple[dict[str, Any], dict[str, Any]]]] = {}
+    by_weather: dict[str, tuple[list[dict[str, Any]], list[dict[str, Any]]]] = {}
     for ra, rb in pairs:
         eps_a, eps_b = only_preset(ra)["episodes"], only_preset(rb)["episodes"]
         if [e["seed"] for e in eps_a] != [e["seed"] for e in eps_b]:
@@ -101,20 +101,21 @@ def weather_table(pairs: list[tuple[dict[str, Any], dict[str, Any]]], a: str, b:
                     f"episode seed {ea['seed']}: weather {ea.get('weather')!r} against "
                     f"{eb.get('weather')!r}; --by-weather needs the weather each episode drew"
                 )
-            by_weather.setdefault(ea["weather"], []).append((ea, eb))
+            side_a, side_b = by_weather.setdefault(ea["weather"], ([], []))
+            side_a.append(ea)
+            side_b.append(eb)
     header = ["weather", f"{a} crashed", f"{a} speed (m/s)", f"{b} crashed", f"{b} speed (m/s)"]
     header += [f"only {a} / only {b} crashed", "McNemar p"]
     rows = []
     for weather in sorted(by_weather):
-        episodes = by_weather[weather]
-        n = len(episodes)
-        row = [f"{weather}"]
-        for side in (0, 1):
-            crashed = sum(bool(pair[side]["crashed"]) for pair in episodes)
-            speed = statistics.mean(pair[side]["mean_speed_mps"] for pair in episodes)
-            row += [f"{crashed} / {n}", f"{speed:.1f}"]
-        only_a = sum(bool(x["crashed"]) and not y["crashed"] for x, y in episodes)
-        only_b = sum(bool(y["crashed"]) and not x["crashed"] for x, y in episodes)
+        row = [weather]
+        for episodes in by_weather[weather]:
+            crashed = sum(bool(e["crashed"]) for e in episodes)
+            speed = statistics.mean(e["mean_speed_mps"] for e in episodes)
+            row += [f"{crashed} / {len(episodes)}", f"{speed:.1f}"]
+        counts = paired_crashes(*by_weather[weather])
+        assert counts is not None  # same seeds, checked above
+        _, only_a, only_b = counts
         rows.append(row + [f"{only_a} / {only_b}", f"{mcnemar_exact_p(only_a, only_b):.3g}"])
     return table(header, rows)
 
