@@ -240,15 +240,12 @@ def run_eval(args: argparse.Namespace) -> int:
         return usage_error("agent eval", f"argument --json: {str(args.json)!r} is a folder")
     rule = None
     if args.rule_arg:
-        if args.policy != "cautious-rule":
-            return usage_error(
-                "agent eval", f"argument --rule-arg: applies to cautious-rule, not {args.policy!r}"
-            )
         try:
             rule = rule_config(dict(args.rule_arg))
         except ValueError as exc:
             return usage_error("agent eval", f"argument --rule-arg: {exc}")
     try:
+        # load_policy refuses a rule configuration for any policy but the rule.
         loaded = load_policy(args.policy, args.algo, rule)
     except FileNotFoundError as exc:
         print(f"mcff agent eval: {exc}", file=sys.stderr)
