@@ -56,19 +56,23 @@ by_weather() {  # run name, folder of its coordinate predictions on test_mix
       --json "$EVAL/weather/${1}_mix_$w.json" > /dev/null
   done
 }
+# Predict and evaluate one calibrated checkpoint on every test set and calibration.
+evaluate_run() {  # run name, checkpoint (a path or default)
+  for test in $TESTS; do
+    for cal in coordinate boxwise mondrian; do
+      p=$PRED/${1}_${test}_$cal
+      mcff detector predict --data "$DATA/test_$test" --checkpoint "$2" \
+        --calibration $cal --out "$p" --overwrite --no-progress
+      mcff detector eval --data "$DATA/test_$test" --pred "$p" --json "$EVAL/${1}_${test}_$cal.json" > /dev/null
+    done
+  done
+  by_weather "$1" "$PRED/${1}_mix_coordinate"
+}
 
 for run in $RUNS; do
   if [ "$run" = shipped ]; then
     # The packaged checkpoint as it is: no training, its stored calibrators and history.
-    for test in $TESTS; do
-      for cal in coordinate boxwise mondrian; do
-        p=$PRED/shipped_${test}_$cal
-        mcff detector predict --data "$DATA/test_$test" --checkpoint default \
-          --calibration $cal --out "$p" --overwrite --no-progress
-        mcff detector eval --data "$DATA/test_$test" --pred "$p" --json "$EVAL/shipped_${test}_$cal.json" > /dev/null
-      done
-    done
-    by_weather shipped "$PRED/shipped_mix_coordinate"
+    evaluate_run shipped default
     mcff detector plot --log default --out "$EVAL/shipped_fig2.png" --json "$EVAL/shipped_fig2.json"
     continue
   fi
@@ -99,14 +103,6 @@ for run in $RUNS; do
   # 0.25,0.5,0.75); the 8-epoch default of 710f2c1 used NMI_EDGES=0.7132,0.7173.
   mcff detector calibrate --data "$DATA/$TRAIN" --checkpoint "$ckpt" --out "$OUT/mcff_${run}_cal.pt" \
     ${NMI_EDGES:+--nmi-edges $NMI_EDGES} ${bins:+--nmi-bins $bins} --no-progress --json "$EVAL/${run}_calibrate.json"
-  for test in $TESTS; do
-    for cal in coordinate boxwise mondrian; do
-      p=$PRED/${run}_${test}_$cal
-      mcff detector predict --data "$DATA/test_$test" --checkpoint "$OUT/mcff_${run}_cal.pt" \
-        --calibration $cal --out "$p" --overwrite --no-progress
-      mcff detector eval --data "$DATA/test_$test" --pred "$p" --json "$EVAL/${run}_${test}_$cal.json" > /dev/null
-    done
-  done
-  by_weather "$run" "$PRED/${run}_mix_coordinate"
+  evaluate_run "$run" "$OUT/mcff_${run}_cal.pt"
   mcff detector plot --log "$OUT/mcff_${run}_log.csv" --out "$EVAL/${run}_fig2.png" --json "$EVAL/${run}_fig2.json"
 done
