@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+from numpy.typing import ArrayLike
 
 LANE_WIDTH_M = 4.0
 """Lane width of highway-env's straight road (``StraightLane.DEFAULT_WIDTH``; a test
@@ -200,11 +201,11 @@ class TrafficState:
     @classmethod
     def placed(
         cls,
-        poses: np.ndarray,
-        sizes: np.ndarray,
-        ids: np.ndarray | None = None,
-        colors: np.ndarray | None = None,
-        speeds_mps: np.ndarray | None = None,
+        poses: ArrayLike,
+        sizes: ArrayLike,
+        ids: ArrayLike | None = None,
+        colors: ArrayLike | None = None,
+        speeds_mps: ArrayLike | None = None,
     ) -> TrafficState:
         """A hand-placed, motionless scene (ego first), e.g. to render a chosen layout.
 

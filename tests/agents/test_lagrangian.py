@@ -99,7 +99,7 @@ def test_multiplier_stays_nonnegative_and_moves_with_the_violation(
         ({"limit": 1.0, "warmup_steps": 2.5}, "warmup_steps"),
     ],
 )
-def test_bad_constraint_names_its_field(kwargs: dict[str, float], field: str) -> None:
+def test_bad_constraint_names_its_field(kwargs: dict[str, Any], field: str) -> None:
     with pytest.raises(ValueError, match=field):
         CostConstraint(**kwargs)
 
@@ -130,7 +130,7 @@ def test_penalty_refuses_an_env_without_cost() -> None:
         penalty.step(np.zeros(1, dtype=int))
 
 
-def _write(path: Path, rows: list[tuple[float, ...]]) -> None:
+def _write(path: Path, rows: list[tuple[object, ...]]) -> None:
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(LOG_FIELDS)

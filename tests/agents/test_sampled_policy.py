@@ -63,7 +63,9 @@ def test_discrete_draws_follow_the_policy_distribution_and_the_seed() -> None:
     obs = np.array([0.1, -0.2, 0.05, 0.3], dtype=np.float32)
     obs_tensor, _ = model.policy.obs_to_tensor(obs)
     with torch.no_grad():
-        probs = model.policy.get_distribution(obs_tensor).distribution.probs.numpy().reshape(-1)
+        categorical = model.policy.get_distribution(obs_tensor).distribution
+    assert isinstance(categorical, torch.distributions.Categorical)
+    probs = categorical.probs.numpy().reshape(-1)
     sampler = SampledPolicy(model)
     sampler.reseed(3)
     first = [int(sampler.predict(obs)[0]) for _ in range(4000)]
@@ -103,10 +105,12 @@ def test_continuous_draws_have_the_gaussian_moments_and_stay_in_the_space() -> N
     obs_tensor, _ = model.policy.obs_to_tensor(obs)
     with torch.no_grad():
         dist = model.policy.get_distribution(obs_tensor).distribution
+    assert isinstance(dist, torch.distributions.Normal)
     mean, std = float(dist.mean), float(dist.stddev)
     sampler = SampledPolicy(model)
     sampler.reseed(0)
     draws = np.array([sampler.predict(obs)[0] for _ in range(4000)]).reshape(-1)
+    assert isinstance(model.action_space, gym.spaces.Box)
     low, high = model.action_space.low[0], model.action_space.high[0]
     assert np.all((draws >= low) & (draws <= high))
     # Clipping keeps the median and puts the Gaussian's tail mass on each bound.

@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from stable_baselines3 import PPO
+from stable_baselines3 import DQN, PPO
+from stable_baselines3.common.type_aliases import TrainFreq
 
 from agents import evaluate as evaluate_module
 from agents.cli import main
@@ -329,8 +330,10 @@ def test_dqn_gets_the_short_run_recipe(tmp_path: Path) -> None:
     env = _make_envs(config, config.n_envs, config.seed, "dummy")
     try:
         model = _new_model(config, env)
+        assert isinstance(model, DQN)
         assert model.target_update_interval == 7
         assert model.exploration_fraction == pytest.approx(0.7)
+        assert isinstance(model.train_freq, TrainFreq)  # SB3 converts the int in setup
         assert model.train_freq.frequency == 1
     finally:
         env.close()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 import torch
 
@@ -71,14 +73,15 @@ def test_camera_rejects_a_wrong_crop_size(camera: CameraEncoder) -> None:
 
 
 def test_camera_config_validation() -> None:
-    for kwargs, field in [
+    cases: list[tuple[dict[str, Any], str]] = [
         ({"crop_size_px": 8}, "crop_size_px"),
         ({"width_multiplier": 0.0}, "width_multiplier"),
         ({"blocks": ((6, 24, 1, 3),)}, "blocks"),
         ({"blocks": ()}, "blocks"),
         ({"norm_groups": 0}, "norm_groups"),
         ({"crop_size_px": 16, "blocks": ((1, 8, 1, 2),) * 4}, "total stride"),
-    ]:
+    ]
+    for kwargs, field in cases:
         with pytest.raises(ValueError, match=field):
             CameraEncoderConfig(**kwargs)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 import torch
@@ -150,6 +152,7 @@ def test_u_is_detached_and_weights_smooth_l1() -> None:
     out.total.backward()
     # dL/dQ_h from INTSCORE (width, the 3 misses), CAL (push up on the 3
     # misses) only; a live U would add 0.01 * SmoothL1 / 24 to every element.
+    assert q_hi.grad is not None
     grad = q_hi.grad.view(-1).numpy()
     expected = np.full(24, 1 / 24)
     expected[[2, 3, 4]] = (1 - 20 - 1) / 24
@@ -177,7 +180,7 @@ def test_shapes_and_config_are_validated() -> None:
     with pytest.raises(ValueError, match="non-empty"):
         empty = torch.zeros(0, 8, 3)
         mcff_loss(empty, empty, empty, empty, hand_fusion(), CoverageTracker())
-    for kwargs, field in [
+    cases: list[tuple[dict[str, Any], str]] = [
         ({"p": 0.4}, "p"),
         ({"tau_l": 0.6, "tau_h": 0.5}, "tau_l"),
         ({"cal": "other"}, "cal"),
@@ -185,6 +188,7 @@ def test_shapes_and_config_are_validated() -> None:
         ({"kl_weight": -1.0}, "kl_weight"),
         ({"u_weight": -1.0}, "u_weight"),
         ({"smooth_l1_beta_m": 0.0}, "smooth_l1_beta_m"),
-    ]:
+    ]
+    for kwargs, field in cases:
         with pytest.raises(ValueError, match=field):
             LossConfig(**kwargs)

@@ -68,9 +68,9 @@ def make_frame(
     xyz = np.concatenate(parts)
     points = np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32)
     labels = ObjectLabels(
-        type=types or ["Car"] * n,
+        type=np.array(types or ["Car"] * n),
         truncated=np.zeros(n),
-        occluded=occluded or [0] * n,
+        occluded=np.array(occluded or [0] * n),
         alpha=alpha_from_box(boxes),
         bbox=bbox,
         dimensions=boxes[:, :3],

@@ -58,7 +58,7 @@ def synthetic_frame(frame_id: str, rng: np.random.Generator) -> Frame:
         parts.append(CALIB.rect_to_lidar(cam + [x, y, z]))
     xyz = np.concatenate(parts)
     labels = ObjectLabels(
-        type=["Car"] * n,
+        type=np.array(["Car"] * n),
         truncated=np.zeros(n),
         occluded=np.zeros(n, np.int64),
         alpha=alpha_from_box(boxes),

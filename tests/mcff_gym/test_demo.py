@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -65,6 +66,6 @@ def test_missing_default_checkpoint_exits_1_naming_file_and_command(
     ("field", "value"),
     [("seed", -1), ("steps", 0), ("weather", "snowstorm"), ("perception", "lidar")],
 )
-def test_demo_config_names_the_bad_field(field: str, value: object) -> None:
+def test_demo_config_names_the_bad_field(field: str, value: Any) -> None:
     with pytest.raises(ValueError, match=field):
         DemoConfig(**{field: value})

@@ -6,6 +6,7 @@ import importlib.util
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -15,14 +16,15 @@ import pytest
 import detector.checkpoint
 import mcff_gym
 from detector.checkpoint import CheckpointError
-from mcff_gym.camera import CameraConfig
+from mcff_gym.camera import CameraConfig, CameraImage
 from mcff_gym.degradation import PRESET_NAMES
 from mcff_gym.drive_config import DriveConfig
 from mcff_gym.drive_env import TIMING_STAGES, MCFFDriveEnv
 from mcff_gym.lidar import LidarConfig
 from mcff_gym.observation import UNCERTAINTY_FEATURES
+from mcff_gym.sensors import Capture
 
-SMALL = {
+SMALL: dict[str, Any] = {
     "vehicles_count": 5,
     "camera": CameraConfig(width_px=208, height_px=64),
     "lidar": LidarConfig(beams=16, azimuth_steps=100),
@@ -36,6 +38,17 @@ def load_soak():
     sys.modules["soak"] = module
     spec.loader.exec_module(module)
     return module
+
+
+def _capture(env: MCFFDriveEnv) -> Capture:
+    assert env.last_capture is not None, "reset() captures a frame"
+    return env.last_capture
+
+
+def _camera(env: MCFFDriveEnv) -> CameraImage:
+    camera = _capture(env).camera
+    assert camera is not None
+    return camera
 
 
 def rollout(env: gym.Env, seed: int, actions: list[int]) -> list[dict[str, np.ndarray]]:
@@ -79,7 +92,11 @@ def test_gymnasium_and_sb3_env_checkers_pass_without_warnings() -> None:
 
 def test_same_seed_and_actions_give_bitwise_identical_observations(untrained_checkpoint) -> None:
     actions = [3, 1, 0, 4, 2]
-    for kwargs in ({"perception": "oracle"}, {"detector_checkpoint": str(untrained_checkpoint)}):
+    cases: tuple[dict[str, Any], ...] = (
+        {"perception": "oracle"},
+        {"detector_checkpoint": str(untrained_checkpoint)},
+    )
+    for kwargs in cases:
         env = gym.make("MCFFDrive-v0", **SMALL, weather="mix", **kwargs)
         try:
             first = rollout(env, 7, actions)
@@ -132,7 +149,9 @@ def test_bad_input_raises_clear_errors() -> None:
     for speeds in (25.0, [30.0, 20.0]):
         with pytest.raises(ValueError, match="target_speeds_mps"):
             gym.make("MCFFDriveOracle-v0", target_speeds_mps=speeds)
-    assert DriveConfig(target_speeds_mps=[10, 20, 30]).target_speeds_mps == (10.0, 20.0, 30.0)
+    # A list from JSON or the CLI is taken and stored as a tuple of floats.
+    listed = DriveConfig(target_speeds_mps=[10, 20, 30])  # type: ignore[arg-type]
+    assert listed.target_speeds_mps == (10.0, 20.0, 30.0)
     env = MCFFDriveEnv(perception="oracle", **SMALL)
     try:
         env.reset(seed=0)
@@ -158,7 +177,9 @@ def test_bad_input_raises_clear_errors() -> None:
 def test_every_preset_gives_finite_observations_inside_the_space(
     perception: str, untrained_checkpoint
 ) -> None:
-    kwargs = {} if perception == "oracle" else {"detector_checkpoint": str(untrained_checkpoint)}
+    kwargs: dict[str, Any] = (
+        {} if perception == "oracle" else {"detector_checkpoint": str(untrained_checkpoint)}
+    )
     presets = PRESET_NAMES if perception != "blind" else ("camera_failure",)
     for preset in presets:
         env = MCFFDriveEnv(perception=perception, weather=preset, severity=1.0, **SMALL, **kwargs)
@@ -217,9 +238,9 @@ def test_oracle_labels_from_geometry_unless_pixels_are_asked_for() -> None:
         for seed in (0, 1):
             pixel_free.reset(seed=seed)
             rendered.reset(seed=seed)
-            assert pixel_free.last_capture.camera is None
-            assert pixel_free.last_capture.frame.image.shape == (0, 0, 3)
-            assert rendered.last_capture.camera is not None
+            assert _capture(pixel_free).camera is None
+            assert _capture(pixel_free).frame.image.shape == (0, 0, 3)
+            assert _capture(rendered).camera is not None
             for action in actions:
                 a, _, done_a, trunc_a, info_a = pixel_free.step(action)
                 b, _, done_b, trunc_b, info_b = rendered.step(action)
@@ -232,9 +253,7 @@ def test_oracle_labels_from_geometry_unless_pixels_are_asked_for() -> None:
             # render() draws this step's camera on demand, the same as the rendering env's.
             frame = pixel_free.render()
             assert frame is not None and frame.ndim == 3 and frame.dtype == np.uint8
-            np.testing.assert_array_equal(
-                pixel_free.last_capture.camera.rgb, rendered.last_capture.camera.rgb
-            )
+            np.testing.assert_array_equal(_camera(pixel_free).rgb, _camera(rendered).rgb)
         # The geometric id mask and pybullet's agree to the pixel but for cars
         # straddling the far plane: nearly every observation is identical.
         assert same >= 0.9 * steps, (same, steps)
@@ -279,6 +298,7 @@ def test_subprocess_vector_env_with_the_string_id() -> None:
     )
     try:
         obs = vec.reset()
+        assert isinstance(obs, dict)
         assert obs["objects"].shape == (2, 10, 14)
         obs, rewards, dones, infos = vec.step(np.array([1, 3]))
         assert rewards.shape == (2,) and np.all(np.isfinite(rewards))
@@ -296,6 +316,7 @@ def test_gymnasium_async_vector_env_with_the_string_id() -> None:
     vec = AsyncVectorEnv([make, make])
     try:
         obs, _ = vec.reset(seed=[0, 1])
+        assert isinstance(obs, dict)
         assert obs["objects"].shape == (2, 10, 14)
         obs, rewards, terminated, truncated, infos = vec.step(np.array([1, 3]))
         assert rewards.shape == (2,) and np.all(np.isfinite(rewards))
@@ -318,7 +339,9 @@ def test_dummy_vector_env_workers_own_their_clients() -> None:
         env_kwargs={"vehicles_count": 3, **SMALL},
     )
     try:
-        clients = {env.unwrapped.sensors.scene.client_id for env in vec.envs}
+        assert isinstance(vec, DummyVecEnv)
+        suites = [getattr(env.unwrapped, "sensors", None) for env in vec.envs]
+        clients = {suite.scene.client_id for suite in suites if suite is not None}
         assert len(clients) == 2
         vec.reset()
         _, rewards, _, infos = vec.step(np.array([1, 1]))

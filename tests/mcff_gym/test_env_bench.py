@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -73,7 +74,7 @@ def test_time_env_steps_every_action_and_resets_between_episodes() -> None:
     ("field", "value"),
     [("steps", 0), ("threads", 0), ("perception", "lidar"), ("vehicles_count", -1)],
 )
-def test_bench_config_names_the_bad_field(field: str, value: object) -> None:
+def test_bench_config_names_the_bad_field(field: str, value: Any) -> None:
     with pytest.raises(ValueError, match=field):
         BenchConfig(**{field: value})
 

@@ -51,6 +51,7 @@ FRAME = Frame(
 
 
 def test_oracle_detections_are_the_ground_truth_with_zero_width_bounds() -> None:
+    assert FRAME.labels is not None
     dets = oracle_detections(FRAME.labels)
     np.testing.assert_array_equal(dets.boxes, BOXES)
     np.testing.assert_array_equal(dets.lower, dets.corners)
@@ -76,6 +77,7 @@ class NoisyPerception(Perception):
     """Detections at the ground-truth boxes with fixed +-0.5 m bounds."""
 
     def detect(self, frame: Frame) -> tuple[Detections, dict[str, float]]:
+        assert frame.labels is not None, "the env's frames carry their ground truth"
         dets = oracle_detections(frame.labels)
         return (
             Detections(

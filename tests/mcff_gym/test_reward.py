@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -54,7 +55,7 @@ def test_reward_is_monotone_in_speed(v1: float, v2: float) -> None:
     ("field", "value"),
     [("speed_weight", -1.0), ("collision_weight", 1.0), ("speed_range_mps", (30.0, 20.0))],
 )
-def test_reward_config_rejects_bad_values(field: str, value: object) -> None:
+def test_reward_config_rejects_bad_values(field: str, value: Any) -> None:
     with pytest.raises(ValueError, match=field):
         RewardConfig(**{field: value})
 
