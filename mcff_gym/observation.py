@@ -25,7 +25,8 @@ invalid slots; columns ``OBJ_*``::
 mean NMI, detections / K]`` over all detections (not only the K shown).
 With ``include_raw_sensors``: ``"rgb"`` (H, W, 3) uint8, ``"lidar"``
 (max_points, 4) zero-padded LiDAR-frame points and ``"lidar_count"`` (the rows used).
-Under ``perception="blind"`` the ``UNCERTAINTY_FEATURES`` and ``scene[0:2]`` are 0.
+Under ``perception="blind"`` the ``UNCERTAINTY_FEATURES`` and ``SCENE_UNCERTAINTY`` (``scene[0:2]``)
+are 0 (``without_uncertainty``).
 """
 
 from __future__ import annotations
@@ -61,6 +62,11 @@ if TYPE_CHECKING:
 ) = range(14)
 OBJECT_FEATURES = 14
 UNCERTAINTY_FEATURES: tuple[int, ...] = (OBJ_HALF_X, OBJ_HALF_Y, OBJ_HALF_Z, OBJ_MAU, OBJ_NMI)
+WIDTH_FEATURES: tuple[int, ...] = (OBJ_HALF_X, OBJ_HALF_Y, OBJ_HALF_Z, OBJ_MAU)
+"""The uncertainty features that are widths (metres / ``MAX_HALF_WIDTH_M``)."""
+SCENE_MAU, SCENE_NMI, SCENE_COUNT = range(3)
+SCENE_UNCERTAINTY: tuple[int, ...] = (SCENE_MAU, SCENE_NMI)
+"""The ``"scene"`` entries that ``perception="blind"`` zeroes."""
 EGO_FEATURES = 6
 SCENE_FEATURES = 3
 
@@ -258,10 +264,9 @@ def build_observation(
     else:
         scene = np.zeros(SCENE_FEATURES)
     scene = np.clip(np.nan_to_num(scene), 0.0, 1.0).astype(np.float32)
-    if config.perception == "blind":
-        objects[:, list(UNCERTAINTY_FEATURES)] = 0.0
-        scene[0:2] = 0.0
     obs = {"ego": ego_features(ego), "objects": objects, "mask": mask, "scene": scene}
+    if config.perception == "blind":
+        obs = without_uncertainty(obs)
     if config.include_raw_sensors:
         if rgb is None or points is None:
             raise ValueError("include_raw_sensors needs rgb and points")
@@ -276,3 +281,17 @@ def build_observation(
         obs["lidar"] = cloud
         obs["lidar_count"] = np.array([used], dtype=np.int64)
     return obs
+
+
+def without_uncertainty(observation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The observation as ``perception="blind"`` sees it: a copy with the
+    ``UNCERTAINTY_FEATURES`` and ``SCENE_UNCERTAINTY`` zeroed.
+
+    Unbatched (``objects`` (K, 14), ``scene`` (3,)) or batched (``(B, K, 14)``,
+    ``(B, 3)``); the other entries are shared with ``observation``, not copied.
+    """
+    objects = np.array(observation["objects"], copy=True)
+    scene = np.array(observation["scene"], copy=True)
+    objects[..., list(UNCERTAINTY_FEATURES)] = 0.0
+    scene[..., list(SCENE_UNCERTAINTY)] = 0.0
+    return {**observation, "objects": objects, "scene": scene}

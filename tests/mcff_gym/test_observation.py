@@ -31,6 +31,7 @@ from mcff_gym.observation import (
     build_observation,
     detections_in_ego,
     observation_space,
+    without_uncertainty,
 )
 from mcff_gym.rig import RigConfig, calibration
 
@@ -130,6 +131,23 @@ def test_blind_zeroes_uncertainty_and_empty_frames_are_zeros() -> None:
     empty = detections_in_ego(Detections.empty(), CALIB, RIG)
     obs = build_observation(EGO, empty, np.zeros((0, 2)), DriveConfig())
     assert not obs["objects"].any() and not obs["mask"].any() and not obs["scene"].any()
+
+
+def test_without_uncertainty_is_the_blind_observation_batched_or_not() -> None:
+    boxes = np.array([[1.5, 1.8, 4.0, 0.0, 1.65, 20.0, 0.0], [1.5, 1.7, 4.2, 3.0, 1.65, 35.0, 0.1]])
+    dets = detections_in_ego(
+        detections(boxes, np.full((2, 3), 1.0), np.array([0.7, 0.4])), CALIB, RIG
+    )
+    seen = build_observation(EGO, dets, np.zeros((2, 2)), DriveConfig())
+    blind = build_observation(EGO, dets, np.zeros((2, 2)), DriveConfig(perception="blind"))
+    assert seen["objects"][:, list(UNCERTAINTY_FEATURES)].any() and seen["scene"][:2].all()
+    stripped = without_uncertainty(seen)
+    for key in blind:
+        np.testing.assert_array_equal(stripped[key], blind[key])
+    assert seen["scene"][:2].all()  # a copy: the input keeps its uncertainty
+    batched = without_uncertainty({k: np.stack([v, v]) for k, v in seen.items()})
+    for key in blind:
+        np.testing.assert_array_equal(batched[key], np.stack([blind[key]] * 2))
 
 
 @settings(max_examples=25, deadline=None)

@@ -1,0 +1,136 @@
+"""Does a policy read the bounds? Its action probabilities when the uncertainty it sees changes.
+
+A probe of trained policies, not a training tool. The same observations are
+shown to a policy as observed, with every bound width multiplied by a factor
+(the objects' half-widths and MAU and the scene's mean MAU, clipped into their
+Box: what wider conformal bounds would read), and as ``perception="blind"``
+shows them (``mcff_gym.observation.without_uncertainty``). A policy that
+ignores the uncertainty features gives the same action distribution for each;
+the mean total-variation distance from the observed distribution says how far
+it moves, and ``P(SLOWER)`` in which direction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from agents.constant_policy import ACTION_INDEX
+from mcff_gym.observation import SCENE_MAU, WIDTH_FEATURES, without_uncertainty
+
+ActionProbs = Callable[[dict[str, np.ndarray]], np.ndarray]
+"""Batched observation dict (B, ...) -> (B, A) action probabilities."""
+
+OBSERVED = "observed"
+BLIND_VIEW = "blind view"
+
+
+def widened(observations: dict[str, np.ndarray], factor: float) -> dict[str, np.ndarray]:
+    """A copy of a batched observation with every width feature times ``factor``, clipped to 1.
+
+    ``objects`` (B, K, 14) and ``scene`` (B, 3); invalid slots stay 0, since
+    they hold zeros. The other entries are shared, not copied.
+    """
+    if not (np.isfinite(factor) and factor >= 0.0):
+        raise ValueError(f"factor must be finite and >= 0, got {factor!r}")
+    objects = np.array(observations["objects"], copy=True)
+    scene = np.array(observations["scene"], copy=True)
+    widths = list(WIDTH_FEATURES)
+    objects[..., widths] = np.clip(objects[..., widths] * factor, 0.0, 1.0)
+    scene[..., SCENE_MAU] = np.clip(scene[..., SCENE_MAU] * factor, 0.0, 1.0)
+    return {**observations, "objects": objects, "scene": scene}
+
+
+@dataclass(frozen=True)
+class Sensitivity:
+    """One variant of the observations: mean action probabilities and the shift from observed.
+
+    ``probs`` (A,) mean over observations; ``total_variation`` the mean over
+    observations of ``0.5 * sum |p - p_observed|`` (0 for the observed
+    variant); ``changed`` the fraction whose most probable action differs.
+    """
+
+    variant: str
+    probs: np.ndarray
+    total_variation: float
+    changed: float
+
+    def p(self, action: str) -> float:
+        """Mean probability of an action by highway-env's name (e.g. ``"SLOWER"``)."""
+        return float(self.probs[ACTION_INDEX[action]])
+
+
+def action_sensitivity(
+    action_probs: ActionProbs,
+    observations: dict[str, np.ndarray],
+    factors: Sequence[float] = (2.0, 4.0),
+) -> list[Sensitivity]:
+    """The observed variant, one per width factor (``"widths x2"``), then the blind view.
+
+    ``observations`` batched, (B, ...) per key, B >= 1.
+    """
+    n = len(np.asarray(observations["mask"]))
+    if n == 0 or np.asarray(observations["mask"]).ndim != 2:
+        raise ValueError("observations must be a non-empty batch: 'mask' of shape (B, K), B >= 1")
+    variants = [(OBSERVED, observations)]
+    variants += [(f"widths x{f:g}", widened(observations, f)) for f in factors]
+    variants.append((BLIND_VIEW, without_uncertainty(observations)))
+    base = _checked_probs(action_probs(observations), n)
+    rows = []
+    for name, obs in variants:
+        probs = base if obs is observations else _checked_probs(action_probs(obs), n)
+        rows.append(
+            Sensitivity(
+                variant=name,
+                probs=probs.mean(axis=0),
+                total_variation=float(0.5 * np.abs(probs - base).sum(axis=1).mean()),
+                changed=float(np.mean(probs.argmax(axis=1) != base.argmax(axis=1))),
+            )
+        )
+    return rows
+
+
+def _checked_probs(probs: np.ndarray, n: int) -> np.ndarray:
+    probs = np.asarray(probs, dtype=np.float64)
+    if probs.ndim != 2 or len(probs) != n:
+        raise ValueError(f"action_probs must return ({n}, A) probabilities, got {probs.shape}")
+    if not (np.all(probs >= 0.0) and np.allclose(probs.sum(axis=1), 1.0, atol=1e-5)):
+        raise ValueError("action_probs must return rows of probabilities summing to 1")
+    return probs
+
+
+def sb3_action_probs(model: Any) -> ActionProbs:
+    """``ActionProbs`` of an SB3 model with a categorical policy (PPO, A2C on discrete actions).
+
+    DQN has no action distribution (its greedy action is a point mass) and
+    SAC acts continuously: both are refused with a ValueError.
+    """
+    import torch
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    policy = getattr(model, "policy", None)
+    if not isinstance(policy, ActorCriticPolicy):
+        raise ValueError(
+            f"{type(model).__name__} has no action distribution to probe; "
+            "use a PPO or A2C model on the discrete actions"
+        )
+
+    def probs(observations: dict[str, np.ndarray]) -> np.ndarray:
+        obs_tensor, _ = policy.obs_to_tensor(observations)
+        with torch.no_grad():
+            distribution = policy.get_distribution(obs_tensor).distribution
+        if not isinstance(distribution, torch.distributions.Categorical):
+            raise ValueError(f"the policy's actions are not categorical: {type(distribution)}")
+        return distribution.probs.cpu().numpy()
+
+    return probs
+
+
+def stack_observations(observations: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """A list of unbatched observation dicts -> one batched dict (B, ...) per key."""
+    if not observations:
+        raise ValueError("no observations to stack")
+    return {key: np.stack([o[key] for o in observations]) for key in observations[0]}

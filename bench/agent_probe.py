@@ -1,0 +1,126 @@
+"""Do trained PPO policies read the bounds? The action probabilities of docs/agents.md's probe.
+
+    python bench/agent_probe.py --policies RUN.zip [RUN.zip ...] [--labels A B ...] \\
+        [--driver default] [--weather mix] [--episodes 20] [--seed 5] [--factors 2,4] \\
+        [--json OUT]
+
+One driver policy (``--driver``, any ``mcff agent eval --policy``) drives
+MCFFDrive-v0 with the MCFF perception for ``--episodes`` episodes, and every
+observation it met is kept, so that every probed policy is shown the same
+frames. Each probed policy then answers them as observed, with the bound
+widths times each factor, and blind (``agents.sensitivity``): the mean
+probability of SLOWER and FASTER, the mean total-variation distance from the
+observed answer and the fraction of frames whose most probable action
+changes, over all frames and per weather. Prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.evaluate import ENV_ID, episode_seeds, load_policy, run_episode
+from agents.sensitivity import Sensitivity, action_sensitivity, sb3_action_probs, stack_observations
+
+
+def collect(
+    driver: str, weather: str, episodes: int, seed: int
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The observations (batched) the driver met, and the weather of each (B,)."""
+    import gymnasium as gym
+
+    policy = load_policy(driver).policy
+    env = gym.make(ENV_ID, perception="mcff", weather=weather)
+    observations: list[dict[str, np.ndarray]] = []
+    weathers: list[str] = []
+
+    def keep(observation: dict[str, Any], info: dict[str, Any], _action: Any) -> None:
+        observations.append({k: np.asarray(v) for k, v in observation.items()})
+        weathers.append(str(info["weather"]))
+
+    try:
+        for episode_seed in episode_seeds(seed, episodes):
+            run_episode(env, policy, episode_seed, observer=keep)
+    finally:
+        env.close()
+    return stack_observations(observations), np.array(weathers)
+
+
+def subset(observations: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: v[keep] for k, v in observations.items()}
+
+
+def row(label: str, frames: str, n: int, rows: list[Sensitivity]) -> str:
+    cells = [label, frames, str(n)]
+    cells += [f"{r.p('SLOWER'):.3f}" for r in rows]
+    cells += [f"{r.p('FASTER'):.3f}" for r in rows]
+    cells += [f"{r.total_variation:.3f} / {r.changed:.2f}" for r in rows[1:]]
+    return "| " + " | ".join(cells) + " |"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--policies", nargs="+", required=True, type=Path)
+    parser.add_argument("--labels", nargs="+")
+    parser.add_argument("--driver", default="default")
+    parser.add_argument("--weather", default="mix")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=5)
+    parser.add_argument("--factors", default="2,4")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    labels = args.labels or [p.parent.name for p in args.policies]
+    if len(labels) != len(args.policies):
+        parser.error(f"{len(args.policies)} policies but {len(labels)} labels")
+    factors = [float(f) for f in args.factors.split(",")]
+    for path in args.policies:
+        if not path.is_file():
+            parser.error(f"policy {path} is not a file")
+    if args.json is not None and args.json.exists():
+        parser.error(f"{args.json} exists; not overwriting it")
+
+    from stable_baselines3 import PPO
+
+    models = [PPO.load(str(path), device="cpu") for path in args.policies]
+    probes = [sb3_action_probs(m) for m in models]  # refuses a non-PPO zip before any episode
+    observations, weathers = collect(args.driver, args.weather, args.episodes, args.seed)
+    variants = ["observed", *(f"widths x{f:g}" for f in factors), "blind view"]
+    shifted = variants[1:]
+    print(
+        f"{len(weathers)} frames of {args.episodes} episodes (driver {args.driver}, "
+        f"weather {args.weather}, seed {args.seed}); cells: P(SLOWER) and P(FASTER) per "
+        "variant, then total variation from observed / fraction of argmax changed\n"
+    )
+    header = ["policy", "frames", "n"]
+    header += [f"P(SLOWER) {v}" for v in variants] + [f"P(FASTER) {v}" for v in variants]
+    header += [f"TV / changed, {v}" for v in shifted]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    report: dict[str, Any] = {"frames": len(weathers), "variants": variants, "policies": {}}
+    groups = [("all", np.ones(len(weathers), dtype=bool))]
+    groups += [(w, weathers == w) for w in sorted(set(weathers.tolist()))]
+    for label, probe in zip(labels, probes, strict=True):
+        report["policies"][label] = {}
+        for name, keep in groups:
+            rows = action_sensitivity(probe, subset(observations, keep), factors)
+            print(row(label, name, int(keep.sum()), rows))
+            report["policies"][label][name] = [
+                {
+                    "variant": r.variant,
+                    "probs": r.probs.tolist(),
+                    "total_variation": r.total_variation,
+                    "changed": r.changed,
+                }
+                for r in rows
+            ]
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
