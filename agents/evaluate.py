@@ -489,8 +489,12 @@ def load_policy(
 
     try:
         model = ALGORITHMS[algo].load(str(path), device="cpu")
-    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError) as exc:
-        raise ValueError(f"policy file {path} is not a readable SB3 {algo} model: {exc}") from exc
+    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, TypeError) as exc:
+        # TypeError: another algorithm's zip (its policy kwargs do not fit this class).
+        raise ValueError(
+            f"policy file {path} is not a readable SB3 {algo} model "
+            f"(another algorithm's? pass its algo): {exc}"
+        ) from exc
     return LoadedPolicy(
         policy=model,
         label=str(path) if spec != "default" else "default",

@@ -77,16 +77,13 @@ def main() -> None:
     if len(labels) != len(args.policies):
         parser.error(f"{len(args.policies)} policies but {len(labels)} labels")
     factors = [float(f) for f in args.factors.split(",")]
-    for path in args.policies:
-        if not path.is_file():
-            parser.error(f"policy {path} is not a file")
     if args.json is not None and args.json.exists():
         parser.error(f"{args.json} exists; not overwriting it")
 
-    from stable_baselines3 import PPO
-
-    models = [PPO.load(str(path), device="cpu") for path in args.policies]
-    probes = [sb3_action_probs(m) for m in models]  # refuses a non-PPO zip before any episode
+    try:  # a missing, corrupt or non-PPO zip is refused before any episode runs
+        probes = [sb3_action_probs(load_policy(str(path)).policy) for path in args.policies]
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
     observations, weathers = collect(args.driver, args.weather, args.episodes, args.seed)
     variants = ["observed", *(f"widths x{f:g}" for f in factors), "blind view"]
     shifted = variants[1:]

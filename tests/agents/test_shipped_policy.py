@@ -53,6 +53,21 @@ def test_a_corrupt_policy_file_is_named(tmp_path: Path) -> None:
         load_policy(str(bad))
 
 
+def test_another_algorithms_zip_is_named_not_a_type_error(tmp_path: Path) -> None:
+    import gymnasium as gym
+    from stable_baselines3 import DQN
+
+    env = gym.make("mcff_gym:MCFFDriveOracle-v0")
+    try:
+        DQN("MultiInputPolicy", env, seed=0, device="cpu", buffer_size=10).save(tmp_path / "q.zip")
+    finally:
+        env.close()
+    # No manifest beside it, so "auto" reads it as PPO, the fallback.
+    with pytest.raises(ValueError, match=r"q\.zip is not a readable SB3 ppo model"):
+        load_policy(str(tmp_path / "q.zip"))
+    assert load_policy(str(tmp_path / "q.zip"), algo="dqn").policy.__class__ is DQN
+
+
 def test_demo_drives_with_the_named_policy(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -1,0 +1,66 @@
+"""bench/agent_probe.py: one short probe end to end, and what it refuses before any episode."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "agent_probe.py"
+
+
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    import gymnasium as gym
+    from stable_baselines3 import DQN, PPO
+
+    folder = tmp_path_factory.mktemp("policies")
+    env = gym.make("mcff_gym:MCFFDriveOracle-v0")
+    try:
+        PPO("MultiInputPolicy", env, seed=0, device="cpu").save(folder / "ppo.zip")
+        DQN("MultiInputPolicy", env, seed=0, device="cpu", buffer_size=10).save(folder / "dqn.zip")
+    finally:
+        env.close()
+    return folder / "ppo.zip", folder / "dqn.zip"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *args], capture_output=True, text=True, check=False
+    )
+
+
+def test_one_episode_probe_writes_its_table_and_json(
+    policies: tuple[Path, Path], tmp_path: Path
+) -> None:
+    ppo, _ = policies
+    out = tmp_path / "probe.json"
+    args = ["--policies", str(ppo), "--labels", "p", "--driver", "idle", "--weather", "fog"]
+    done = _run(*args, "--episodes", "1", "--factors", "3", "--json", str(out))
+    assert done.returncode == 0, done.stderr
+    report = json.loads(out.read_text())
+    frames = report["frames"]
+    assert frames >= 1 and report["variants"] == ["observed", "widths x3", "blind view"]
+    rows = report["policies"]["p"]
+    assert set(rows) == {"all", "fog"}
+    observed = rows["all"][0]
+    assert observed["total_variation"] == 0.0 and abs(sum(observed["probs"]) - 1) < 1e-6
+    assert f"| p | all | {frames} |" in done.stdout and f"| p | fog | {frames} |" in done.stdout
+    again = _run(*args, "--episodes", "1", "--json", str(out))
+    assert again.returncode == 2 and "not overwriting" in again.stderr
+
+
+def test_a_dqn_or_missing_policy_is_refused_before_any_episode(
+    policies: tuple[Path, Path], tmp_path: Path
+) -> None:
+    _, dqn = policies
+    refused = _run("--policies", str(dqn), "--episodes", "1")
+    # Without a manifest the zip is read as PPO and refused as not one.
+    assert refused.returncode == 2 and "dqn.zip is not a readable SB3 ppo" in refused.stderr
+    missing = _run("--policies", str(tmp_path / "none.zip"))
+    assert missing.returncode == 2 and "none.zip" in missing.stderr
+    mismatched = _run("--policies", str(dqn), "--labels", "a", "b")
+    assert mismatched.returncode == 2 and "1 policies but 2 labels" in mismatched.stderr
