@@ -76,7 +76,14 @@ def main() -> None:
     labels = args.labels or [p.parent.name for p in args.policies]
     if len(labels) != len(args.policies):
         parser.error(f"{len(args.policies)} policies but {len(labels)} labels")
-    factors = [float(f) for f in args.factors.split(",")]
+    try:
+        factors = [float(f) for f in args.factors.split(",")]
+    except ValueError:
+        parser.error(f"--factors must be numbers separated by commas, got {args.factors!r}")
+    if not all(np.isfinite(f) and f >= 0.0 for f in factors):
+        parser.error(f"--factors must be finite and >= 0, got {args.factors!r}")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.json is not None and args.json.exists():
         parser.error(f"{args.json} exists; not overwriting it")
 

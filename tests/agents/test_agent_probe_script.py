@@ -64,3 +64,10 @@ def test_a_dqn_or_missing_policy_is_refused_before_any_episode(
     assert missing.returncode == 2 and "none.zip" in missing.stderr
     mismatched = _run("--policies", str(dqn), "--labels", "a", "b")
     assert mismatched.returncode == 2 and "1 policies but 2 labels" in mismatched.stderr
+    for flag, value, message in [
+        ("--factors", "2,x", "numbers separated by commas"),
+        ("--factors", "-1", "finite and >= 0"),
+        ("--episodes", "0", "--episodes must be >= 1"),
+    ]:
+        bad = _run("--policies", str(dqn), flag, value)
+        assert bad.returncode == 2 and message in bad.stderr, bad.stderr
