@@ -27,6 +27,33 @@ SAMPLING_STREAM = 0x5A3D
 """Second word of the generator's seed, so the draws never reuse the env's own stream."""
 
 
+def actor_critic_policy(model: Any) -> Any:
+    """``model.policy`` if it is an SB3 actor-critic policy (PPO, A2C), else a ValueError.
+
+    Only those have an action distribution: DQN acts greedily on Q-values.
+    """
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    policy = getattr(model, "policy", None)
+    if not isinstance(policy, ActorCriticPolicy):
+        raise ValueError(
+            f"{type(model).__name__} has no action distribution: sampled actions and the "
+            "bounds probe need an SB3 actor-critic policy (PPO, A2C)"
+        )
+    return policy
+
+
+def action_distribution(policy: Any, observation: Any) -> Any:
+    """The torch action distribution of an actor-critic ``policy`` for one observation or a
+    batch, in evaluation mode and without gradients."""
+    import torch
+
+    policy.set_training_mode(False)
+    obs_tensor, _ = policy.obs_to_tensor(observation)
+    with torch.no_grad():
+        return policy.get_distribution(obs_tensor).distribution
+
+
 class SampledPolicy:
     """An SB3 actor-critic model whose ``predict`` samples with a seeded generator.
 
@@ -34,16 +61,8 @@ class SampledPolicy:
     """
 
     def __init__(self, model: Any) -> None:
-        from stable_baselines3.common.policies import ActorCriticPolicy
-
-        policy = getattr(model, "policy", None)
-        if not isinstance(policy, ActorCriticPolicy):
-            raise ValueError(
-                "sampled actions need an SB3 actor-critic policy (PPO, A2C), "
-                f"got {type(model).__name__}"
-            )
         self.model = model
-        self.policy = policy
+        self.policy = actor_critic_policy(model)
         self.rng = np.random.default_rng([0, SAMPLING_STREAM])
 
     def reseed(self, seed: int) -> None:
@@ -66,10 +85,7 @@ class SampledPolicy:
         import torch
         from gymnasium import spaces
 
-        self.policy.set_training_mode(False)
-        obs_tensor, _ = self.policy.obs_to_tensor(observation)
-        with torch.no_grad():
-            distribution = self.policy.get_distribution(obs_tensor).distribution
+        distribution = action_distribution(self.policy, observation)
         if not isinstance(distribution, list) and distribution.batch_shape[:1] != (1,):
             # One generator draw per step would be shared across a batch's rows.
             raise ValueError(

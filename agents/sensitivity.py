@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from agents.constant_policy import ACTION_INDEX
+from agents.sampled_policy import action_distribution, actor_critic_policy
 from mcff_gym.observation import SCENE_MAU, WIDTH_FEATURES, without_uncertainty
 
 ActionProbs = Callable[[dict[str, np.ndarray]], np.ndarray]
@@ -63,6 +64,11 @@ class Sensitivity:
         return float(self.probs[ACTION_INDEX[action]])
 
 
+def variant_names(factors: Sequence[float]) -> list[str]:
+    """The variants ``action_sensitivity`` returns, in order (observed, ``"widths x2"``, blind)."""
+    return [OBSERVED, *(f"widths x{f:g}" for f in factors), BLIND_VIEW]
+
+
 def action_sensitivity(
     action_probs: ActionProbs,
     observations: dict[str, np.ndarray],
@@ -75,12 +81,11 @@ def action_sensitivity(
     n = len(np.asarray(observations["mask"]))
     if n == 0 or np.asarray(observations["mask"]).ndim != 2:
         raise ValueError("observations must be a non-empty batch: 'mask' of shape (B, K), B >= 1")
-    variants = [(OBSERVED, observations)]
-    variants += [(f"widths x{f:g}", widened(observations, f)) for f in factors]
-    variants.append((BLIND_VIEW, without_uncertainty(observations)))
+    shown = [observations, *(widened(observations, f) for f in factors)]
+    shown.append(without_uncertainty(observations))
     base = _checked_probs(action_probs(observations), n)
     rows = []
-    for name, obs in variants:
+    for name, obs in zip(variant_names(factors), shown, strict=True):
         probs = base if obs is observations else _checked_probs(action_probs(obs), n)
         rows.append(
             Sensitivity(
@@ -109,19 +114,11 @@ def sb3_action_probs(model: Any) -> ActionProbs:
     SAC acts continuously: both are refused with a ValueError.
     """
     import torch
-    from stable_baselines3.common.policies import ActorCriticPolicy
 
-    policy = getattr(model, "policy", None)
-    if not isinstance(policy, ActorCriticPolicy):
-        raise ValueError(
-            f"{type(model).__name__} has no action distribution to probe; "
-            "use a PPO or A2C model on the discrete actions"
-        )
+    policy = actor_critic_policy(model)
 
     def probs(observations: dict[str, np.ndarray]) -> np.ndarray:
-        obs_tensor, _ = policy.obs_to_tensor(observations)
-        with torch.no_grad():
-            distribution = policy.get_distribution(obs_tensor).distribution
+        distribution = action_distribution(policy, observations)
         if not isinstance(distribution, torch.distributions.Categorical):
             raise ValueError(f"the policy's actions are not categorical: {type(distribution)}")
         return distribution.probs.cpu().numpy()

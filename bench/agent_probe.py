@@ -24,7 +24,13 @@ from typing import Any
 import numpy as np
 
 from agents.evaluate import ENV_ID, episode_seeds, load_policy, run_episode
-from agents.sensitivity import Sensitivity, action_sensitivity, sb3_action_probs, stack_observations
+from agents.sensitivity import (
+    Sensitivity,
+    action_sensitivity,
+    sb3_action_probs,
+    stack_observations,
+    variant_names,
+)
 
 
 def collect(
@@ -92,7 +98,7 @@ def main() -> None:
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     observations, weathers = collect(args.driver, args.weather, args.episodes, args.seed)
-    variants = ["observed", *(f"widths x{f:g}" for f in factors), "blind view"]
+    variants = variant_names(factors)
     shifted = variants[1:]
     print(
         f"{len(weathers)} frames of {args.episodes} episodes (driver {args.driver}, "
