@@ -45,20 +45,23 @@ def _batch(b: int = 6, seed: int = 0) -> dict[str, np.ndarray]:
     }
 
 
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    e = np.exp(logits)
+    return e / e.sum(axis=1, keepdims=True)
+
+
 def _slows_with_mau(observations: dict[str, np.ndarray]) -> np.ndarray:
     """Softmax with logit 10 * (the nearest object's MAU feature) on SLOWER, 0 elsewhere."""
     logits = np.zeros((len(observations["mask"]), A))
     logits[:, SLOWER] = 10.0 * observations["objects"][:, 0, OBJ_MAU]
-    e = np.exp(logits)
-    return e / e.sum(axis=1, keepdims=True)
+    return _softmax(logits)
 
 
 def _ignores_uncertainty(observations: dict[str, np.ndarray]) -> np.ndarray:
     logits = np.zeros((len(observations["mask"]), A))
     logits[:, SLOWER] = 10.0 * observations["objects"][:, 0, OBJ_DX]
     logits[:, 0] = observations["ego"][:, 0]
-    e = np.exp(logits)
-    return e / e.sum(axis=1, keepdims=True)
+    return _softmax(logits)
 
 
 def test_widened_scales_the_widths_only_and_clips_them() -> None:
