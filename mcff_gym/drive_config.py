@@ -15,7 +15,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from mcff_gym.camera import CameraConfig
-from mcff_gym.degradation import PRESET_NAMES, DegradationConfig, SeveritySchedule
+from mcff_gym.degradation import (
+    MIX,
+    PRESET_NAMES,
+    WEATHER_PRESETS,
+    DegradationConfig,
+    SeveritySchedule,
+)
 from mcff_gym.lidar import LidarConfig
 from mcff_gym.reward import RewardConfig
 from mcff_gym.rig import RigConfig
@@ -68,6 +74,11 @@ class DriveConfig:
     # --- weather ---
     weather: str = "clear"
     """A ``mcff_gym.degradation.PRESET_NAMES`` preset, or ``"mix"`` (one drawn per episode)."""
+    weather_mix_weights: tuple[float, ...] = (1.0,) * len(WEATHER_PRESETS)
+    """Relative odds of each ``WEATHER_PRESETS`` entry (clear, fog, night, rain,
+    camera_failure, lidar_dropout) under ``weather="mix"``: six finite numbers >= 0,
+    not all 0; uniform by default. Training can oversample the degraded presets
+    while evaluation keeps the uniform mix."""
     severity: float | None = None
     """Constant severity in [0, 1]; None draws one per episode, uniform in [0, 1]."""
     severity_schedule: SeveritySchedule | None = None
@@ -181,6 +192,7 @@ class DriveConfig:
                 raise ValueError(
                     f"DriveConfig.{name} must be one of {list(allowed)}, got {value!r}"
                 )
+        self._check_mix_weights()
         if self.severity is not None and not (
             _is_real(self.severity) and 0.0 <= self.severity <= 1.0
         ):
@@ -206,6 +218,26 @@ class DriveConfig:
         # Fails here, naming the traffic's field, rather than at the first reset;
         # TrafficConfig also gives the speeds their canonical tuple form.
         object.__setattr__(self, "target_speeds_mps", self.traffic.target_speeds_mps)
+
+    def _check_mix_weights(self) -> None:
+        raw = self.weather_mix_weights
+        weights = tuple(raw) if isinstance(raw, (list, tuple)) else ()
+        if not (
+            len(weights) == len(WEATHER_PRESETS)
+            and all(_is_real(w) and 0.0 <= w < math.inf for w in weights)
+            and sum(weights) > 0.0
+        ):
+            raise ValueError(
+                f"DriveConfig.weather_mix_weights must be {len(WEATHER_PRESETS)} finite "
+                f"numbers >= 0, not all 0 (one per {list(WEATHER_PRESETS)}), got {raw!r}"
+            )
+        weights = tuple(float(w) for w in weights)
+        if self.weather != MIX and weights != (1.0,) * len(WEATHER_PRESETS):
+            raise ValueError(
+                "DriveConfig.weather_mix_weights applies only to weather='mix', "
+                f"got weather={self.weather!r}"
+            )
+        object.__setattr__(self, "weather_mix_weights", weights)
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> DriveConfig:
@@ -251,6 +283,12 @@ class DriveConfig:
     def degradation(self, severity: float) -> DegradationConfig:
         """The episode's degradation with a drawn ``severity`` (ignored under a schedule)."""
         if self.severity_schedule is not None:
-            return DegradationConfig(preset=self.weather, schedule=self.severity_schedule)
+            return DegradationConfig(
+                preset=self.weather,
+                schedule=self.severity_schedule,
+                mix_weights=self.weather_mix_weights,
+            )
         value = self.severity if self.severity is not None else severity
-        return DegradationConfig(preset=self.weather, severity=float(value))
+        return DegradationConfig(
+            preset=self.weather, severity=float(value), mix_weights=self.weather_mix_weights
+        )

@@ -173,6 +173,54 @@ def test_bad_input_raises_clear_errors() -> None:
         cont.close()
 
 
+def test_weather_mix_weights_set_the_presets_drawn_and_nothing_else() -> None:
+    only_dropout = (0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+    two = [1, 0, 0, 0, 0, 1]  # a list, as JSON and the CLI give it
+    assert DriveConfig(weather="mix", weather_mix_weights=two).weather_mix_weights == (  # type: ignore[arg-type]
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    )
+    drawn: dict[str, list[str]] = {}
+    ego: dict[str, list[bytes]] = {}
+    for name, weights in (("uniform", None), ("dropout", only_dropout), ("two", two)):
+        kwargs = {} if weights is None else {"weather_mix_weights": weights}
+        env = MCFFDriveEnv(perception="oracle", weather="mix", **SMALL, **kwargs)
+        try:
+            runs = [env.reset(seed=seed) for seed in range(30)]
+        finally:
+            env.close()
+        drawn[name] = [info["weather"] for _, info in runs]
+        ego[name] = [obs["ego"].tobytes() for obs, _ in runs]
+    assert set(drawn["dropout"]) == {"lidar_dropout"}
+    assert set(drawn["two"]) == {"clear", "lidar_dropout"}
+    assert len(set(drawn["uniform"])) >= 4
+    # The weights change the preset drawn, not the traffic of the episode.
+    assert ego["uniform"] == ego["dropout"] == ego["two"]
+
+
+def test_bad_weather_mix_weights_are_refused_naming_the_field() -> None:
+    bad: tuple[Any, ...] = (
+        (1.0,) * 5,
+        (1.0, 1.0, 1.0, 1.0, 1.0, -1.0),
+        (0.0,) * 6,
+        (1.0, 1.0, 1.0, 1.0, 1.0, float("nan")),
+        (1.0, 1.0, 1.0, 1.0, 1.0, float("inf")),
+        (True,) * 6,
+        "uniform",
+    )
+    for weights in bad:
+        with pytest.raises(ValueError, match="DriveConfig.weather_mix_weights"):
+            DriveConfig(weather="mix", weather_mix_weights=weights)
+    # Weights without the mix would be ignored, so they are refused instead.
+    with pytest.raises(ValueError, match="applies only to weather='mix'"):
+        DriveConfig(weather="fog", weather_mix_weights=(0.0, 1.0, 0.0, 0.0, 0.0, 0.0))
+    assert DriveConfig(weather="fog", weather_mix_weights=[1] * 6).weather == "fog"  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize("perception", ["oracle", "mcff", "blind"])
 def test_every_preset_gives_finite_observations_inside_the_space(
     perception: str, untrained_checkpoint
