@@ -187,7 +187,7 @@ def test_weather_mix_weights_set_the_presets_drawn_and_nothing_else() -> None:
     drawn: dict[str, list[str]] = {}
     ego: dict[str, list[bytes]] = {}
     for name, weights in (("uniform", None), ("dropout", only_dropout), ("two", two)):
-        kwargs = {} if weights is None else {"weather_mix_weights": weights}
+        kwargs: dict[str, Any] = {} if weights is None else {"weather_mix_weights": weights}
         env = MCFFDriveEnv(perception="oracle", weather="mix", **SMALL, **kwargs)
         try:
             runs = [env.reset(seed=seed) for seed in range(30)]
