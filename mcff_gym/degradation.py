@@ -676,15 +676,16 @@ class DegradationConfig:
                 )
             if self.severity != 0.0:
                 raise ValueError("give either severity or schedule, not both")
-        weights = tuple(float(w) for w in self.mix_weights)
+        raw = self.mix_weights
+        weights = tuple(raw) if isinstance(raw, (list, tuple)) else ()
         if len(weights) != len(WEATHER_PRESETS):
             raise ValueError(
-                f"mix_weights must have {len(WEATHER_PRESETS)} entries "
-                f"(one per {WEATHER_PRESETS}), got {len(weights)}"
+                f"mix_weights must be a sequence of {len(WEATHER_PRESETS)} entries "
+                f"(one per {WEATHER_PRESETS}), got {raw!r}"
             )
-        if not all(0.0 <= w < math.inf for w in weights) or sum(weights) <= 0.0:
-            raise ValueError(f"mix_weights must be finite, >= 0 and not all 0, got {weights}")
-        object.__setattr__(self, "mix_weights", weights)
+        if not all(_is_real(w) and 0.0 <= w < math.inf for w in weights) or sum(weights) <= 0:
+            raise ValueError(f"mix_weights must be finite numbers >= 0, not all 0, got {raw!r}")
+        object.__setattr__(self, "mix_weights", tuple(float(w) for w in weights))
 
     def severity_at(self, t_s: float) -> float:
         """Severity at ``t_s`` seconds (>= 0) into the episode."""

@@ -220,19 +220,11 @@ class DriveConfig:
         object.__setattr__(self, "target_speeds_mps", self.traffic.target_speeds_mps)
 
     def _check_mix_weights(self) -> None:
-        raw = self.weather_mix_weights
-        weights = tuple(raw) if isinstance(raw, (list, tuple)) else ()
-        if not (
-            len(weights) == len(WEATHER_PRESETS)
-            and all(_is_real(w) and 0.0 <= w < math.inf for w in weights)
-            and sum(weights) > 0.0
-        ):
-            raise ValueError(
-                f"DriveConfig.weather_mix_weights must be {len(WEATHER_PRESETS)} finite "
-                f"numbers >= 0, not all 0 (one per {list(WEATHER_PRESETS)}), got {raw!r}"
-            )
-        weights = tuple(float(w) for w in weights)
-        if self.weather != MIX and weights != (1.0,) * len(WEATHER_PRESETS):
+        try:
+            weights = DegradationConfig(mix_weights=self.weather_mix_weights).mix_weights
+        except ValueError as error:
+            raise ValueError(f"DriveConfig.weather_mix_weights: {error}") from None
+        if self.weather != MIX and weights != DegradationConfig().mix_weights:
             raise ValueError(
                 "DriveConfig.weather_mix_weights applies only to weather='mix', "
                 f"got weather={self.weather!r}"

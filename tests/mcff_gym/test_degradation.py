@@ -436,6 +436,9 @@ def test_schedule_stays_between_its_endpoints(kind, start, end, duration_s, peri
         ({"mix_weights": (1.0, 1.0)}, "mix_weights"),
         ({"mix_weights": (0.0,) * 6}, "mix_weights"),
         ({"mix_weights": (1.0, -1.0, 1.0, 1.0, 1.0, 1.0)}, "mix_weights"),
+        ({"mix_weights": (1.0, 1.0, 1.0, 1.0, 1.0, float("nan"))}, "mix_weights"),
+        ({"mix_weights": (True,) * 6}, "mix_weights"),
+        ({"mix_weights": "111111"}, "mix_weights"),
     ],
 )
 def test_bad_config_raises_naming_the_field(kwargs, field):
