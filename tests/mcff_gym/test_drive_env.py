@@ -176,14 +176,8 @@ def test_bad_input_raises_clear_errors() -> None:
 def test_weather_mix_weights_set_the_presets_drawn_and_nothing_else() -> None:
     only_dropout = (0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     two = [1, 0, 0, 0, 0, 1]  # a list, as JSON and the CLI give it
-    assert DriveConfig(weather="mix", weather_mix_weights=two).weather_mix_weights == (  # type: ignore[arg-type]
-        1.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        1.0,
-    )
+    listed = DriveConfig(weather="mix", weather_mix_weights=two)  # type: ignore[arg-type]
+    assert listed.weather_mix_weights == (1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     drawn: dict[str, list[str]] = {}
     ego: dict[str, list[bytes]] = {}
     for name, weights in (("uniform", None), ("dropout", only_dropout), ("two", two)):
