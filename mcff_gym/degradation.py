@@ -65,6 +65,9 @@ MIX = "mix"
 PRESET_NAMES: tuple[str, ...] = (*WEATHER_PRESETS, MIX)
 """Every name ``DegradationConfig.preset`` accepts."""
 
+UNIFORM_MIX: tuple[float, ...] = (1.0,) * len(WEATHER_PRESETS)
+"""The default ``mix_weights``: every preset equally likely."""
+
 SCHEDULE_KINDS: tuple[str, ...] = ("constant", "ramp", "step", "sine")
 
 CAMERA_FAILURE_MODES: tuple[str, ...] = ("blackout", "frozen")
@@ -662,7 +665,7 @@ class DegradationConfig:
     """Constant severity in [0, 1] (0 = no effect); ignored when a schedule is given."""
     schedule: SeveritySchedule | None = None
     """Severity as a function of episode time, replacing ``severity``."""
-    mix_weights: tuple[float, ...] = (1.0,) * len(WEATHER_PRESETS)
+    mix_weights: tuple[float, ...] = UNIFORM_MIX
     """Relative weights of ``WEATHER_PRESETS`` for ``"mix"`` (>= 0, not all 0)."""
 
     def __post_init__(self) -> None:
@@ -695,9 +698,7 @@ class DegradationConfig:
         return self.schedule.severity_at(t_s)
 
 
-def draw_mix_preset(
-    rng: np.random.Generator, weights: tuple[float, ...] = (1.0,) * len(WEATHER_PRESETS)
-) -> str:
+def draw_mix_preset(rng: np.random.Generator, weights: tuple[float, ...] = UNIFORM_MIX) -> str:
     """One of ``WEATHER_PRESETS`` with probability proportional to ``weights``."""
     p = np.asarray(weights, dtype=np.float64)
     return WEATHER_PRESETS[int(rng.choice(len(WEATHER_PRESETS), p=p / p.sum()))]

@@ -18,7 +18,7 @@ from mcff_gym.camera import CameraConfig
 from mcff_gym.degradation import (
     MIX,
     PRESET_NAMES,
-    WEATHER_PRESETS,
+    UNIFORM_MIX,
     DegradationConfig,
     SeveritySchedule,
 )
@@ -74,7 +74,7 @@ class DriveConfig:
     # --- weather ---
     weather: str = "clear"
     """A ``mcff_gym.degradation.PRESET_NAMES`` preset, or ``"mix"`` (one drawn per episode)."""
-    weather_mix_weights: tuple[float, ...] = (1.0,) * len(WEATHER_PRESETS)
+    weather_mix_weights: tuple[float, ...] = UNIFORM_MIX
     """Relative odds of each ``WEATHER_PRESETS`` entry (clear, fog, night, rain,
     camera_failure, lidar_dropout) under ``weather="mix"``: six finite numbers >= 0,
     not all 0; uniform by default. Training can oversample the degraded presets
@@ -224,7 +224,7 @@ class DriveConfig:
             weights = DegradationConfig(mix_weights=self.weather_mix_weights).mix_weights
         except ValueError as error:
             raise ValueError(f"DriveConfig.weather_mix_weights: {error}") from None
-        if self.weather != MIX and weights != DegradationConfig().mix_weights:
+        if self.weather != MIX and weights != UNIFORM_MIX:
             raise ValueError(
                 "DriveConfig.weather_mix_weights applies only to weather='mix', "
                 f"got weather={self.weather!r}"
@@ -275,12 +275,12 @@ class DriveConfig:
     def degradation(self, severity: float) -> DegradationConfig:
         """The episode's degradation with a drawn ``severity`` (ignored under a schedule)."""
         if self.severity_schedule is not None:
-            return DegradationConfig(
-                preset=self.weather,
-                schedule=self.severity_schedule,
-                mix_weights=self.weather_mix_weights,
-            )
-        value = self.severity if self.severity is not None else severity
+            value = 0.0  # the schedule replaces the constant severity
+        else:
+            value = self.severity if self.severity is not None else severity
         return DegradationConfig(
-            preset=self.weather, severity=float(value), mix_weights=self.weather_mix_weights
+            preset=self.weather,
+            severity=float(value),
+            schedule=self.severity_schedule,
+            mix_weights=self.weather_mix_weights,
         )

@@ -179,7 +179,7 @@ def test_weather_mix_weights_set_the_presets_drawn_and_nothing_else() -> None:
     listed = DriveConfig(weather="mix", weather_mix_weights=two)  # type: ignore[arg-type]
     assert listed.weather_mix_weights == (1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     drawn: dict[str, list[str]] = {}
-    ego: dict[str, list[bytes]] = {}
+    traffic: dict[str, list[bytes]] = {}
     for name, weights in (("uniform", None), ("dropout", only_dropout), ("two", two)):
         kwargs: dict[str, Any] = {} if weights is None else {"weather_mix_weights": weights}
         env = MCFFDriveEnv(perception="oracle", weather="mix", **SMALL, **kwargs)
@@ -188,12 +188,12 @@ def test_weather_mix_weights_set_the_presets_drawn_and_nothing_else() -> None:
         finally:
             env.close()
         drawn[name] = [info["weather"] for _, info in runs]
-        ego[name] = [obs["ego"].tobytes() for obs, _ in runs]
+        traffic[name] = [obs["ego"].tobytes() + info["gt_boxes"].tobytes() for obs, info in runs]
     assert set(drawn["dropout"]) == {"lidar_dropout"}
     assert set(drawn["two"]) == {"clear", "lidar_dropout"}
     assert len(set(drawn["uniform"])) >= 4
     # The weights change the preset drawn, not the traffic of the episode.
-    assert ego["uniform"] == ego["dropout"] == ego["two"]
+    assert traffic["uniform"] == traffic["dropout"] == traffic["two"]
 
 
 def test_bad_weather_mix_weights_are_refused_naming_the_field() -> None:
