@@ -49,6 +49,9 @@ from agents.constant_policy import ACTION_INDEX, batch_size
 from mcff_gym.observation import (
     DX_SCALE_M,
     DY_SCALE_M,
+    EGO_LANE,
+    EGO_OFFSET,
+    EGO_SPEED,
     LENGTH_SCALE_M,
     MAX_HALF_WIDTH_M,
     MAX_SPEED_MPS,
@@ -62,9 +65,6 @@ from mcff_gym.observation import (
     OBJ_WIDTH,
     WIDTH_SCALE_M,
 )
-
-EGO_SPEED, EGO_LANE, EGO_OFFSET = 0, 3, 4
-"""Columns of ``obs["ego"]`` (``mcff_gym.observation`` documents them but names none)."""
 
 LANE_OFFSETS = (-1, 0, 1)
 """Neighbouring lanes relative to the ego's, in ego-frame y order: right, own, left."""

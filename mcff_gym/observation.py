@@ -67,6 +67,7 @@ WIDTH_FEATURES: tuple[int, ...] = (OBJ_HALF_X, OBJ_HALF_Y, OBJ_HALF_Z, OBJ_MAU)
 SCENE_MAU, SCENE_NMI, SCENE_COUNT = range(3)
 SCENE_UNCERTAINTY: tuple[int, ...] = (SCENE_MAU, SCENE_NMI)
 """The ``"scene"`` entries that ``perception="blind"`` zeroes."""
+EGO_SPEED, EGO_HEADING_SIN, EGO_HEADING_COS, EGO_LANE, EGO_OFFSET, EGO_TIME_LEFT = range(6)
 EGO_FEATURES = 6
 SCENE_FEATURES = 3
 
