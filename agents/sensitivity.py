@@ -8,11 +8,17 @@ shows them (``mcff_gym.observation.without_uncertainty``). A policy that
 ignores the uncertainty features gives the same action distribution for each;
 the mean total-variation distance from the observed distribution says how far
 it moves, and ``P(SLOWER)`` in which direction.
+
+Scaling the widths shows a policy values it never met in training. The
+permutation probe does not: one group of features at a time (``FEATURE_GROUPS``)
+is shuffled across the batch (Breiman's permutation importance, on the action
+distribution), so every value shown is one the perception produced, only cut
+from the frame and the object it belonged to.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +26,22 @@ import numpy as np
 
 from agents.constant_policy import ACTION_INDEX
 from agents.sampled_policy import action_distribution, actor_critic_policy
-from mcff_gym.observation import SCENE_MAU, WIDTH_FEATURES, without_uncertainty
+from mcff_gym.observation import (
+    EGO_FEATURES,
+    EGO_SPEED,
+    OBJ_DX,
+    OBJ_DY,
+    OBJ_NMI,
+    OBJ_SCORE,
+    OBJ_VX,
+    OBJ_VY,
+    OBJECT_FEATURES,
+    SCENE_FEATURES,
+    SCENE_MAU,
+    SCENE_UNCERTAINTY,
+    WIDTH_FEATURES,
+    without_uncertainty,
+)
 
 ActionProbs = Callable[[dict[str, np.ndarray]], np.ndarray]
 """Batched observation dict (B, ...) -> (B, A) action probabilities."""
@@ -78,24 +99,124 @@ def action_sensitivity(
 
     ``observations`` batched, (B, ...) per key, B >= 1.
     """
-    n = len(np.asarray(observations["mask"]))
-    if n == 0 or np.asarray(observations["mask"]).ndim != 2:
-        raise ValueError("observations must be a non-empty batch: 'mask' of shape (B, K), B >= 1")
+    n = _batch_size(observations)
     shown = [observations, *(widened(observations, f) for f in factors)]
     shown.append(without_uncertainty(observations))
     base = _checked_probs(action_probs(observations), n)
     rows = []
     for name, obs in zip(variant_names(factors), shown, strict=True):
         probs = base if obs is observations else _checked_probs(action_probs(obs), n)
-        rows.append(
-            Sensitivity(
-                variant=name,
-                probs=probs.mean(axis=0),
-                total_variation=float(0.5 * np.abs(probs - base).sum(axis=1).mean()),
-                changed=float(np.mean(probs.argmax(axis=1) != base.argmax(axis=1))),
-            )
-        )
+        rows.append(_shift(name, probs, base))
     return rows
+
+
+@dataclass(frozen=True)
+class FeatureGroup:
+    """Observation entries that one permutation moves together.
+
+    ``objects``: columns of ``"objects"`` (``OBJ_*``), shuffled as one row per
+    valid slot across all the batch's frames and slots; ``scene`` and ``ego``:
+    entries of ``"scene"`` (``SCENE_*``) and ``"ego"`` (``EGO_*``), shuffled as
+    one row per frame.
+    """
+
+    objects: tuple[int, ...] = ()
+    scene: tuple[int, ...] = ()
+    ego: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not (self.objects or self.scene or self.ego):
+            raise ValueError("FeatureGroup needs at least one objects, scene or ego index")
+        for field, columns, size in (
+            ("objects", self.objects, OBJECT_FEATURES),
+            ("scene", self.scene, SCENE_FEATURES),
+            ("ego", self.ego, EGO_FEATURES),
+        ):
+            if not all(type(c) is int and 0 <= c < size for c in columns):
+                raise ValueError(
+                    f"FeatureGroup.{field} must be indices in [0, {size}), got {columns}"
+                )
+            if len(set(columns)) != len(columns):
+                raise ValueError(f"FeatureGroup.{field} repeats an index: {columns}")
+
+
+FEATURE_GROUPS: dict[str, FeatureGroup] = {
+    "widths": FeatureGroup(objects=WIDTH_FEATURES),
+    "NMI": FeatureGroup(objects=(OBJ_NMI,)),
+    "scene MAU, NMI": FeatureGroup(scene=SCENE_UNCERTAINTY),
+    "score": FeatureGroup(objects=(OBJ_SCORE,)),
+    # Three a driving policy must read, as yardsticks for the others.
+    "relative velocity": FeatureGroup(objects=(OBJ_VX, OBJ_VY)),
+    "position": FeatureGroup(objects=(OBJ_DX, OBJ_DY)),
+    "ego speed": FeatureGroup(ego=(EGO_SPEED,)),
+}
+"""The permutation probe's groups, disjoint: the objects' uncertainty (widths, NMI),
+the scene's, the detection score, and three yardsticks."""
+
+
+def permuted(
+    observations: dict[str, np.ndarray], group: FeatureGroup, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """A copy of a batched observation with ``group``'s entries shuffled across the batch.
+
+    ``objects`` (B, K, 14): the group's columns of the valid slots (``mask``
+    (B, K) > 0) are permuted as rows, so a slot gets all of them from one
+    other valid slot; invalid slots stay 0. ``scene`` (B, 3) and ``ego`` (B, 6):
+    the group's entries are permuted across frames. The other entries are
+    shared, not copied.
+    """
+    shown = dict(observations)
+    if group.objects:
+        objects = np.array(observations["objects"], copy=True)
+        valid = np.asarray(observations["mask"]) > 0
+        columns = list(group.objects)
+        block = objects[..., columns]
+        rows = block[valid]
+        block[valid] = rows[rng.permutation(len(rows))]
+        objects[..., columns] = block
+        shown["objects"] = objects
+    for key, columns in (("scene", list(group.scene)), ("ego", list(group.ego))):
+        if columns:
+            values = np.array(observations[key], copy=True)
+            values[:, columns] = values[rng.permutation(len(values))][:, columns]
+            shown[key] = values
+    return shown
+
+
+def permutation_sensitivity(
+    action_probs: ActionProbs,
+    observations: dict[str, np.ndarray],
+    rng: np.random.Generator,
+    groups: Mapping[str, FeatureGroup] = FEATURE_GROUPS,
+) -> list[Sensitivity]:
+    """The observed variant, then one per group with its entries permuted (``"permuted NMI"``).
+
+    ``observations`` batched, (B, ...) per key, B >= 1; one permutation per group,
+    drawn from ``rng`` in the order of ``groups``.
+    """
+    n = _batch_size(observations)
+    base = _checked_probs(action_probs(observations), n)
+    rows = [_shift(OBSERVED, base, base)]
+    for name, group in groups.items():
+        probs = _checked_probs(action_probs(permuted(observations, group, rng)), n)
+        rows.append(_shift(f"permuted {name}", probs, base))
+    return rows
+
+
+def _shift(variant: str, probs: np.ndarray, base: np.ndarray) -> Sensitivity:
+    return Sensitivity(
+        variant=variant,
+        probs=probs.mean(axis=0),
+        total_variation=float(0.5 * np.abs(probs - base).sum(axis=1).mean()),
+        changed=float(np.mean(probs.argmax(axis=1) != base.argmax(axis=1))),
+    )
+
+
+def _batch_size(observations: dict[str, np.ndarray]) -> int:
+    mask = np.asarray(observations["mask"])
+    if len(mask) == 0 or mask.ndim != 2:
+        raise ValueError("observations must be a non-empty batch: 'mask' of shape (B, K), B >= 1")
+    return len(mask)
 
 
 def _checked_probs(probs: np.ndarray, n: int) -> np.ndarray:

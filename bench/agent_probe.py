@@ -2,7 +2,7 @@
 
     python bench/agent_probe.py --policies RUN.zip [RUN.zip ...] [--labels A B ...] \\
         [--driver default] [--weather mix] [--episodes 20] [--seed 5] [--factors 2,4] \\
-        [--json OUT]
+        [--permutation-seed 0] [--json OUT]
 
 One driver policy (``--driver``, any ``mcff agent eval --policy``) drives
 MCFFDrive-v0 with the MCFF perception for ``--episodes`` episodes, and every
@@ -12,6 +12,13 @@ widths times each factor, and blind (``agents.sensitivity``): the mean
 probability of SLOWER and FASTER, the mean total-variation distance from the
 observed answer and the fraction of frames whose most probable action
 changes, over all frames and per weather. Prints a markdown table.
+
+A second table permutes one feature group at a time (``FEATURE_GROUPS``:
+widths, NMI, the scene's MAU and NMI, score, and three yardsticks, relative
+velocity, position and ego speed) across the frames (``--permutation-seed``). There each
+policy answers the frames as its own perception shows them: a policy trained
+``blind`` (its run's manifest) gets the uncertainty zeroed, so its rows for the
+uncertainty groups are 0 by construction and its others are the control.
 """
 
 from __future__ import annotations
@@ -25,12 +32,15 @@ import numpy as np
 
 from agents.evaluate import ENV_ID, episode_seeds, load_policy, run_episode
 from agents.sensitivity import (
+    FEATURE_GROUPS,
     Sensitivity,
     action_sensitivity,
+    permutation_sensitivity,
     sb3_action_probs,
     stack_observations,
     variant_names,
 )
+from mcff_gym.observation import without_uncertainty
 
 
 def collect(
@@ -68,6 +78,25 @@ def row(label: str, frames: str, n: int, rows: list[Sensitivity]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def permutation_row(label: str, view: str, frames: str, n: int, rows: list[Sensitivity]) -> str:
+    observed = rows[0].p("SLOWER")
+    cells = [label, view, frames, str(n), f"{observed:.3f}"]
+    cells += [f"{r.p('SLOWER') - observed:+.3f} / {r.total_variation:.3f}" for r in rows[1:]]
+    return "| " + " | ".join(cells) + " |"
+
+
+def sensitivity_json(rows: list[Sensitivity]) -> list[dict[str, Any]]:
+    return [
+        {
+            "variant": r.variant,
+            "probs": r.probs.tolist(),
+            "total_variation": r.total_variation,
+            "changed": r.changed,
+        }
+        for r in rows
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--policies", nargs="+", required=True, type=Path)
@@ -77,6 +106,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--factors", default="2,4")
+    parser.add_argument("--permutation-seed", type=int, default=0)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     labels = args.labels or [p.parent.name for p in args.policies]
@@ -94,7 +124,8 @@ def main() -> None:
         parser.error(f"{args.json} exists; not overwriting it")
 
     try:  # a missing, corrupt or non-PPO zip is refused before any episode runs
-        probes = [sb3_action_probs(load_policy(str(path)).policy) for path in args.policies]
+        loaded = [load_policy(str(path)) for path in args.policies]
+        probes = [sb3_action_probs(policy.policy) for policy in loaded]
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     observations, weathers = collect(args.driver, args.weather, args.episodes, args.seed)
@@ -118,15 +149,28 @@ def main() -> None:
         for name, keep in groups:
             rows = action_sensitivity(probe, subset(observations, keep), factors)
             print(row(label, name, int(keep.sum()), rows))
-            report["policies"][label][name] = [
-                {
-                    "variant": r.variant,
-                    "probs": r.probs.tolist(),
-                    "total_variation": r.total_variation,
-                    "changed": r.changed,
-                }
-                for r in rows
-            ]
+            report["policies"][label][name] = sensitivity_json(rows)
+
+    print(
+        f"\nPermutation probe (seed {args.permutation_seed}), each policy on its own "
+        "perception's view; cells: P(SLOWER) observed, then per permuted group "
+        "the change of P(SLOWER) / total variation from observed\n"
+    )
+    header = ["policy", "view", "frames", "n", "P(SLOWER)", *FEATURE_GROUPS]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    report["permutation"] = {"seed": args.permutation_seed, "policies": {}}
+    for label, probe, policy in zip(labels, probes, loaded, strict=True):
+        view = policy.perception or "unknown"  # unknown and oracle: shown as observed
+        own = without_uncertainty(observations) if view == "blind" else observations
+        entry: dict[str, Any] = {"view": view}
+        for name, keep in groups:
+            # One generator per row: a row's permutation does not depend on the rows before it.
+            rng = np.random.default_rng(args.permutation_seed)
+            rows = permutation_sensitivity(probe, subset(own, keep), rng)
+            print(permutation_row(label, view, name, int(keep.sum()), rows))
+            entry[name] = sensitivity_json(rows)
+        report["permutation"]["policies"][label] = entry
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1))

@@ -13,18 +13,23 @@ SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "agent_probe.py"
 
 
 @pytest.fixture(scope="module")
-def policies(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def policies(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     import gymnasium as gym
     from stable_baselines3 import DQN, PPO
 
     folder = tmp_path_factory.mktemp("policies")
+    blind = folder / "blind_run"
+    blind.mkdir()
     env = gym.make("mcff_gym:MCFFDriveOracle-v0")
     try:
         PPO("MultiInputPolicy", env, seed=0, device="cpu").save(folder / "ppo.zip")
+        PPO("MultiInputPolicy", env, seed=1, device="cpu").save(blind / "final_model.zip")
         DQN("MultiInputPolicy", env, seed=0, device="cpu", buffer_size=10).save(folder / "dqn.zip")
     finally:
         env.close()
-    return folder / "ppo.zip", folder / "dqn.zip"
+    # As mcff agent train leaves it: the manifest beside the zip names the perception.
+    (blind / "manifest.json").write_text(json.dumps({"algo": "ppo", "perception": "blind"}))
+    return folder / "ppo.zip", folder / "dqn.zip", blind / "final_model.zip"
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
@@ -34,11 +39,12 @@ def _run(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_one_episode_probe_writes_its_table_and_json(
-    policies: tuple[Path, Path], tmp_path: Path
+    policies: tuple[Path, Path, Path], tmp_path: Path
 ) -> None:
-    ppo, _ = policies
+    ppo, _, blind = policies
     out = tmp_path / "probe.json"
-    args = ["--policies", str(ppo), "--labels", "p", "--driver", "idle", "--weather", "fog"]
+    args = ["--policies", str(ppo), str(blind), "--labels", "p", "b", "--driver", "idle"]
+    args += ["--weather", "fog"]
     done = _run(*args, "--episodes", "1", "--factors", "3", "--json", str(out))
     assert done.returncode == 0, done.stderr
     report = json.loads(out.read_text())
@@ -49,14 +55,35 @@ def test_one_episode_probe_writes_its_table_and_json(
     observed = rows["all"][0]
     assert observed["total_variation"] == 0.0 and abs(sum(observed["probs"]) - 1) < 1e-6
     assert f"| p | all | {frames} |" in done.stdout and f"| p | fog | {frames} |" in done.stdout
+
+    permutation = report["permutation"]
+    assert permutation["seed"] == 0
+    assert permutation["policies"]["p"]["view"] == "unknown"  # no manifest: as observed
+    assert permutation["policies"]["b"]["view"] == "blind"
+    names = [r["variant"] for r in permutation["policies"]["b"]["all"]]
+    assert names == [
+        "observed",
+        "permuted widths",
+        "permuted NMI",
+        "permuted scene MAU, NMI",
+        "permuted score",
+        "permuted relative velocity",
+        "permuted position",
+        "permuted ego speed",
+    ]
+    # The blind policy is shown its own view: the uncertainty it never saw is 0, nothing moves.
+    for entry in permutation["policies"]["b"]["all"][:4]:
+        assert entry["total_variation"] == 0.0, entry["variant"]
+    assert f"| b | blind | all | {frames} |" in done.stdout
+    assert f"| p | unknown | fog | {frames} |" in done.stdout
     again = _run(*args, "--episodes", "1", "--json", str(out))
     assert again.returncode == 2 and "not overwriting" in again.stderr
 
 
 def test_a_dqn_or_missing_policy_is_refused_before_any_episode(
-    policies: tuple[Path, Path], tmp_path: Path
+    policies: tuple[Path, Path, Path], tmp_path: Path
 ) -> None:
-    _, dqn = policies
+    _, dqn, _ = policies
     refused = _run("--policies", str(dqn), "--episodes", "1")
     # Without a manifest the zip is read as PPO and refused as not one.
     assert refused.returncode == 2 and "dqn.zip is not a readable SB3 ppo" in refused.stderr

@@ -1,4 +1,4 @@
-"""The bounds probe: widened observations, the blind view, and action shifts in closed form."""
+"""The bounds probe: widened and permuted observations, the blind view, shifts in closed form."""
 
 from __future__ import annotations
 
@@ -8,22 +8,29 @@ import pytest
 from agents.constant_policy import ACTION_INDEX
 from agents.sensitivity import (
     BLIND_VIEW,
+    FEATURE_GROUPS,
     OBSERVED,
+    FeatureGroup,
     action_sensitivity,
+    permutation_sensitivity,
+    permuted,
     sb3_action_probs,
     stack_observations,
     widened,
 )
 from mcff_gym.observation import (
+    EGO_SPEED,
     OBJ_DX,
     OBJ_HALF_X,
     OBJ_MAU,
     OBJ_NMI,
+    OBJ_SCORE,
     SCENE_COUNT,
     SCENE_MAU,
     SCENE_NMI,
     UNCERTAINTY_FEATURES,
     WIDTH_FEATURES,
+    without_uncertainty,
 )
 
 K, F, A = 4, 14, 5
@@ -130,6 +137,106 @@ def test_the_blind_view_is_what_the_blind_perception_zeroes() -> None:
     assert not blind["scene"][:, [SCENE_MAU, SCENE_NMI]].any()
     np.testing.assert_array_equal(blind["scene"][:, SCENE_COUNT], obs["scene"][:, SCENE_COUNT])
     assert blind["objects"][..., OBJ_NMI].sum() == 0 and obs["objects"][..., OBJ_HALF_X].any()
+
+
+def _sorted_rows(rows: np.ndarray) -> np.ndarray:
+    return rows[np.lexsort(rows.T[::-1])]
+
+
+def test_permuted_moves_whole_rows_among_the_valid_slots_only() -> None:
+    obs = _batch(b=8, seed=1)
+    before = {k: v.copy() for k, v in obs.items()}
+    group = FEATURE_GROUPS["widths"]
+    shuffled = permuted(obs, group, np.random.default_rng(0))
+    valid = obs["mask"] > 0
+    columns = list(group.objects)
+    old, new = obs["objects"][valid][:, columns], shuffled["objects"][valid][:, columns]
+    assert not np.array_equal(old, new)  # 8 frames, at least 8 slots: some row moved
+    np.testing.assert_array_equal(_sorted_rows(old), _sorted_rows(new))  # the same rows, whole
+    others = [c for c in range(F) if c not in columns]
+    np.testing.assert_array_equal(shuffled["objects"][..., others], obs["objects"][..., others])
+    assert not shuffled["objects"][~valid].any()  # empty slots stay empty
+    np.testing.assert_array_equal(shuffled["scene"], obs["scene"])
+    for key in obs:
+        np.testing.assert_array_equal(obs[key], before[key])  # the input is untouched
+
+    scene = permuted(obs, FEATURE_GROUPS["scene MAU, NMI"], np.random.default_rng(0))
+    np.testing.assert_array_equal(scene["objects"], obs["objects"])
+    np.testing.assert_array_equal(scene["scene"][:, SCENE_COUNT], obs["scene"][:, SCENE_COUNT])
+    pairs = obs["scene"][:, [SCENE_MAU, SCENE_NMI]]
+    moved = scene["scene"][:, [SCENE_MAU, SCENE_NMI]]
+    assert not np.array_equal(pairs, moved)
+    np.testing.assert_array_equal(_sorted_rows(pairs), _sorted_rows(moved))
+
+    ego = permuted(obs, FEATURE_GROUPS["ego speed"], np.random.default_rng(0))
+    assert not np.array_equal(ego["ego"][:, EGO_SPEED], obs["ego"][:, EGO_SPEED])
+    np.testing.assert_array_equal(
+        np.sort(ego["ego"][:, EGO_SPEED]), np.sort(obs["ego"][:, EGO_SPEED])
+    )
+    others = [c for c in range(6) if c != EGO_SPEED]
+    np.testing.assert_array_equal(ego["ego"][:, others], obs["ego"][:, others])
+    np.testing.assert_array_equal(ego["objects"], obs["objects"])
+
+
+def test_only_the_group_a_policy_reads_moves_it_by_the_closed_form() -> None:
+    def slows_with_nmi(o: dict[str, np.ndarray]) -> np.ndarray:
+        logits = np.zeros((len(o["mask"]), A))
+        logits[:, SLOWER] = 10.0 * o["objects"][:, 0, OBJ_NMI]
+        return _softmax(logits)
+
+    obs = _batch(b=10, seed=2)
+    rows = permutation_sensitivity(slows_with_nmi, obs, np.random.default_rng(4))
+    assert [r.variant for r in rows] == [OBSERVED] + [f"permuted {g}" for g in FEATURE_GROUPS]
+    for r in rows:
+        if r.variant != "permuted NMI":
+            assert r.total_variation == pytest.approx(0.0, abs=1e-12), r.variant
+    # Only the SLOWER logit changes, so a frame's total variation is |dP(SLOWER)|.
+    only = {"NMI": FEATURE_GROUPS["NMI"]}
+    (_, nmi) = permutation_sensitivity(slows_with_nmi, obs, np.random.default_rng(4), only)
+    shown = permuted(obs, FEATURE_GROUPS["NMI"], np.random.default_rng(4))
+    dp = slows_with_nmi(shown)[:, SLOWER] - slows_with_nmi(obs)[:, SLOWER]
+    assert nmi.total_variation == pytest.approx(np.abs(dp).mean()) and nmi.total_variation > 0
+    assert nmi.p("SLOWER") == pytest.approx(slows_with_nmi(shown)[:, SLOWER].mean())
+    again = permutation_sensitivity(slows_with_nmi, obs, np.random.default_rng(4), only)
+    assert again[1].total_variation == nmi.total_variation  # the seed fixes the permutation
+
+
+def test_the_blind_view_has_no_uncertainty_to_permute() -> None:
+    def reads_everything(o: dict[str, np.ndarray]) -> np.ndarray:
+        logits = np.zeros((len(o["mask"]), A))
+        logits[:, SLOWER] = 3.0 * o["objects"].sum(axis=(1, 2)) + 3.0 * o["scene"].sum(axis=1)
+        return _softmax(logits)
+
+    blind = without_uncertainty(_batch(b=10, seed=3))
+    rows = {
+        r.variant: r
+        for r in permutation_sensitivity(reads_everything, blind, np.random.default_rng(0))
+    }
+    for name in ("widths", "NMI", "scene MAU, NMI"):
+        assert rows[f"permuted {name}"].total_variation == 0.0
+    # The score rows move between slots of different frames, so the sums change.
+    assert rows["permuted score"].total_variation > 0.0
+    assert blind["objects"][..., OBJ_SCORE].any()
+
+
+def test_a_feature_group_names_what_it_refuses() -> None:
+    with pytest.raises(ValueError, match="at least one"):
+        FeatureGroup()
+    with pytest.raises(ValueError, match=r"FeatureGroup.ego must be indices in \[0, 6\)"):
+        FeatureGroup(ego=(6,))
+    with pytest.raises(ValueError, match=r"FeatureGroup.objects must be indices in \[0, 14\)"):
+        FeatureGroup(objects=(14,))
+    with pytest.raises(ValueError, match=r"FeatureGroup.scene must be indices in \[0, 3\)"):
+        FeatureGroup(scene=(-1,))
+    with pytest.raises(ValueError, match="FeatureGroup.objects must be indices"):
+        FeatureGroup(objects=(True,))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="repeats"):
+        FeatureGroup(objects=(OBJ_NMI, OBJ_NMI))
+    with pytest.raises(ValueError, match="non-empty batch"):
+        obs = _batch()
+        permutation_sensitivity(
+            _slows_with_mau, {k: v[:0] for k, v in obs.items()}, np.random.default_rng(0)
+        )
 
 
 def test_bad_inputs_are_refused() -> None:
