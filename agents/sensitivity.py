@@ -161,9 +161,9 @@ def permuted(
 
     ``objects`` (B, K, 14): the group's columns of the valid slots (``mask``
     (B, K) > 0) are permuted as rows, so a slot gets all of them from one
-    other valid slot; invalid slots stay 0. ``scene`` (B, 3) and ``ego`` (B, 6):
-    the group's entries are permuted across frames. The other entries are
-    shared, not copied.
+    valid slot (drawn at random, its own included); invalid slots stay 0.
+    ``scene`` (B, 3) and ``ego`` (B, 6): the group's entries are permuted
+    across frames. The other entries are shared, not copied.
     """
     shown = dict(observations)
     if group.objects:
