@@ -13,7 +13,9 @@ Scaling the widths shows a policy values it never met in training. The
 permutation probe does not: one group of features at a time (``FEATURE_GROUPS``)
 is shuffled across the batch (Breiman's permutation importance, on the action
 distribution), so every value shown is one the perception produced, only cut
-from the frame and the object it belonged to.
+from the frame and the object it belonged to. It says how much a policy
+reads a group, not in which direction; the quantile probe does: every frame
+with the group set to a low and a high quantile of the values observed.
 """
 
 from __future__ import annotations
@@ -165,20 +167,53 @@ def permuted(
     ``scene`` (B, 3) and ``ego`` (B, 6): the group's entries are permuted
     across frames. The other entries are shared, not copied.
     """
+    return _with_rows(observations, group, lambda rows: rows[rng.permutation(len(rows))])
+
+
+def at_quantile(
+    observations: dict[str, np.ndarray], group: FeatureGroup, q: float
+) -> dict[str, np.ndarray]:
+    """A copy of a batched observation with each of ``group``'s entries at its ``q``-quantile.
+
+    The quantile of each column is taken over the batch: over the valid slots
+    for ``objects`` (B, K, 14), over the frames for ``scene`` (B, 3) and
+    ``ego`` (B, 6); invalid slots stay 0. Every value shown is one the batch
+    reaches, so unlike ``widened`` nothing leaves the range the policy met.
+    """
+    if not (np.isfinite(q) and 0.0 <= q <= 1.0):
+        raise ValueError(f"q must be in [0, 1], got {q!r}")
+
+    def constant(rows: np.ndarray) -> np.ndarray:
+        if len(rows) == 0:
+            return rows
+        return np.broadcast_to(np.quantile(rows, q, axis=0), rows.shape).astype(rows.dtype)
+
+    return _with_rows(observations, group, constant)
+
+
+def _with_rows(
+    observations: dict[str, np.ndarray],
+    group: FeatureGroup,
+    transform: Callable[[np.ndarray], np.ndarray],
+) -> dict[str, np.ndarray]:
+    """A copy with ``transform`` applied to the group's rows: (N, g) -> (N, g) per entry key.
+
+    The rows are the valid slots' group columns of ``objects``, then the
+    frames' group entries of ``scene``, then of ``ego``.
+    """
     shown = dict(observations)
     if group.objects:
         objects = np.array(observations["objects"], copy=True)
         valid = np.asarray(observations["mask"]) > 0
         columns = list(group.objects)
         block = objects[..., columns]
-        rows = block[valid]
-        block[valid] = rows[rng.permutation(len(rows))]
+        block[valid] = transform(block[valid])
         objects[..., columns] = block
         shown["objects"] = objects
     for key, columns in (("scene", list(group.scene)), ("ego", list(group.ego))):
         if columns:
             values = np.array(observations[key], copy=True)
-            values[:, columns] = values[rng.permutation(len(values))][:, columns]
+            values[:, columns] = transform(values[:, columns])
             shown[key] = values
     return shown
 
@@ -200,6 +235,35 @@ def permutation_sensitivity(
     for name, group in groups.items():
         probs = _checked_probs(action_probs(permuted(observations, group, rng)), n)
         rows.append(_shift(f"permuted {name}", probs, base))
+    return rows
+
+
+QUANTILE_GROUPS: tuple[str, ...] = ("widths", "NMI", "scene MAU, NMI", "score", "ego speed")
+"""The ``FEATURE_GROUPS`` whose quantiles have an order worth reading (not positions)."""
+
+
+def quantile_sensitivity(
+    action_probs: ActionProbs,
+    observations: dict[str, np.ndarray],
+    groups: Mapping[str, FeatureGroup] | None = None,
+    quantiles: Sequence[float] = (0.1, 0.9),
+) -> list[Sensitivity]:
+    """The observed variant, then per group one per quantile (``"widths at q0.9"``).
+
+    A partial dependence (Friedman 2001) on the action distribution: every
+    frame with the group at the batch's ``q``-quantile (``at_quantile``), so
+    ``P(SLOWER)`` at q0.9 against q0.1 says which way the group pushes the
+    policy, within the values it met. ``groups`` defaults to ``QUANTILE_GROUPS``.
+    """
+    if groups is None:
+        groups = {name: FEATURE_GROUPS[name] for name in QUANTILE_GROUPS}
+    n = _batch_size(observations)
+    base = _checked_probs(action_probs(observations), n)
+    rows = [_shift(OBSERVED, base, base)]
+    for name, group in groups.items():
+        for q in quantiles:
+            probs = _checked_probs(action_probs(at_quantile(observations, group, q)), n)
+            rows.append(_shift(f"{name} at q{q:g}", probs, base))
     return rows
 
 

@@ -2,7 +2,7 @@
 
     python bench/agent_probe.py --policies RUN.zip [RUN.zip ...] [--labels A B ...] \\
         [--driver default] [--weather mix] [--episodes 20] [--seed 5] [--factors 2,4] \\
-        [--permutation-seed 0] [--json OUT]
+        [--permutation-seed 0] [--quantiles 0.1,0.9] [--json OUT]
 
 One driver policy (``--driver``, any ``mcff agent eval --policy``) drives
 MCFFDrive-v0 with the MCFF perception for ``--episodes`` episodes, and every
@@ -19,12 +19,16 @@ velocity, position and ego speed) across the frames (``--permutation-seed``). Th
 policy answers the frames as its own perception shows them: a policy trained
 ``blind`` (its run's manifest) gets the uncertainty zeroed, so its rows for the
 uncertainty groups are 0 by construction and its others are the control.
+A third table, on the same views, gives the direction: P(SLOWER) with every
+frame's group at each ``--quantiles`` of the values observed
+(``QUANTILE_GROUPS``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,9 +37,12 @@ import numpy as np
 from agents.evaluate import ENV_ID, episode_seeds, load_policy, run_episode
 from agents.sensitivity import (
     FEATURE_GROUPS,
+    QUANTILE_GROUPS,
+    ActionProbs,
     Sensitivity,
     action_sensitivity,
     permutation_sensitivity,
+    quantile_sensitivity,
     sb3_action_probs,
     stack_observations,
     variant_names,
@@ -78,11 +85,24 @@ def row(label: str, frames: str, n: int, rows: list[Sensitivity]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def permutation_row(label: str, view: str, frames: str, n: int, rows: list[Sensitivity]) -> str:
+def permutation_cells(rows: list[Sensitivity]) -> list[str]:
+    """Per permuted group: the change of P(SLOWER) / total variation from observed."""
     observed = rows[0].p("SLOWER")
-    cells = [label, view, frames, str(n), f"{observed:.3f}"]
-    cells += [f"{r.p('SLOWER') - observed:+.3f} / {r.total_variation:.3f}" for r in rows[1:]]
-    return "| " + " | ".join(cells) + " |"
+    return [f"{r.p('SLOWER') - observed:+.3f} / {r.total_variation:.3f}" for r in rows[1:]]
+
+
+def quantile_cells(rows: list[Sensitivity], per_group: int) -> list[str]:
+    """Per group: P(SLOWER) at each of its ``per_group`` quantiles."""
+    shifted = rows[1:]
+    return [
+        " / ".join(f"{r.p('SLOWER'):.3f}" for r in shifted[i : i + per_group])
+        for i in range(0, len(shifted), per_group)
+    ]
+
+
+def print_header(header: list[str]) -> None:
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
 
 
 def sensitivity_json(rows: list[Sensitivity]) -> list[dict[str, Any]]:
@@ -107,6 +127,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--factors", default="2,4")
     parser.add_argument("--permutation-seed", type=int, default=0)
+    parser.add_argument("--quantiles", default="0.1,0.9")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     labels = args.labels or [p.parent.name for p in args.policies]
@@ -118,6 +139,12 @@ def main() -> None:
         parser.error(f"--factors must be numbers separated by commas, got {args.factors!r}")
     if not all(np.isfinite(f) and f >= 0.0 for f in factors):
         parser.error(f"--factors must be finite and >= 0, got {args.factors!r}")
+    try:
+        quantiles = [float(q) for q in args.quantiles.split(",")]
+    except ValueError:
+        parser.error(f"--quantiles must be numbers separated by commas, got {args.quantiles!r}")
+    if not all(0.0 <= q <= 1.0 for q in quantiles):
+        parser.error(f"--quantiles must be in [0, 1], got {args.quantiles!r}")
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.json is not None and args.json.exists():
@@ -139,8 +166,7 @@ def main() -> None:
     header = ["policy", "frames", "n"]
     header += [f"P(SLOWER) {v}" for v in variants] + [f"P(FASTER) {v}" for v in variants]
     header += [f"TV / changed, {v}" for v in shifted]
-    print("| " + " | ".join(header) + " |")
-    print("|" + "---|" * len(header))
+    print_header(header)
     report: dict[str, Any] = {"frames": len(weathers), "variants": variants, "policies": {}}
     groups = [("all", np.ones(len(weathers), dtype=bool))]
     groups += [(w, weathers == w) for w in sorted(set(weathers.tolist()))]
@@ -151,26 +177,54 @@ def main() -> None:
             print(row(label, name, int(keep.sum()), rows))
             report["policies"][label][name] = sensitivity_json(rows)
 
+    views = [policy.perception or "unknown" for policy in loaded]  # unknown, oracle: as observed
+
+    def own_view_table(
+        probe_rows: Callable[[ActionProbs, dict[str, np.ndarray]], list[Sensitivity]],
+        cells: Callable[[list[Sensitivity]], list[str]],
+    ) -> dict[str, Any]:
+        """Each policy's rows on its own perception's view, all frames and per weather."""
+        table: dict[str, Any] = {}
+        for label, probe, view in zip(labels, probes, views, strict=True):
+            own = without_uncertainty(observations) if view == "blind" else observations
+            entry: dict[str, Any] = {"view": view}
+            for name, keep in groups:
+                rows = probe_rows(probe, subset(own, keep))
+                line = [label, view, name, str(int(keep.sum())), f"{rows[0].p('SLOWER'):.3f}"]
+                print("| " + " | ".join(line + cells(rows)) + " |")
+                entry[name] = sensitivity_json(rows)
+            table[label] = entry
+        return table
+
     print(
         f"\nPermutation probe (seed {args.permutation_seed}), each policy on its own "
         "perception's view; cells: P(SLOWER) observed, then per permuted group "
         "the change of P(SLOWER) / total variation from observed\n"
     )
-    header = ["policy", "view", "frames", "n", "P(SLOWER)", *FEATURE_GROUPS]
-    print("| " + " | ".join(header) + " |")
-    print("|" + "---|" * len(header))
-    report["permutation"] = {"seed": args.permutation_seed, "policies": {}}
-    for label, probe, policy in zip(labels, probes, loaded, strict=True):
-        view = policy.perception or "unknown"  # unknown and oracle: shown as observed
-        own = without_uncertainty(observations) if view == "blind" else observations
-        entry: dict[str, Any] = {"view": view}
-        for name, keep in groups:
-            # One generator per row: a row's permutation does not depend on the rows before it.
-            rng = np.random.default_rng(args.permutation_seed)
-            rows = permutation_sensitivity(probe, subset(own, keep), rng)
-            print(permutation_row(label, view, name, int(keep.sum()), rows))
-            entry[name] = sensitivity_json(rows)
-        report["permutation"]["policies"][label] = entry
+    print_header(["policy", "view", "frames", "n", "P(SLOWER)", *FEATURE_GROUPS])
+    report["permutation"] = {
+        "seed": args.permutation_seed,
+        # One generator per row: a row's permutations do not depend on the rows before it.
+        "policies": own_view_table(
+            lambda probe, obs: permutation_sensitivity(
+                probe, obs, np.random.default_rng(args.permutation_seed)
+            ),
+            permutation_cells,
+        ),
+    }
+    print(
+        f"\nQuantile probe, each policy on its own perception's view; cells: P(SLOWER) "
+        f"observed, then per group P(SLOWER) with the group at quantile "
+        f"{' / '.join(f'{q:g}' for q in quantiles)} of the frames' values\n"
+    )
+    print_header(["policy", "view", "frames", "n", "P(SLOWER)", *QUANTILE_GROUPS])
+    report["quantile"] = {
+        "quantiles": quantiles,
+        "policies": own_view_table(
+            lambda probe, obs: quantile_sensitivity(probe, obs, quantiles=quantiles),
+            lambda rows: quantile_cells(rows, len(quantiles)),
+        ),
+    }
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1))

@@ -76,6 +76,14 @@ def test_one_episode_probe_writes_its_table_and_json(
         assert entry["total_variation"] == 0.0, entry["variant"]
     assert f"| b | blind | all | {frames} |" in done.stdout
     assert f"| p | unknown | fog | {frames} |" in done.stdout
+
+    quantile = report["quantile"]
+    assert quantile["quantiles"] == [0.1, 0.9]
+    names = [r["variant"] for r in quantile["policies"]["b"]["fog"]]
+    assert names[:3] == ["observed", "widths at q0.1", "widths at q0.9"]
+    assert names[-1] == "ego speed at q0.9" and len(names) == 11
+    for entry in quantile["policies"]["b"]["all"][1:7]:  # widths, NMI, scene: all 0 blind
+        assert entry["total_variation"] == 0.0, entry["variant"]
     again = _run(*args, "--episodes", "1", "--json", str(out))
     assert again.returncode == 2 and "not overwriting" in again.stderr
 
@@ -95,6 +103,8 @@ def test_a_dqn_or_missing_policy_is_refused_before_any_episode(
         ("--factors", "2,x", "numbers separated by commas"),
         ("--factors", "-1", "finite and >= 0"),
         ("--episodes", "0", "--episodes must be >= 1"),
+        ("--quantiles", "0.1,y", "--quantiles must be numbers"),
+        ("--quantiles", "1.5", "--quantiles must be in [0, 1]"),
     ]:
         bad = _run("--policies", str(dqn), flag, value)
         assert bad.returncode == 2 and message in bad.stderr, bad.stderr

@@ -10,10 +10,13 @@ from agents.sensitivity import (
     BLIND_VIEW,
     FEATURE_GROUPS,
     OBSERVED,
+    QUANTILE_GROUPS,
     FeatureGroup,
     action_sensitivity,
+    at_quantile,
     permutation_sensitivity,
     permuted,
+    quantile_sensitivity,
     sb3_action_probs,
     stack_observations,
     widened,
@@ -217,6 +220,55 @@ def test_the_blind_view_has_no_uncertainty_to_permute() -> None:
     # The score rows move between slots of different frames, so the sums change.
     assert rows["permuted score"].total_variation > 0.0
     assert blind["objects"][..., OBJ_SCORE].any()
+
+
+def test_at_quantile_sets_the_valid_slots_to_the_batch_quantile() -> None:
+    obs = _batch(b=8, seed=5)
+    before = {k: v.copy() for k, v in obs.items()}
+    valid = obs["mask"] > 0
+    columns = list(WIDTH_FEATURES)
+    for q in (0.0, 0.9, 1.0):
+        shown = at_quantile(obs, FEATURE_GROUPS["widths"], q)
+        expected = np.quantile(obs["objects"][valid][:, columns], q, axis=0)
+        np.testing.assert_allclose(
+            shown["objects"][valid][:, columns], np.tile(expected, (valid.sum(), 1)), rtol=1e-6
+        )
+        assert not shown["objects"][~valid].any()
+        others = [c for c in range(F) if c not in columns]
+        np.testing.assert_array_equal(shown["objects"][..., others], obs["objects"][..., others])
+    top = at_quantile(obs, FEATURE_GROUPS["widths"], 1.0)["objects"][valid][:, OBJ_MAU]
+    assert np.all(top == obs["objects"][valid][:, OBJ_MAU].max())  # q = 1 is the batch's maximum
+    scene = at_quantile(obs, FEATURE_GROUPS["scene MAU, NMI"], 0.5)["scene"]
+    np.testing.assert_allclose(
+        scene[:, SCENE_NMI], np.median(obs["scene"][:, SCENE_NMI]), rtol=1e-6
+    )
+    np.testing.assert_array_equal(scene[:, SCENE_COUNT], obs["scene"][:, SCENE_COUNT])
+    for key in obs:
+        np.testing.assert_array_equal(obs[key], before[key])
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match=r"q must be in \[0, 1\]"):
+            at_quantile(obs, FEATURE_GROUPS["NMI"], bad)
+
+
+def test_the_quantile_probe_gives_the_direction_in_closed_form() -> None:
+    obs = _batch(b=10, seed=6)
+    rows = {r.variant: r for r in quantile_sensitivity(_slows_with_mau, obs)}
+    assert list(rows) == [OBSERVED] + [f"{g} at q{q}" for g in QUANTILE_GROUPS for q in (0.1, 0.9)]
+    valid = obs["mask"] > 0
+
+    def p_slower(mau: float) -> float:
+        return float(np.exp(10 * mau) / (np.exp(10 * mau) + A - 1))
+
+    for q in (0.1, 0.9):
+        # Every frame's nearest slot gets the quantile, so every frame answers alike.
+        mau = float(np.quantile(obs["objects"][valid][:, OBJ_MAU], q))
+        assert rows[f"widths at q{q}"].p("SLOWER") == pytest.approx(p_slower(mau), rel=1e-5)
+    assert rows["widths at q0.9"].p("SLOWER") > rows["widths at q0.1"].p("SLOWER")
+    for name in ("NMI", "score", "ego speed", "scene MAU, NMI"):
+        assert rows[f"{name} at q0.9"].total_variation == pytest.approx(0.0, abs=1e-12)
+    # Blind, the widths are 0 in every slot: each quantile is 0 and nothing moves.
+    blind = quantile_sensitivity(_slows_with_mau, without_uncertainty(obs))
+    assert all(r.total_variation == pytest.approx(0.0, abs=1e-12) for r in blind)
 
 
 def test_a_feature_group_names_what_it_refuses() -> None:
