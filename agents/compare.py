@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from agents.evaluate import METRICS
 
 TABLE_METRICS = (
@@ -114,6 +116,33 @@ def mcnemar_exact_p(only_a: int, only_b: int) -> float:
         return 1.0
     tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2.0**n
     return min(1.0, 2.0 * tail)
+
+
+MAX_SIGN_FLIP_PAIRS = 20
+"""``sign_flip_p`` enumerates 2^n sign patterns; beyond this many pairs it refuses."""
+
+
+def sign_flip_p(differences: list[float]) -> float:
+    """Two-sided exact sign-flip (Fisher-Pitman) p-value of paired differences' mean being 0.
+
+    Under the null each difference is as likely with either sign: ``p`` is the
+    fraction of the ``2^n`` sign patterns whose ``|sum|`` is at least the
+    observed one (so never below ``2 / 2^n``, and 1.0 when every difference is
+    0). Unlike the paired t-test it assumes no normality, which seed-level
+    crash rates (mostly 0, a few large) do not have.
+    """
+    n = len(differences)
+    if not 1 <= n <= MAX_SIGN_FLIP_PAIRS:
+        raise ValueError(f"sign_flip_p needs 1 to {MAX_SIGN_FLIP_PAIRS} differences, got {n}")
+    values = [float(d) for d in differences]
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"differences must be finite, got {differences}")
+    observed = abs(math.fsum(values))
+    patterns = (np.arange(2**n)[:, None] >> np.arange(n)) & 1  # (2^n, n), every sign pattern
+    sums = np.abs((1 - 2 * patterns) @ np.array(values))
+    # A tolerance, so that a pattern tying the observed sum is never lost to rounding.
+    at_least = int(np.count_nonzero(sums >= observed - 1e-12 * (1.0 + observed)))
+    return at_least / 2**n
 
 
 def paired_crashes(

@@ -15,7 +15,8 @@ Per seed: each side's collision rate, mean speed and return, and the paired
 crashes on the shared episode seeds (McNemar). Over seeds: the
 mean with a Student-t interval over training seeds, A's collision rate
 relative to B's (the issue's "30 % lower"), its speed relative to B's, the
-paired t-test over seeds of the collision-rate difference, and McNemar on
+paired t-test and the exact sign-flip test over seeds of the collision-rate
+difference (the latter assumes no normality; up to 20 seeds), and McNemar on
 all episodes pooled. ``--by-weather`` adds the seeds' episodes pooled by the
 weather each one drew (weather-mix reports): crashes, mean speed and the
 paired crashes per weather, which shows whether an agent slows down where its
@@ -32,7 +33,7 @@ from typing import Any
 
 from detector_tables import load, table  # bench/, beside this script
 
-from agents.compare import mcnemar_exact_p, paired_crashes
+from agents.compare import MAX_SIGN_FLIP_PAIRS, mcnemar_exact_p, paired_crashes, sign_flip_p
 from agents.evaluate import EpisodeStats, mean_interval, summarize, t_two_sided_p
 
 METRICS = ("collision_rate", "mean_speed_mps", "return")
@@ -209,9 +210,14 @@ def seeds_report(
         else:  # identical differences: t is infinite, or 0 when they are all 0
             t = math.copysign(math.inf, mean) if mean else 0.0
         p_value = t_two_sided_p(t, n - 1)
+        flip = (
+            f"; exact sign-flip p = {sign_flip_p(paired):.3g} (its floor {2 / 2**n:.3g})"
+            if n <= MAX_SIGN_FLIP_PAIRS
+            else ""
+        )
         out.append(
             f"- paired over seeds, collision-rate difference {a} - {b}: mean {mean:+.3f}, "
-            f"t = {fmt(t, '.2f')} ({n - 1} df), two-sided p = {fmt(p_value, '.3g')}."
+            f"t = {fmt(t, '.2f')} ({n - 1} df), two-sided p = {fmt(p_value, '.3g')}{flip}."
         )
     out.append(
         f"- pooled over seeds and episodes: only {a} crashed {pooled[0]}, only {b} {pooled[1]}, "

@@ -75,6 +75,8 @@ def test_by_weather_pools_the_seeds_episodes_per_drawn_weather(tmp_path: Path) -
     cmd += ["--pattern", "{perception}_s{seed}"]
     plain = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     assert "By the weather drawn" not in plain
+    # Collision rates 1/3 against 1/3 (seed 0) and 2/3 against 2/3 (seed 1): no difference.
+    assert "t = 0.00 (1 df), two-sided p = 1; exact sign-flip p = 1 (its floor 0.5)." in plain
     out = subprocess.run([*cmd, "--by-weather"], check=True, capture_output=True, text=True)
     rows = {line.split(" | ")[0].lstrip("| "): line for line in out.stdout.splitlines()}
     # fog: mcff crashed in 3 of 4 (s0 ep0, s1 ep0 and ep2) at (10 + 12 + 11 + 12) / 4 m/s;

@@ -9,9 +9,11 @@ from typing import Any
 import pytest
 
 from agents.compare import (
+    MAX_SIGN_FLIP_PAIRS,
     mcnemar_exact_p,
     paired_collisions,
     paired_table,
+    sign_flip_p,
     unique_labels,
     weather_table,
 )
@@ -32,6 +34,25 @@ def test_mcnemar_closed_forms() -> None:
     assert math.isclose(mcnemar_exact_p(0, 1), 1.0)
     with pytest.raises(ValueError, match=">= 0"):
         mcnemar_exact_p(-1, 2)
+
+
+def test_sign_flip_known_values() -> None:
+    # [1, 2, 3]: only all-plus and all-minus reach |sum| 6, 2 of 8 patterns.
+    assert sign_flip_p([1.0, 2.0, 3.0]) == 0.25
+    # [1, 2, 3, -0.5]: |sum| 5.5 is reached by (1, 2, 3, +-0.5) and their negatives.
+    assert sign_flip_p([1.0, 2.0, 3.0, -0.5]) == 4 / 16
+    assert sign_flip_p([0.02] * 8) == 2 / 256  # the floor of eight pairs
+    assert sign_flip_p([-0.02] * 8) == 2 / 256  # two-sided
+    assert sign_flip_p([0.0, 0.0]) == 1.0 and sign_flip_p([1.0, -1.0]) == 1.0
+    assert sign_flip_p([0.5]) == 1.0  # one pair can never reject
+    # A zero difference ties under either sign, in floats that do not add exactly.
+    assert sign_flip_p([0.1, 0.2, 0.3, 0.0]) == 4 / 16
+    assert sign_flip_p([0.1, 0.2, -0.3]) == 1.0  # a mean of 0
+    for bad in ([], [0.1] * (MAX_SIGN_FLIP_PAIRS + 1)):
+        with pytest.raises(ValueError, match="differences, got"):
+            sign_flip_p(bad)
+    with pytest.raises(ValueError, match="finite"):
+        sign_flip_p([0.1, float("nan")])
 
 
 def test_pairs_count_discordant_crashes_on_shared_seeds_only() -> None:
