@@ -15,10 +15,11 @@ changes, over all frames and per weather. Prints a markdown table.
 
 A second table permutes one feature group at a time (``FEATURE_GROUPS``:
 widths, NMI, the scene's MAU and NMI, score, and three yardsticks, relative
-velocity, position and ego speed) across the frames (``--permutation-seed``). There each
-policy answers the frames as its own perception shows them: a policy trained
-``blind`` (its run's manifest) gets the uncertainty zeroed, so its rows for the
-uncertainty groups are 0 by construction and its others are the control.
+velocity, position and ego speed) across the frames (``--permutation-seed``).
+There each policy answers the frames as its own perception shows them: a
+policy trained ``blind`` (its run's manifest) gets the uncertainty zeroed, so
+its rows for the uncertainty groups are 0 by construction and its others are
+the control. ``--policies default`` is the shipped policy (trained ``mcff``).
 A third table, on the same views, gives the direction: P(SLOWER) with every
 frame's group at each ``--quantiles`` of the values observed
 (``QUANTILE_GROUPS``).
@@ -130,7 +131,7 @@ def main() -> None:
     parser.add_argument("--quantiles", default="0.1,0.9")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    labels = args.labels or [p.parent.name for p in args.policies]
+    labels = args.labels or [p.parent.name or str(p) for p in args.policies]  # "default"
     if len(labels) != len(args.policies):
         parser.error(f"{len(args.policies)} policies but {len(labels)} labels")
     try:
