@@ -20,7 +20,7 @@ with the group set to a low and a high quantile of the values observed.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -101,15 +101,14 @@ def action_sensitivity(
 
     ``observations`` batched, (B, ...) per key, B >= 1.
     """
-    n = _batch_size(observations)
-    shown = [observations, *(widened(observations, f) for f in factors)]
-    shown.append(without_uncertainty(observations))
-    base = _checked_probs(action_probs(observations), n)
-    rows = []
-    for name, obs in zip(variant_names(factors), shown, strict=True):
-        probs = base if obs is observations else _checked_probs(action_probs(obs), n)
-        rows.append(_shift(name, probs, base))
-    return rows
+    _, *names, blind = variant_names(factors)
+
+    def shown() -> Iterator[tuple[str, dict[str, np.ndarray]]]:
+        for name, factor in zip(names, factors, strict=True):
+            yield name, widened(observations, factor)
+        yield blind, without_uncertainty(observations)
+
+    return _answers(action_probs, observations, shown())
 
 
 @dataclass(frozen=True)
@@ -229,13 +228,9 @@ def permutation_sensitivity(
     ``observations`` batched, (B, ...) per key, B >= 1; one permutation per group,
     drawn from ``rng`` in the order of ``groups``.
     """
-    n = _batch_size(observations)
-    base = _checked_probs(action_probs(observations), n)
-    rows = [_shift(OBSERVED, base, base)]
-    for name, group in groups.items():
-        probs = _checked_probs(action_probs(permuted(observations, group, rng)), n)
-        rows.append(_shift(f"permuted {name}", probs, base))
-    return rows
+    # A generator: each permutation is drawn when its variant is answered, in group order.
+    shown = ((f"permuted {name}", permuted(observations, g, rng)) for name, g in groups.items())
+    return _answers(action_probs, observations, shown)
 
 
 QUANTILE_GROUPS: tuple[str, ...] = ("widths", "NMI", "scene MAU, NMI", "score", "ego speed")
@@ -257,13 +252,25 @@ def quantile_sensitivity(
     """
     if groups is None:
         groups = {name: FEATURE_GROUPS[name] for name in QUANTILE_GROUPS}
+    shown = (
+        (f"{name} at q{q:g}", at_quantile(observations, group, q))
+        for name, group in groups.items()
+        for q in quantiles
+    )
+    return _answers(action_probs, observations, shown)
+
+
+def _answers(
+    action_probs: ActionProbs,
+    observations: dict[str, np.ndarray],
+    shown: Iterable[tuple[str, dict[str, np.ndarray]]],
+) -> list[Sensitivity]:
+    """The observed variant, then one row per ``(variant, observations shown)``, in order."""
     n = _batch_size(observations)
     base = _checked_probs(action_probs(observations), n)
     rows = [_shift(OBSERVED, base, base)]
-    for name, group in groups.items():
-        for q in quantiles:
-            probs = _checked_probs(action_probs(at_quantile(observations, group, q)), n)
-            rows.append(_shift(f"{name} at q{q:g}", probs, base))
+    for name, obs in shown:
+        rows.append(_shift(name, _checked_probs(action_probs(obs), n), base))
     return rows
 
 
