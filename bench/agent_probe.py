@@ -179,6 +179,15 @@ def main() -> None:
             report["policies"][label][name] = sensitivity_json(rows)
 
     views = [policy.perception or "unknown" for policy in loaded]  # unknown, oracle: as observed
+    # Each perception's view of the frames, split by weather once for both tables.
+    blind_view = without_uncertainty(observations)
+    frames = {
+        view: {
+            name: subset(blind_view if view == "blind" else observations, keep)
+            for name, keep in groups
+        }
+        for view in set(views)
+    }
 
     def own_view_table(
         probe_rows: Callable[[ActionProbs, dict[str, np.ndarray]], list[Sensitivity]],
@@ -187,10 +196,9 @@ def main() -> None:
         """Each policy's rows on its own perception's view, all frames and per weather."""
         table: dict[str, Any] = {}
         for label, probe, view in zip(labels, probes, views, strict=True):
-            own = without_uncertainty(observations) if view == "blind" else observations
             entry: dict[str, Any] = {"view": view}
             for name, keep in groups:
-                rows = probe_rows(probe, subset(own, keep))
+                rows = probe_rows(probe, frames[view][name])
                 line = [label, view, name, str(int(keep.sum())), f"{rows[0].p('SLOWER'):.3f}"]
                 print("| " + " | ".join(line + cells(rows)) + " |")
                 entry[name] = sensitivity_json(rows)
