@@ -155,8 +155,6 @@ def _finite_or_none(values: dict[str, float]) -> dict[str, float | None]:
 
 def run_eval(args: argparse.Namespace) -> int:
     """Handler of ``mcff detector eval``."""
-    import numpy as np
-
     from detector import kitti_io
     from detector.kitti_eval import EvalConfig, evaluate, load_split
     from detector.uncertainty import evaluate_with_uncertainty
@@ -180,20 +178,8 @@ def run_eval(args: argparse.Namespace) -> int:
     # --- read ---------------------------------------------------------------------
     try:
         loaded = load_split(args.data, args.pred, args.split, frame_ids=frame_ids)
-        lower, upper = [], []
         if with_bounds:
-            for frame_id, dt in zip(loaded.frame_ids, loaded.dt, strict=True):
-                path = args.pred / f"{frame_id}.npz"
-                if not path.is_file():
-                    # Only frames without a result file get here (checked above).
-                    lower.append(np.zeros((0, 8, 3)))
-                    upper.append(np.zeros((0, 8, 3)))
-                    continue
-                bounds = kitti_io.read_bounds(path)
-                if len(bounds) != len(dt):
-                    raise ValueError(f"{path}: {len(bounds)} bounds rows but {len(dt)} result rows")
-                lower.append(bounds.lower)
-                upper.append(bounds.upper)
+            lower, upper = kitti_io.read_split_bounds(args.pred, loaded.frame_ids, loaded.dt)
     except (OSError, ValueError) as exc:
         print(f"mcff detector eval: error: {exc}", file=sys.stderr)
         return 2

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO
@@ -325,6 +325,32 @@ def read_bounds(path: str | Path) -> PredictionBounds:
         return PredictionBounds(
             **{key: data[key] for key in ("corners", "lower", "upper", "nmi", "mau")}
         )
+
+
+def read_split_bounds(
+    pred_dir: str | Path, frame_ids: Sequence[str], detections: Sequence[ObjectLabels]
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Lower and upper (K_i, 8, 3) bounds of each frame's result rows, from ``PRED/<id>.npz``.
+
+    ``detections`` are the frames' result files as read; a frame without
+    detections may lack its bounds file (no rows), any other may not.
+    """
+    pred_dir = Path(pred_dir)
+    lower, upper = [], []
+    for frame_id, dt in zip(frame_ids, detections, strict=True):
+        path = pred_dir / f"{frame_id}.npz"
+        if not path.is_file() and not len(dt):
+            lower.append(np.zeros((0, 8, 3)))
+            upper.append(np.zeros((0, 8, 3)))
+            continue
+        if not path.is_file():
+            raise ValueError(f"{path}: no bounds file for the {len(dt)} result rows of {frame_id}")
+        bounds = read_bounds(path)
+        if len(bounds) != len(dt):
+            raise ValueError(f"{path}: {len(bounds)} bounds rows but {len(dt)} result rows")
+        lower.append(bounds.lower)
+        upper.append(bounds.upper)
+    return lower, upper
 
 
 def write_bounds(path: str | Path, bounds: PredictionBounds) -> None:

@@ -24,6 +24,10 @@ implies).
   is reported as metric ``"3d_unc"`` beside ``"3d"``, never in its place.
   With zero-width bounds the clipped corners are the detection's own, so it
   equals AP3D.
+- Two detectors on the objects both matched (``matched_objects``,
+  ``compare_on_shared_objects``): MAU and coverage of each over the same
+  ground-truth boxes, so "narrower at equal coverage" is judged object by
+  object, with a bootstrap over frames for the difference of the MAUs.
 """
 
 from __future__ import annotations
@@ -186,29 +190,18 @@ def evaluate_uncertainty(
     config = config or EvalConfig()
     bounds = _frames(gt, dt, lower, upper)
     cls = config.current_class.lower()
-    widths, gt_c, lo_m, up_m = [], [], [], []
-    for g, d, (lo, up) in zip(gt, dt, bounds, strict=True):
-        keep = np.char.lower(d.type.astype(str)) == cls
-        lo, up = lo[keep], up[keep]
-        widths.append(up - lo)
-        gts = g.select(np.char.lower(g.type.astype(str)) == cls)
-        if not keep.any() or not len(gts):
-            continue
-        score = d.score[keep] if d.score is not None else np.zeros(int(keep.sum()))
-        match = match_detections(d.boxes[keep], score, gts.boxes, config.iou_threshold)
-        hit = match >= 0
-        gt_c.append(boxes_to_corners(gts.boxes[match[hit]]))
-        lo_m.append(lo[hit])
-        up_m.append(up[hit])
+    widths = [
+        (up - lo)[np.char.lower(d.type.astype(str)) == cls]
+        for d, (lo, up) in zip(dt, bounds, strict=True)
+    ]
     all_widths = np.concatenate(widths) if widths else np.zeros((0, 8, 3))
     n_det = len(all_widths)
     mau = float(all_widths.mean()) if n_det else float("nan")
     width = all_widths.reshape(-1, 3).mean(axis=0) if n_det else np.full(3, np.nan)
-    if gt_c:
-        cov_c, cov_b = coverage(np.concatenate(gt_c), np.concatenate(lo_m), np.concatenate(up_m))
-        n_matched = sum(len(c) for c in gt_c)
-    else:
-        cov_c, cov_b, n_matched = float("nan"), float("nan"), 0
+    matched = matched_objects(gt, dt, lower, upper, config=config)
+    n_matched = len(matched)
+    cov_c = float(matched.inside.mean()) if n_matched else float("nan")
+    cov_b = float(matched.inside.all(axis=1).mean()) if n_matched else float("nan")
     return UncertaintyResult(
         mau=mau,
         coverage_coordinate=cov_c,
@@ -217,6 +210,157 @@ def evaluate_uncertainty(
         num_detections=n_det,
         num_matched=n_matched,
         iou_threshold=config.iou_threshold,
+    )
+
+
+@dataclass(frozen=True)
+class MatchedObjects:
+    """The ground-truth objects one detector matched, with its bounds on each.
+
+    ``frame`` and ``gt_index`` (M,) name each object (its frame, its row among
+    that frame's ground truth of the class); ``width`` (M,) the matched box's
+    ``u`` in metres; ``inside`` (M, 24) whether each ground-truth coordinate
+    lies in the box's interval.
+    """
+
+    frame: np.ndarray
+    gt_index: np.ndarray
+    width: np.ndarray
+    inside: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    def keys(self) -> list[tuple[int, int]]:
+        """``(frame, gt_index)`` of each object, the identity two detectors share."""
+        return list(zip(self.frame.tolist(), self.gt_index.tolist(), strict=True))
+
+    def select(self, rows: np.ndarray) -> MatchedObjects:
+        """The objects at ``rows`` (M',) of this set."""
+        return MatchedObjects(
+            self.frame[rows], self.gt_index[rows], self.width[rows], self.inside[rows]
+        )
+
+
+def matched_objects(
+    gt: Sequence[ObjectLabels],
+    dt: Sequence[ObjectLabels],
+    lower: Sequence[np.ndarray],
+    upper: Sequence[np.ndarray],
+    *,
+    config: EvalConfig | None = None,
+) -> MatchedObjects:
+    """The objects of ``config.current_class`` matched as in ``evaluate_uncertainty``.
+
+    Arguments as there; objects in frame order, within a frame in detection order.
+    """
+    config = config or EvalConfig()
+    bounds = _frames(gt, dt, lower, upper)
+    cls = config.current_class.lower()
+    frame, gt_index, width, inside = [], [], [], []
+    for i, (g, d, (lo, up)) in enumerate(zip(gt, dt, bounds, strict=True)):
+        keep = np.char.lower(d.type.astype(str)) == cls
+        gts = g.select(np.char.lower(g.type.astype(str)) == cls)
+        if not keep.any() or not len(gts):
+            continue
+        score = d.score[keep] if d.score is not None else np.zeros(int(keep.sum()))
+        match = match_detections(d.boxes[keep], score, gts.boxes, config.iou_threshold)
+        hit = match >= 0
+        lo, up = lo[keep][hit], up[keep][hit]
+        gt_corners = boxes_to_corners(gts.boxes[match[hit]])
+        frame.append(np.full(int(hit.sum()), i, dtype=np.int64))
+        gt_index.append(match[hit])
+        width.append(box_uncertainty(lo, up))
+        inside.append(((gt_corners >= lo) & (gt_corners <= up)).reshape(-1, 24))
+    if not frame:
+        none = np.zeros(0, dtype=np.int64)
+        return MatchedObjects(none, none, np.zeros(0), np.zeros((0, 24), dtype=bool))
+    return MatchedObjects(
+        np.concatenate(frame),
+        np.concatenate(gt_index),
+        np.concatenate(width),
+        np.concatenate(inside),
+    )
+
+
+@dataclass(frozen=True)
+class SharedComparison:
+    """Detectors A and B on the ground-truth objects both matched.
+
+    ``mau_a``/``mau_b`` metres, the mean ``u`` of each one's boxes on the
+    ``num_objects`` shared objects (in ``num_frames`` frames); coverages are
+    fractions on the same objects; ``difference`` = ``mau_a - mau_b`` with its
+    bootstrap interval ``difference_low``/``difference_high`` at
+    ``confidence``, frames resampled with replacement (the objects of one
+    frame are not independent); ``fraction_a_narrower`` of the objects where
+    A's box is strictly narrower. NaN where no object is shared.
+    """
+
+    num_objects: int
+    num_frames: int
+    mau_a: float
+    mau_b: float
+    coverage_coordinate_a: float
+    coverage_coordinate_b: float
+    coverage_box_a: float
+    coverage_box_b: float
+    difference: float
+    difference_low: float
+    difference_high: float
+    fraction_a_narrower: float
+    confidence: float
+    resamples: int
+
+    def to_dict(self) -> dict[str, float]:
+        return {key: float(value) for key, value in vars(self).items()}
+
+
+def compare_on_shared_objects(
+    a: MatchedObjects,
+    b: MatchedObjects,
+    rng: np.random.Generator,
+    *,
+    resamples: int = 2000,
+    confidence: float = 0.95,
+) -> SharedComparison:
+    """MAU and coverage of A and B on the objects both matched (same frame and ground truth)."""
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    row_of_a = {key: i for i, key in enumerate(a.keys())}
+    pairs = [(row_of_a[key], j) for j, key in enumerate(b.keys()) if key in row_of_a]
+    if not pairs:
+        nan = float("nan")
+        return SharedComparison(
+            0, 0, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, confidence, resamples
+        )
+    rows = np.asarray(pairs, dtype=np.int64)
+    sa, sb = a.select(rows[:, 0]), b.select(rows[:, 1])
+    frames, frame_of_object = np.unique(sa.frame, return_inverse=True)
+    # Per frame the summed width difference and the object count: a resample of
+    # frames then gives its mean difference without revisiting the objects.
+    diff_sum = np.bincount(frame_of_object, weights=sa.width - sb.width, minlength=len(frames))
+    count = np.bincount(frame_of_object, minlength=len(frames)).astype(np.float64)
+    draws = rng.integers(0, len(frames), size=(resamples, len(frames)))
+    boot = diff_sum[draws].sum(axis=1) / count[draws].sum(axis=1)
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(boot, [tail, 1.0 - tail])
+    return SharedComparison(
+        num_objects=len(rows),
+        num_frames=len(frames),
+        mau_a=float(sa.width.mean()),
+        mau_b=float(sb.width.mean()),
+        coverage_coordinate_a=float(sa.inside.mean()),
+        coverage_coordinate_b=float(sb.inside.mean()),
+        coverage_box_a=float(sa.inside.all(axis=1).mean()),
+        coverage_box_b=float(sb.inside.all(axis=1).mean()),
+        difference=float((sa.width - sb.width).mean()),
+        difference_low=float(low),
+        difference_high=float(high),
+        fraction_a_narrower=float((sa.width < sb.width).mean()),
+        confidence=confidence,
+        resamples=resamples,
     )
 
 

@@ -167,6 +167,26 @@ def test_bounds_round_trip(tmp_path):
         np.testing.assert_array_equal(getattr(again, key), getattr(bounds, key))
 
 
+def test_split_bounds_follow_the_result_rows(tmp_path):
+    rng = np.random.default_rng(2)
+    corners = rng.normal(size=(2, 8, 3))
+    bounds = kitti_io.PredictionBounds(corners, corners - 1, corners + 1, np.ones(2), np.ones(2))
+    kitti_io.write_bounds(tmp_path / "000000.npz", bounds)
+    labels = kitti_io.parse_labels(
+        "Car 0 0 0 0 0 10 10 1.5 1.6 3.9 0 1.6 20 0 0.9\n" * 2, "two cars"
+    )
+    none = ObjectLabels.empty(with_score=True)
+    # A frame without detections needs no bounds file; it gets no rows.
+    lower, upper = kitti_io.read_split_bounds(tmp_path, ["000000", "000001"], [labels, none])
+    np.testing.assert_array_equal(lower[0], corners - 1)
+    np.testing.assert_array_equal(upper[0], corners + 1)
+    assert lower[1].shape == upper[1].shape == (0, 8, 3)
+    with pytest.raises(ValueError, match="000001.npz: no bounds file"):
+        kitti_io.read_split_bounds(tmp_path, ["000001"], [labels])
+    with pytest.raises(ValueError, match="2 bounds rows but 1 result rows"):
+        kitti_io.read_split_bounds(tmp_path, ["000000"], [labels.select(np.array([True, False]))])
+
+
 def test_failed_write_keeps_the_previous_file(tmp_path):
     path = tmp_path / "pts.bin"
     kitti_io.write_velodyne(path, np.ones((3, 4), np.float32))

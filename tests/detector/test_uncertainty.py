@@ -10,11 +10,14 @@ from detector.geometry import boxes_to_corners
 from detector.iou import iou_3d
 from detector.kitti_eval import EvalConfig, evaluate
 from detector.uncertainty import (
+    MatchedObjects,
     box_uncertainty,
+    compare_on_shared_objects,
     coverage,
     evaluate_uncertainty,
     evaluate_with_uncertainty,
     match_detections,
+    matched_objects,
     mean_absolute_uncertainty,
     uncertainty_aware_ap,
     uncertainty_aware_overlap,
@@ -92,19 +95,27 @@ def test_matching_is_greedy_by_score():
     np.testing.assert_array_equal(match_detections(dets[1:2], [1.0], gt, above), [-1])
 
 
-def test_evaluate_uncertainty_by_hand():
-    gt = [cars([0.0]), cars([0.0])]
+def hand_frames(
+    second_gt: list[float],
+) -> tuple[list[ObjectLabels], list[ObjectLabels], list[np.ndarray], list[np.ndarray]]:
+    """Two frames of detections and bounds; ``second_gt`` the cars of frame 1.
+
+    Frame 0: matched det covered everywhere (width 0.4), unmatched det width 2.
+    Frame 1: matched det with zero width, covered (closed interval) at 23 of
+    its 24 coordinates: its box is the gt's, one coordinate pushed off it.
+    """
+    gt = [cars([0.0]), cars(second_gt)]
     dt = [cars([0.0, 30.0], score=[0.9, 0.8]), cars([0.0], score=[0.7])]
     corners = [boxes_to_corners(d.boxes) for d in dt]
-    # Frame 0: matched det covered everywhere (width 0.4), unmatched det width 2.
-    # Frame 1: matched det with zero width: covered (closed interval) at its
-    # 24 coordinates exactly, as its box is the gt's.
     lower = [corners[0] - np.array([0.2, 1.0])[:, None, None], corners[1].copy()]
     upper = [corners[0] + np.array([0.2, 1.0])[:, None, None], corners[1].copy()]
-    # Push one coordinate of frame 1 off the gt so it is not covered.
     lower[1][0, 0, 0] += 0.05
     upper[1][0, 0, 0] += 0.05
-    result = evaluate_uncertainty(gt, dt, lower, upper)
+    return gt, dt, lower, upper
+
+
+def test_evaluate_uncertainty_by_hand():
+    result = evaluate_uncertainty(*hand_frames([0.0]))
     assert result.num_detections == 3
     assert result.num_matched == 2
     # MAU = (0.4 + 2.0 + 0.0) / 3; widths equal on all axes here.
@@ -113,6 +124,86 @@ def test_evaluate_uncertainty_by_hand():
     assert result.coverage_coordinate == pytest.approx(47 / 48)
     assert result.coverage_box == pytest.approx(1 / 2)
     assert set(result.to_dict()) >= {"MAU", "coverage_coordinate", "coverage_box", "width_x_m"}
+
+
+def test_matched_objects_by_hand():
+    # Frame 1 holds a second car first, which no detection reaches.
+    matched = matched_objects(*hand_frames([30.0, 0.0]))
+    np.testing.assert_array_equal(matched.frame, [0, 1])
+    np.testing.assert_array_equal(matched.gt_index, [0, 1])
+    np.testing.assert_allclose(matched.width, [0.4, 0.0])
+    assert matched.inside[0].all()
+    assert matched.inside[1].sum() == 23 and not matched.inside[1, 0]
+    assert matched.keys() == [(0, 0), (1, 1)]
+
+
+def objects(keys: list[tuple[int, int]], width: list[float], covered: list[bool]) -> MatchedObjects:
+    """Matched objects with every coordinate of an object inside or none."""
+    frame, gt_index = np.array(keys, dtype=np.int64).reshape(-1, 2).T
+    inside = np.repeat(np.asarray(covered, dtype=bool)[:, None], 24, axis=1)
+    return MatchedObjects(frame, gt_index, np.asarray(width, dtype=np.float64), inside)
+
+
+def test_comparison_uses_only_the_shared_objects():
+    a = objects([(0, 0), (0, 1), (1, 0)], [9.0, 1.0, 2.0], [False, True, True])
+    b = objects([(2, 0), (1, 0), (0, 1)], [5.0, 3.0, 1.5], [True, False, True])
+    result = compare_on_shared_objects(a, b, np.random.default_rng(0), resamples=200)
+    assert (result.num_objects, result.num_frames) == (2, 2)
+    assert result.mau_a == pytest.approx(1.5)  # (1 + 2) / 2: A's 9 m box has no partner
+    assert result.mau_b == pytest.approx(2.25)
+    assert result.difference == pytest.approx(-0.75)
+    assert result.fraction_a_narrower == 1.0
+    assert (result.coverage_box_a, result.coverage_box_b) == (1.0, 0.5)
+    assert result.coverage_coordinate_b == 0.5
+
+
+def test_comparison_weights_objects_not_frames():
+    # Frame 0: three objects 1 m wider under A; frame 1: one of equal width.
+    keys = [(0, 0), (0, 1), (0, 2), (1, 0)]
+    a = objects(keys, [2.0, 2.0, 2.0, 1.0], [True] * 4)
+    b = objects(keys, [1.0, 1.0, 1.0, 1.0], [True] * 4)
+    result = compare_on_shared_objects(a, b, np.random.default_rng(0), resamples=200)
+    assert result.difference == pytest.approx(0.75)
+    assert result.fraction_a_narrower == 0.0
+
+
+def test_bootstrap_over_two_frames_spans_their_differences():
+    # One object a frame, differences 0 and 1: a resample's mean is 0, 0.5 or 1
+    # with probabilities 1/4, 1/2, 1/4, so the 95 % interval is [0, 1].
+    a = objects([(0, 0), (1, 0)], [1.0, 2.0], [True, True])
+    b = objects([(0, 0), (1, 0)], [1.0, 1.0], [True, True])
+    result = compare_on_shared_objects(a, b, np.random.default_rng(3), resamples=4000)
+    assert (result.difference_low, result.difference_high) == (0.0, 1.0)
+    narrow = compare_on_shared_objects(
+        a, b, np.random.default_rng(3), resamples=4000, confidence=0.4
+    )
+    assert narrow.difference_low == narrow.difference_high == 0.5
+
+
+def test_comparison_does_not_depend_on_row_order():
+    rng = np.random.default_rng(5)
+    keys = [(f, g) for f in range(6) for g in range(3)]
+    a = objects(keys, list(rng.uniform(0, 2, 18)), list(rng.uniform(size=18) < 0.9))
+    b = objects(keys, list(rng.uniform(0, 2, 18)), list(rng.uniform(size=18) < 0.9))
+    shuffled = b.select(rng.permutation(18))
+    first = compare_on_shared_objects(a, b, np.random.default_rng(1))
+    again = compare_on_shared_objects(a, shuffled, np.random.default_rng(1))
+    for key, value in first.to_dict().items():
+        assert again.to_dict()[key] == pytest.approx(value), key
+    assert first.difference_low <= first.difference <= first.difference_high
+    itself = compare_on_shared_objects(a, a, np.random.default_rng(1))
+    assert itself.difference == itself.difference_low == itself.difference_high == 0.0
+
+
+def test_comparison_without_shared_objects_and_refusals():
+    a = objects([(0, 0)], [1.0], [True])
+    b = objects([(0, 1)], [1.0], [True])
+    result = compare_on_shared_objects(a, b, np.random.default_rng(0))
+    assert result.num_objects == 0 and np.isnan(result.difference) and np.isnan(result.mau_a)
+    with pytest.raises(ValueError, match="resamples"):
+        compare_on_shared_objects(a, a, np.random.default_rng(0), resamples=0)
+    with pytest.raises(ValueError, match="confidence"):
+        compare_on_shared_objects(a, a, np.random.default_rng(0), confidence=1.0)
 
 
 def test_widths_average_to_mau():
