@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from detector_tables import table  # bench/, beside this script
 
 from detector import kitti_io
 from detector.kitti_eval import EvalConfig, load_split
@@ -74,7 +75,8 @@ def matched(data: Path, pred: Path, split: str, config: EvalConfig) -> MatchedOb
     return matched_objects(loaded.gt, loaded.dt, lower, upper, config=config)
 
 
-def table(labels: list[str], counts: list[int], result: SharedComparison) -> str:
+def comparison_table(labels: list[str], counts: list[int], result: SharedComparison) -> str:
+    """The comparison as a one-row markdown table."""
     a, b = labels
     header = [
         "A / B",
@@ -96,13 +98,7 @@ def table(labels: list[str], counts: list[int], result: SharedComparison) -> str
         f"{result.coverage_coordinate_a:.3f} / {result.coverage_coordinate_b:.3f}",
         f"{result.coverage_box_a:.3f} / {result.coverage_box_b:.3f}",
     ]
-    return "\n".join(
-        [
-            "| " + " | ".join(header) + " |",
-            "|" + "---|" * len(header),
-            "| " + " | ".join(row) + " |",
-        ]
-    )
+    return table(header, [row])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -122,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     labels = args.labels.split(",")
     print(f"{args.data}, split {args.split}, match at 3D IoU {args.iou}")
-    print(table(labels, [len(a), len(b)], result))
+    print(comparison_table(labels, [len(a), len(b)], result))
     if args.json is not None:
         figures = {k: (v if math.isfinite(v) else None) for k, v in result.to_dict().items()}
         payload = {

@@ -104,10 +104,24 @@ def coverage(gt_corners: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tu
     """
     lower, upper = _check_bounds(lower, upper)
     gt_corners = np.asarray(gt_corners, dtype=np.float64).reshape(lower.shape)
-    if len(lower) == 0:
+    return _coverage_of(_inside(gt_corners, lower, upper))
+
+
+def _inside(gt_corners: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Paired (M, 8, 3) arrays -> (M, 24) whether each coordinate lies in its closed interval."""
+    return ((gt_corners >= lower) & (gt_corners <= upper)).reshape(len(lower), 24)
+
+
+def _coverage_of(inside: np.ndarray) -> tuple[float, float]:
+    """(M, 24) inside flags -> (per-coordinate, box-wise) coverage; NaN for M = 0."""
+    if len(inside) == 0:
         return float("nan"), float("nan")
-    inside = (gt_corners >= lower) & (gt_corners <= upper)
-    return float(inside.mean()), float(inside.reshape(len(lower), 24).all(axis=1).mean())
+    return float(inside.mean()), float(inside.all(axis=1).mean())
+
+
+def _of_class(labels: ObjectLabels, cls: str) -> np.ndarray:
+    """(K,) whether each row's type is ``cls`` (lower case), ignoring case."""
+    return np.char.lower(labels.type.astype(str)) == cls
 
 
 @dataclass(frozen=True)
@@ -190,25 +204,20 @@ def evaluate_uncertainty(
     config = config or EvalConfig()
     bounds = _frames(gt, dt, lower, upper)
     cls = config.current_class.lower()
-    widths = [
-        (up - lo)[np.char.lower(d.type.astype(str)) == cls]
-        for d, (lo, up) in zip(dt, bounds, strict=True)
-    ]
+    widths = [(up - lo)[_of_class(d, cls)] for d, (lo, up) in zip(dt, bounds, strict=True)]
     all_widths = np.concatenate(widths) if widths else np.zeros((0, 8, 3))
     n_det = len(all_widths)
     mau = float(all_widths.mean()) if n_det else float("nan")
     width = all_widths.reshape(-1, 3).mean(axis=0) if n_det else np.full(3, np.nan)
-    matched = matched_objects(gt, dt, lower, upper, config=config)
-    n_matched = len(matched)
-    cov_c = float(matched.inside.mean()) if n_matched else float("nan")
-    cov_b = float(matched.inside.all(axis=1).mean()) if n_matched else float("nan")
+    matched = _matched(gt, dt, bounds, cls, config.iou_threshold)
+    cov_c, cov_b = matched.coverage()
     return UncertaintyResult(
         mau=mau,
         coverage_coordinate=cov_c,
         coverage_box=cov_b,
         width_m=width,
         num_detections=n_det,
-        num_matched=n_matched,
+        num_matched=len(matched),
         iou_threshold=config.iou_threshold,
     )
 
@@ -235,6 +244,10 @@ class MatchedObjects:
         """``(frame, gt_index)`` of each object, the identity two detectors share."""
         return list(zip(self.frame.tolist(), self.gt_index.tolist(), strict=True))
 
+    def coverage(self) -> tuple[float, float]:
+        """(per-coordinate, box-wise) fraction covered; NaN for no object."""
+        return _coverage_of(self.inside)
+
     def select(self, rows: np.ndarray) -> MatchedObjects:
         """The objects at ``rows`` (M',) of this set."""
         return MatchedObjects(
@@ -256,22 +269,31 @@ def matched_objects(
     """
     config = config or EvalConfig()
     bounds = _frames(gt, dt, lower, upper)
-    cls = config.current_class.lower()
+    return _matched(gt, dt, bounds, config.current_class.lower(), config.iou_threshold)
+
+
+def _matched(
+    gt: Sequence[ObjectLabels],
+    dt: Sequence[ObjectLabels],
+    bounds: list[tuple[np.ndarray, np.ndarray]],
+    cls: str,
+    iou_threshold: float,
+) -> MatchedObjects:
+    """``matched_objects`` on bounds ``_frames`` has checked."""
     frame, gt_index, width, inside = [], [], [], []
     for i, (g, d, (lo, up)) in enumerate(zip(gt, dt, bounds, strict=True)):
-        keep = np.char.lower(d.type.astype(str)) == cls
-        gts = g.select(np.char.lower(g.type.astype(str)) == cls)
+        keep = _of_class(d, cls)
+        gts = g.select(_of_class(g, cls))
         if not keep.any() or not len(gts):
             continue
         score = d.score[keep] if d.score is not None else np.zeros(int(keep.sum()))
-        match = match_detections(d.boxes[keep], score, gts.boxes, config.iou_threshold)
+        match = match_detections(d.boxes[keep], score, gts.boxes, iou_threshold)
         hit = match >= 0
         lo, up = lo[keep][hit], up[keep][hit]
-        gt_corners = boxes_to_corners(gts.boxes[match[hit]])
         frame.append(np.full(int(hit.sum()), i, dtype=np.int64))
         gt_index.append(match[hit])
         width.append(box_uncertainty(lo, up))
-        inside.append(((gt_corners >= lo) & (gt_corners <= up)).reshape(-1, 24))
+        inside.append(_inside(boxes_to_corners(gts.boxes[match[hit]]), lo, up))
     if not frame:
         none = np.zeros(0, dtype=np.int64)
         return MatchedObjects(none, none, np.zeros(0), np.zeros((0, 24), dtype=bool))
@@ -337,6 +359,7 @@ def compare_on_shared_objects(
         )
     rows = np.asarray(pairs, dtype=np.int64)
     sa, sb = a.select(rows[:, 0]), b.select(rows[:, 1])
+    (cov_c_a, cov_b_a), (cov_c_b, cov_b_b) = sa.coverage(), sb.coverage()
     frames, frame_of_object = np.unique(sa.frame, return_inverse=True)
     # Per frame the summed width difference and the object count: a resample of
     # frames then gives its mean difference without revisiting the objects.
@@ -351,10 +374,10 @@ def compare_on_shared_objects(
         num_frames=len(frames),
         mau_a=float(sa.width.mean()),
         mau_b=float(sb.width.mean()),
-        coverage_coordinate_a=float(sa.inside.mean()),
-        coverage_coordinate_b=float(sb.inside.mean()),
-        coverage_box_a=float(sa.inside.all(axis=1).mean()),
-        coverage_box_b=float(sb.inside.all(axis=1).mean()),
+        coverage_coordinate_a=cov_c_a,
+        coverage_coordinate_b=cov_c_b,
+        coverage_box_a=cov_b_a,
+        coverage_box_b=cov_b_b,
         difference=float((sa.width - sb.width).mean()),
         difference_low=float(low),
         difference_high=float(high),
