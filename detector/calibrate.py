@@ -4,7 +4,7 @@
 frames of a calibration split, exactly as it runs at test time (same
 proposals, score threshold and NMS), matches its detections to the ground-truth
 cars greedily by score at 3D IoU ``>= match_iou``
-(:func:`detector.uncertainty.match_detections`), and fits on the matched
+(:func:`detector.matching.match_detections`), and fits on the matched
 pairs ``(Q_l, Q_h, y = gt corners, nmi)``:
 
 - ``"coordinate"``: :class:`~detector.conformal.CoordinateCQR` (each of the 24
@@ -52,7 +52,7 @@ from detector.conformal import (
 from detector.detect import DetectorConfig, MCFFDetector
 from detector.frames import Frame
 from detector.geometry import boxes_to_corners
-from detector.uncertainty import match_detections
+from detector.matching import match_detections
 
 DEFAULT_NMI_EDGES = (0.25, 0.5, 0.75)
 """Interior NMI bin edges of the Mondrian calibrator."""

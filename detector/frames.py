@@ -172,6 +172,10 @@ class ObjectLabels:
             [self.dimensions, self.location, self.rotation_y[:, None]], axis=1
         ).reshape(len(self), 7)
 
+    def of_class(self, name: str) -> np.ndarray:
+        """(N,) whether each row's type is ``name``, ignoring case."""
+        return np.char.lower(self.type.astype(str)) == name.lower()
+
     def select(self, index: np.ndarray) -> ObjectLabels:
         """Rows picked by a boolean mask or an integer index array."""
         return ObjectLabels(

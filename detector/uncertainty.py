@@ -41,6 +41,7 @@ from detector.frames import ObjectLabels
 from detector.geometry import boxes_to_corners, corners_to_boxes
 from detector.iou import iou_3d
 from detector.kitti_eval import EvalConfig, EvalResult, MetricAP, average_precision, evaluate
+from detector.matching import match_detections
 
 
 def _check_bounds(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -73,30 +74,6 @@ def mean_absolute_uncertainty(lower: np.ndarray, upper: np.ndarray) -> float:
     return float(u.mean()) if len(u) else float("nan")
 
 
-def match_detections(
-    det_boxes: np.ndarray, det_scores: np.ndarray, gt_boxes: np.ndarray, iou_threshold: float
-) -> np.ndarray:
-    """Greedy matching by score: (K,) index of each detection's gt row, -1 if none.
-
-    Detections in descending score (stable on ties) each take the unmatched
-    ground truth of highest 3D IoU, if that IoU is ``>= iou_threshold``.
-    ``det_boxes`` (K, 7), ``gt_boxes`` (G, 7) camera boxes.
-    """
-    det_scores = np.asarray(det_scores, dtype=np.float64).reshape(-1)
-    match = np.full(len(det_scores), -1, dtype=np.int64)
-    if len(det_scores) == 0 or len(gt_boxes) == 0:
-        return match
-    overlap = iou_3d(det_boxes, gt_boxes)
-    free = np.ones(overlap.shape[1], dtype=bool)
-    for k in np.argsort(-det_scores, kind="stable"):
-        row = np.where(free, overlap[k], -1.0)
-        best = int(np.argmax(row))
-        if row[best] >= iou_threshold:
-            match[k] = best
-            free[best] = False
-    return match
-
-
 def coverage(gt_corners: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[float, float]:
     """Paired (M, 8, 3) arrays -> (per-coordinate, box-wise) fraction inside ``[lower, upper]``.
 
@@ -117,11 +94,6 @@ def _coverage_of(inside: np.ndarray) -> tuple[float, float]:
     if len(inside) == 0:
         return float("nan"), float("nan")
     return float(inside.mean()), float(inside.all(axis=1).mean())
-
-
-def _of_class(labels: ObjectLabels, cls: str) -> np.ndarray:
-    """(K,) whether each row's type is ``cls`` (lower case), ignoring case."""
-    return np.char.lower(labels.type.astype(str)) == cls
 
 
 @dataclass(frozen=True)
@@ -204,7 +176,7 @@ def evaluate_uncertainty(
     config = config or EvalConfig()
     bounds = _frames(gt, dt, lower, upper)
     cls = config.current_class.lower()
-    widths = [(up - lo)[_of_class(d, cls)] for d, (lo, up) in zip(dt, bounds, strict=True)]
+    widths = [(up - lo)[d.of_class(cls)] for d, (lo, up) in zip(dt, bounds, strict=True)]
     all_widths = np.concatenate(widths) if widths else np.zeros((0, 8, 3))
     n_det = len(all_widths)
     mau = float(all_widths.mean()) if n_det else float("nan")
@@ -282,8 +254,8 @@ def _matched(
     """``matched_objects`` on bounds ``_frames`` has checked."""
     frame, gt_index, width, inside = [], [], [], []
     for i, (g, d, (lo, up)) in enumerate(zip(gt, dt, bounds, strict=True)):
-        keep = _of_class(d, cls)
-        gts = g.select(_of_class(g, cls))
+        keep = d.of_class(cls)
+        gts = g.select(g.of_class(cls))
         if not keep.any() or not len(gts):
             continue
         score = d.score[keep] if d.score is not None else np.zeros(int(keep.sum()))

@@ -7,7 +7,6 @@ import pytest
 
 from detector.frames import ObjectLabels
 from detector.geometry import boxes_to_corners
-from detector.iou import iou_3d
 from detector.kitti_eval import EvalConfig, evaluate
 from detector.uncertainty import (
     MatchedObjects,
@@ -16,7 +15,6 @@ from detector.uncertainty import (
     coverage,
     evaluate_uncertainty,
     evaluate_with_uncertainty,
-    match_detections,
     matched_objects,
     mean_absolute_uncertainty,
     uncertainty_aware_ap,
@@ -78,21 +76,6 @@ def test_coverage_by_hand():
     per_coord, box = coverage(gt, lower, upper)
     assert per_coord == pytest.approx(45 / 48)
     assert box == pytest.approx(1 / 2)
-
-
-def test_matching_is_greedy_by_score():
-    gt = cars([0.0, 10.0]).boxes
-    # Det 0 (score 0.6) sits exactly on gt 0; det 1 (0.9) is 0.3 m off it and
-    # takes it first; det 0 then finds gt 0 taken and gt 1 too far.
-    dets = cars([0.0, 0.3, 30.0]).boxes
-    match = match_detections(dets, [0.6, 0.9, 0.8], gt, 0.7)
-    np.testing.assert_array_equal(match, [-1, 0, -1])
-    # IoU >= threshold is inclusive: a pair matches at exactly its own IoU.
-    iou = float(iou_3d(dets[1:2], gt[:1])[0, 0])
-    assert iou == pytest.approx(3.6 / 4.2)
-    np.testing.assert_array_equal(match_detections(dets[1:2], [1.0], gt, iou), [0])
-    above = np.nextafter(iou, 1.0)
-    np.testing.assert_array_equal(match_detections(dets[1:2], [1.0], gt, above), [-1])
 
 
 def hand_frames(
