@@ -1,0 +1,174 @@
+"""Where detectors' boxes miss on one sandbox split: the errors of the cars found, and oracle AP.
+
+Detections are matched to the ground-truth cars by bird's-eye centre
+distance (greedy by score, up to ``--max-distance`` m), so a box too far off
+for IoU 0.7 still counts as found; the first table gives the matches' mean
+errors, the second the moderate AP3D (R40) with one error component of every
+matched detection replaced by its car's (``detector.box_errors``).
+
+    python bench/detector_errors.py --data /work/data/test_clear --pred PRED [--pred PRED ...] \\
+        [--labels A,B,...] [--split test] [--max-distance 2.0] [--iou 0.7] [--json OUT]
+
+``PRED`` are folders of ``mcff detector predict`` result files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from detector_tables import table  # bench/, beside this script
+
+from detector.box_errors import DEFAULT_MAX_DISTANCE_M, FIXES, fix_matched, match_boxes
+from detector.kitti_eval import EvalConfig, evaluate, load_split
+
+AP_KEY = "Car_3d/moderate_R40"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, required=True, help="KITTI-layout sandbox folder")
+    parser.add_argument(
+        "--split", default="test", help="split list of DATA/ImageSets (default test)"
+    )
+    parser.add_argument(
+        "--pred", type=Path, action="append", required=True, help="prediction folder (repeatable)"
+    )
+    parser.add_argument("--labels", help="names of the folders, comma-separated")
+    parser.add_argument(
+        "--max-distance",
+        type=float,
+        default=DEFAULT_MAX_DISTANCE_M,
+        help=f"bird's-eye centre distance of a match, m (default {DEFAULT_MAX_DISTANCE_M})",
+    )
+    parser.add_argument("--iou", type=float, default=0.7, help="3D IoU of AP (default 0.7)")
+    parser.add_argument("--json", type=Path, help="write the figures as JSON")
+    return parser.parse_args(argv)
+
+
+def labels_of(args: argparse.Namespace) -> list[str]:
+    return args.labels.split(",") if args.labels else [p.name for p in args.pred]
+
+
+def check(args: argparse.Namespace) -> list[str]:
+    """The problems with the arguments, before anything is read."""
+    problems = []
+    if len(labels_of(args)) != len(args.pred):
+        problems.append(
+            f"--labels: give one name per --pred ({len(args.pred)}), got {args.labels!r}"
+        )
+    if not (args.data / "ImageSets" / f"{args.split}.txt").is_file():
+        problems.append(f"--data {args.data}: no split list ImageSets/{args.split}.txt")
+    problems += [f"--pred {p}: no such folder" for p in args.pred if not p.is_dir()]
+    if not (math.isfinite(args.max_distance) and args.max_distance > 0.0):
+        problems.append(f"--max-distance must be a positive distance in m, got {args.max_distance}")
+    if not 0.0 < args.iou < 1.0:
+        problems.append(f"--iou must lie in (0, 1), got {args.iou}")
+    return problems
+
+
+def analyse(data: Path, pred: Path, split: str, config: EvalConfig, max_distance_m: float) -> dict:
+    """One prediction folder's error summary and its AP with each fix."""
+    loaded = load_split(data, pred, split)
+    matched = match_boxes(loaded.gt, loaded.dt, config=config, max_distance_m=max_distance_m)
+
+    def ap(dt: list) -> dict[str, float]:
+        return evaluate(loaded.gt, dt, image_scale=loaded.image_scale, config=config).to_dict()
+
+    oracle = {"as predicted": ap(loaded.dt)}
+    oracle.update({fix: ap(fix_matched(loaded.dt, matched, fix)) for fix in FIXES})
+    return {"errors": matched.summary(config.iou_threshold), "ap": oracle}
+
+
+def errors_table(names: list[str], results: list[dict], iou: float) -> str:
+    header = [
+        "predictions",
+        "cars found (of)",
+        f"IoU >= {iou}",
+        "centre (m)",
+        "abs error x / y / z (m)",
+        "z bias (m)",
+        "abs error h / w / l (m)",
+        "size corr h / w / l",
+        "heading (deg)",
+        "flipped",
+    ]
+    rows = []
+    for name, result in zip(names, results, strict=True):
+        e = result["errors"]
+        rows.append(
+            [
+                name,
+                f"{e['recall']:.3f} ({e['num_gt']:.0f})",
+                f"{e['above_iou']:.3f}",
+                f"{e['centre_distance']:.3f}",
+                " / ".join(f"{e[f'location_{a}_abs']:.3f}" for a in "xyz"),
+                f"{e['location_z_bias']:+.3f}",
+                " / ".join(f"{e[f'dimension_{d}_abs']:.3f}" for d in "hwl"),
+                " / ".join(f"{e[f'dimension_{d}_corr']:+.2f}" for d in "hwl"),
+                f"{e['rotation_error_deg']:.2f}",
+                f"{e['flipped']:.3f}",
+            ]
+        )
+    return table(header, rows)
+
+
+def oracle_table(names: list[str], results: list[dict]) -> str:
+    fixes = ["as predicted", *FIXES]
+    header = ["predictions", *[f if f == "as predicted" else f"{f} fixed" for f in fixes]]
+    rows = [
+        [name, *(f"{result['ap'][f][AP_KEY]:.2f}" for f in fixes)]
+        for name, result in zip(names, results, strict=True)
+    ]
+    return table(header, rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    problems = check(args)
+    if problems:
+        print("\n".join(f"detector_errors: error: {p}" for p in problems), file=sys.stderr)
+        return 2
+    config = EvalConfig(iou_threshold=args.iou)
+    try:
+        results = [
+            analyse(args.data, pred, args.split, config, args.max_distance) for pred in args.pred
+        ]
+    except (OSError, ValueError) as exc:
+        print(f"detector_errors: error: {exc}", file=sys.stderr)
+        return 2
+    names = labels_of(args)
+    print(f"{args.data}, split {args.split}, matched within {args.max_distance} m")
+    print(errors_table(names, results, args.iou))
+    print(f"\nModerate AP3D R40 at IoU {args.iou}, with one error of the cars found fixed")
+    print(oracle_table(names, results))
+    if args.json is not None:
+
+        def finite(figures: dict[str, float]) -> dict[str, float | None]:
+            return {k: (v if math.isfinite(v) else None) for k, v in figures.items()}
+
+        payload = {
+            "data": str(args.data),
+            "split": args.split,
+            "max_distance_m": args.max_distance,
+            "iou_threshold": args.iou,
+            "runs": {
+                name: {
+                    "pred": str(pred),
+                    "errors": finite(result["errors"]),
+                    "ap": {fix: finite(ap) for fix, ap in result["ap"].items()},
+                }
+                for name, pred, result in zip(names, args.pred, results, strict=True)
+            },
+        }
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(payload, indent=1, sort_keys=True) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
