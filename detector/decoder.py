@@ -39,6 +39,10 @@ GEOMETRY_FEATURES = 9
 height over the image size), frustum centroid (3, scaled), log(1 + points),
 and a has-points flag."""
 
+EXTENT_FEATURES = 3
+"""The frustum points' extents (scaled), after the geometry columns; read only
+with ``DecoderConfig.point_extents``."""
+
 # x = l/2 [1 1 -1 -1 1 1 -1 -1], y = -h [0 0 0 0 1 1 1 1], z = w/2 [1 -1 -1 1 1 -1 -1 1]
 _CORNER_SIGNS = torch.tensor(
     [
@@ -88,6 +92,14 @@ class DecoderConfig:
     """Floor of every box dimension, metres, > 0."""
     initial_half_width_m: float = 0.5
     """Quantile offset at initialisation, metres, > 0."""
+    point_extents: bool = False
+    """Also feed the frustum points' extents (``EXTENT_FEATURES``): the 4D
+    latent is a bottleneck that carries the box centre but not its size."""
+
+    @property
+    def geometry_features(self) -> int:
+        """Columns of the proposal geometry the decoder reads."""
+        return GEOMETRY_FEATURES + (EXTENT_FEATURES if self.point_extents else 0)
 
     def __post_init__(self) -> None:
         if not 8 <= self.hidden <= 4096:
@@ -120,7 +132,10 @@ _OUTPUTS = 3 + 3 + 2 + 24 + 24 + 1  # centre, size, (cos, sin), lower, upper, sc
 
 
 class BoxDecoder(nn.Module):
-    """(z (B, 4), geometry (B, 9), centroid (B, 3), angle (B,)) -> :class:`DecoderOutput`."""
+    """(z (B, 4), geometry (B, >= geometry_features), centroid (B, 3), angle (B,)) -> output.
+
+    Returns a :class:`DecoderOutput`.
+    """
 
     mean_size: Tensor
     centre_scale: Tensor
@@ -130,7 +145,7 @@ class BoxDecoder(nn.Module):
         self.config = config or DecoderConfig()
         hidden = self.config.hidden
         self.mlp = nn.Sequential(
-            nn.Linear(LATENT_DIM + GEOMETRY_FEATURES, hidden),
+            nn.Linear(LATENT_DIM + self.config.geometry_features, hidden),
             nn.ReLU(),
             nn.Linear(hidden, hidden),
             nn.ReLU(),
@@ -153,6 +168,13 @@ class BoxDecoder(nn.Module):
     def forward(
         self, z: Tensor, geometry: Tensor, centroid: Tensor, angle: Tensor
     ) -> DecoderOutput:
+        if geometry.shape[1] < self.config.geometry_features:
+            raise ValueError(
+                f"geometry must have >= {self.config.geometry_features} columns "
+                f"(DecoderConfig.point_extents={self.config.point_extents}), "
+                f"got {geometry.shape[1]}"
+            )
+        geometry = geometry[:, : self.config.geometry_features]
         out = self.mlp(torch.cat([z, geometry], dim=1))  # (B, 57)
         centre = centroid + out[:, 0:3] * self.centre_scale  # (B, 3) rotated frame, bottom face
         size = self.mean_size + self.config.size_scale_m * out[:, 3:6]  # (B, 3) h w l

@@ -60,7 +60,10 @@ class FrustumPoints(NamedTuple):
     ``centroid`` (K, 3) the mean of the frustum's points in the rotated frame
     (the box-centre anchor; on the ray at ``default_depth_m`` when the frustum
     is empty); ``angle`` (K,) the frustum rotation (radians about camera y);
-    ``point_count`` (K,) points in the frustum before sampling.
+    ``point_count`` (K,) points in the frustum before sampling; ``extent``
+    (K, 3) the span of the sampled points between their 10th and 90th
+    percentiles along each rotated axis (metres, 0 when empty), robust to a
+    few background points.
     """
 
     points: np.ndarray
@@ -68,6 +71,7 @@ class FrustumPoints(NamedTuple):
     centroid: np.ndarray
     angle: np.ndarray
     point_count: np.ndarray
+    extent: np.ndarray
 
 
 def frustum_angle(boxes: np.ndarray, calib: Calibration) -> np.ndarray:
@@ -108,9 +112,10 @@ def frustum_points(
     mask = np.zeros((k, num_points), bool)
     centroid = np.zeros((k, 3))
     count = np.zeros(k, np.int64)
+    extent = np.zeros((k, 3))
     angle = frustum_angle(boxes, calib) if k else np.zeros(0)
     if k == 0:
-        return FrustumPoints(out_points, mask, centroid, angle, count)
+        return FrustumPoints(out_points, mask, centroid, angle, count, extent)
     rect = calib.lidar_to_rect(points[:, :3])  # (N, 3)
     uv, depth = calib.rect_to_image(rect)
     valid = (depth > 0.1) & (depth < max_depth_m)
@@ -140,10 +145,12 @@ def frustum_points(
             index, local = index[pick], local[pick]
         n = len(index)
         centroid[i] = local.mean(axis=0)
+        low, high = np.percentile(local, [10.0, 90.0], axis=0)
+        extent[i] = high - low
         out_points[i, :n, :3] = local - centroid[i]
         out_points[i, :n, 3] = points[index, 3]
         mask[i, :n] = True
-    return FrustumPoints(out_points, mask, centroid, angle, count)
+    return FrustumPoints(out_points, mask, centroid, angle, count, extent)
 
 
 def above_ground(points: np.ndarray, plane: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -168,8 +175,9 @@ class RoiBatch(NamedTuple):
     """The model's input for B proposals (torch tensors).
 
     ``crops`` (B, 3, S, S) float RGB in [0, 1]; ``points`` (B, P, 4) and
-    ``mask`` (B, P) from :func:`frustum_points`; ``geometry`` (B, 9) the
-    decoder's proposal features (see :data:`detector.decoder.GEOMETRY_FEATURES`);
+    ``mask`` (B, P) from :func:`frustum_points`; ``geometry`` (B, 12) the
+    decoder's proposal features (see :data:`detector.decoder.GEOMETRY_FEATURES`
+    and :data:`~detector.decoder.EXTENT_FEATURES`);
     ``centroid`` (B, 3) rotated-frame anchor, metres; ``angle`` (B,) radians.
     """
 
@@ -189,15 +197,18 @@ class RoiBatch(NamedTuple):
         return RoiBatch(*(t[index] for t in self))
 
 
-# Rough scales of the rotated-frame centroid (lateral, height, depth), metres.
+# Rough scales of the rotated-frame centroid (lateral, height, depth) and of a
+# car's point extents (width, height, length seen along the ray), metres.
 _CENTROID_SCALE_M = np.array([2.0, 2.0, 40.0])
+_EXTENT_SCALE_M = np.array([2.0, 2.0, 4.0])
 
 
 def proposal_geometry(
     boxes: np.ndarray, image_hw: tuple[int, int], frustum: FrustumPoints
 ) -> np.ndarray:
-    """(K, 9) decoder features: normalised box centre and size, scaled centroid,
-    log point count and a has-points flag."""
+    """(K, 12) decoder features: normalised box centre and size, scaled centroid,
+    log point count, a has-points flag, and last the scaled point extents
+    (which a decoder without ``DecoderConfig.point_extents`` leaves unread)."""
     h, w = image_hw
     centre_u = 0.5 * (boxes[:, 0] + boxes[:, 2]) / w
     centre_v = 0.5 * (boxes[:, 1] + boxes[:, 3]) / h
@@ -211,6 +222,7 @@ def proposal_geometry(
         frustum.centroid / _CENTROID_SCALE_M,
         np.log1p(frustum.point_count) / 5.0,
         (frustum.point_count > 0).astype(np.float64),
+        frustum.extent / _EXTENT_SCALE_M,
     ].astype(np.float32)
 
 

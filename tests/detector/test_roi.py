@@ -84,3 +84,19 @@ def test_an_empty_frustum_anchors_on_the_ray():
     assert out.point_count[0] == 0 and not out.mask.any()
     np.testing.assert_allclose(out.centroid[0], [0, 0, 20.0])
     assert np.isfinite(out.points).all()
+
+
+def test_extent_is_the_inner_percentile_span_of_the_frustum_points():
+    calib = pinhole_calib()
+    # 11 x 3 points straight ahead: depth 10..15 m in 0.5 m steps, lateral -0.4, 0, 0.4 m,
+    # all 0.1 m below the camera. The first box is centred on the principal point, so
+    # its frustum frame is the camera frame and the spans are those of the grid.
+    depth, lateral = np.meshgrid(np.linspace(10.0, 15.0, 11), [-0.4, 0.0, 0.4])
+    lidar = np.c_[depth.ravel(), -lateral.ravel(), np.full(33, -0.1), np.full(33, 0.5)]
+    box = np.array([[60.0, 0.0, 100.0, 60.0], [150.0, 0.0, 160.0, 5.0]])  # the second is empty
+    out = frustum_points(lidar.astype(np.float32), calib, box, num_points=64)
+    assert out.point_count.tolist() == [33, 0]
+    # 10th to 90th percentile of 11 evenly spaced depths: 10.5 to 14.5 m; of three
+    # laterals repeated 11 times: -0.4 to 0.4 m; a constant height spans 0.
+    np.testing.assert_allclose(out.extent[0], [0.8, 0.0, 4.0], atol=1e-5)
+    np.testing.assert_array_equal(out.extent[1], [0.0, 0.0, 0.0])
