@@ -3,11 +3,13 @@
 Detections are matched to the ground-truth cars by bird's-eye centre
 distance (greedy by score, up to ``--max-distance`` m), so a box too far off
 for IoU 0.7 still counts as found; the first table gives the matches' mean
-errors, the second the moderate AP3D (R40) with one error component of every
-matched detection replaced by its car's (``detector.box_errors``).
+errors, the second the same by the car's depth, the third the moderate AP3D
+(R40) with one error component of every matched detection replaced by its
+car's (``detector.box_errors``).
 
     python bench/detector_errors.py --data /work/data/test_clear --pred PRED [--pred PRED ...] \\
-        [--labels A,B,...] [--split test] [--max-distance 2.0] [--iou 0.7] [--json OUT]
+        [--labels A,B,...] [--split test] [--max-distance 2.0] [--iou 0.7] [--ranges 15,30,45] \\
+        [--json OUT]
 
 ``PRED`` are folders of ``mcff detector predict`` result files.
 """
@@ -18,8 +20,10 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 from detector_tables import table  # bench/, beside this script
 
 from detector.box_errors import DEFAULT_MAX_DISTANCE_M, FIXES, fix_matched, match_boxes
@@ -45,6 +49,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help=f"bird's-eye centre distance of a match, m (default {DEFAULT_MAX_DISTANCE_M})",
     )
     parser.add_argument("--iou", type=float, default=0.7, help="3D IoU of AP (default 0.7)")
+    parser.add_argument(
+        "--ranges",
+        default="15,30,45",
+        help="depth edges (m) of the by-range table, comma-separated (default 15,30,45)",
+    )
     parser.add_argument("--json", type=Path, help="write the figures as JSON")
     return parser.parse_args(argv)
 
@@ -67,20 +76,52 @@ def check(args: argparse.Namespace) -> list[str]:
         problems.append(f"--max-distance must be a positive distance in m, got {args.max_distance}")
     if not 0.0 < args.iou < 1.0:
         problems.append(f"--iou must lie in (0, 1), got {args.iou}")
+    try:
+        edges = range_edges(args.ranges)
+    except ValueError:
+        edges = []
+    if not edges or any(b <= a for a, b in zip(edges, edges[1:], strict=False)) or edges[0] <= 0:
+        problems.append(f"--ranges must be increasing positive depths in m, got {args.ranges!r}")
     return problems
 
 
-def analyse(data: Path, pred: Path, split: str, config: EvalConfig, max_distance_m: float) -> dict:
-    """One prediction folder's error summary and its AP with each fix."""
+def range_edges(text: str) -> list[float]:
+    return [float(v) for v in text.split(",") if v.strip()]
+
+
+def range_bins(edges: list[float]) -> list[tuple[float, float]]:
+    """Depth bins [0, e1), [e1, e2), ..., [en, inf) in metres."""
+    bounds = [0.0, *edges, math.inf]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
+
+
+def analyse(
+    data: Path,
+    pred: Path,
+    split: str,
+    config: EvalConfig,
+    max_distance_m: float,
+    bins: list[tuple[float, float]],
+) -> dict:
+    """One folder's error summary, overall and by the cars' depth, and its AP with each fix."""
     loaded = load_split(data, pred, split)
     matched = match_boxes(loaded.gt, loaded.dt, config=config, max_distance_m=max_distance_m)
+    gt_depth = np.concatenate(
+        [g.location[g.of_class(config.current_class), 2] for g in loaded.gt] or [np.zeros(0)]
+    )
+    by_range = {}
+    for low, high in bins:
+        near = (matched.gt_boxes[:, 5] >= low) & (matched.gt_boxes[:, 5] < high)
+        cars = int(((gt_depth >= low) & (gt_depth < high)).sum())
+        in_range = replace(matched.select(near), num_gt=cars)
+        by_range[f"{low:g}-{high:g}"] = in_range.summary(config.iou_threshold)
 
     def ap(dt: list) -> dict[str, float]:
         return evaluate(loaded.gt, dt, image_scale=loaded.image_scale, config=config).to_dict()
 
     oracle = {"as predicted": ap(loaded.dt)}
     oracle.update({fix: ap(fix_matched(loaded.dt, matched, fix)) for fix in FIXES})
-    return {"errors": matched.summary(config.iou_threshold), "ap": oracle}
+    return {"errors": matched.summary(config.iou_threshold), "by_range": by_range, "ap": oracle}
 
 
 def errors_table(names: list[str], results: list[dict], iou: float) -> str:
@@ -116,6 +157,35 @@ def errors_table(names: list[str], results: list[dict], iou: float) -> str:
     return table(header, rows)
 
 
+def range_table(names: list[str], results: list[dict], iou: float) -> str:
+    header = [
+        "predictions",
+        "depth (m)",
+        "cars found (of)",
+        f"IoU >= {iou}",
+        "abs error x / z (m)",
+        "z bias (m)",
+        "abs error l (m)",
+        "size corr l",
+    ]
+    rows = []
+    for name, result in zip(names, results, strict=True):
+        for depth, e in result["by_range"].items():
+            rows.append(
+                [
+                    name,
+                    depth,
+                    f"{e['recall']:.3f} ({e['num_gt']:.0f})",
+                    f"{e['above_iou']:.3f}",
+                    f"{e['location_x_abs']:.3f} / {e['location_z_abs']:.3f}",
+                    f"{e['location_z_bias']:+.3f}",
+                    f"{e['dimension_l_abs']:.3f}",
+                    f"{e['dimension_l_corr']:+.2f}",
+                ]
+            )
+    return table(header, rows)
+
+
 def oracle_table(names: list[str], results: list[dict]) -> str:
     fixes = ["as predicted", *FIXES]
     header = ["predictions", *[f if f == "as predicted" else f"{f} fixed" for f in fixes]]
@@ -133,9 +203,11 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(f"detector_errors: error: {p}" for p in problems), file=sys.stderr)
         return 2
     config = EvalConfig(iou_threshold=args.iou)
+    bins = range_bins(range_edges(args.ranges))
     try:
         results = [
-            analyse(args.data, pred, args.split, config, args.max_distance) for pred in args.pred
+            analyse(args.data, pred, args.split, config, args.max_distance, bins)
+            for pred in args.pred
         ]
     except (OSError, ValueError) as exc:
         print(f"detector_errors: error: {exc}", file=sys.stderr)
@@ -143,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     names = labels_of(args)
     print(f"{args.data}, split {args.split}, matched within {args.max_distance} m")
     print(errors_table(names, results, args.iou))
+    print("\nBy the depth of the car (camera z)")
+    print(range_table(names, results, args.iou))
     print(f"\nModerate AP3D R40 at IoU {args.iou}, with one error of the cars found fixed")
     print(oracle_table(names, results))
     if args.json is not None:
@@ -159,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                 name: {
                     "pred": str(pred),
                     "errors": finite(result["errors"]),
+                    "by_range": {d: finite(e) for d, e in result["by_range"].items()},
                     "ap": {fix: finite(ap) for fix, ap in result["ap"].items()},
                 }
                 for name, pred, result in zip(names, args.pred, results, strict=True)

@@ -52,7 +52,7 @@ def test_errors_and_oracles_of_two_folders(data: Path, tmp_path: Path) -> None:
     far = predictions(tmp_path / "far", [(0.0, 21.5, 4.0), (11.0, 30.0, 4.0)])
     out = tmp_path / "errors.json"
     args = ["--data", str(data), "--pred", str(short), "--pred", str(far)]
-    done = run(*args, "--labels", "short,far", "--json", str(out))
+    done = run(*args, "--labels", "short,far", "--ranges", "25", "--json", str(out))
     assert done.returncode == 0, done.stderr
     assert "| short | 1.000 (42) | 0.000 | 0.000 |" in done.stdout
     runs = json.loads(out.read_text())["runs"]
@@ -64,6 +64,10 @@ def test_errors_and_oracles_of_two_folders(data: Path, tmp_path: Path) -> None:
     assert s["ap"]["location"]["Car_3d/moderate_R40"] == 0.0
     assert f["errors"]["recall"] == pytest.approx(0.5)
     assert f["errors"]["location_z_bias"] == pytest.approx(1.5)
+    # By depth: the car at 20 m is found, the one at 30 m is not.
+    assert f["by_range"]["0-25"]["recall"] == 1.0 and f["by_range"]["0-25"]["num_gt"] == 21
+    assert f["by_range"]["25-inf"]["recall"] == 0.0
+    assert f["by_range"]["25-inf"]["location_z_bias"] is None
     # Fixing depth makes the found car perfect; the missed one stays missed, and
     # the detection 3 m off it stays a false positive of the same score: precision
     # 0.5 at the 20 of 40 recall positions up to 0.5, AP 25.
@@ -79,5 +83,7 @@ def test_bad_input_is_refused_before_reading(data: Path, tmp_path: Path) -> None
     assert missing.returncode == 2 and "no such folder" in missing.stderr
     distance = run("--data", str(data), "--pred", str(a), "--max-distance", "0")
     assert distance.returncode == 2 and "--max-distance" in distance.stderr
+    ranges = run("--data", str(data), "--pred", str(a), "--ranges", "30,15")
+    assert ranges.returncode == 2 and "--ranges" in ranges.stderr
     split = run("--data", str(data), "--pred", str(a), "--split", "val")
     assert split.returncode == 2 and "ImageSets/val.txt" in split.stderr
