@@ -133,6 +133,7 @@ def errors_table(names: list[str], results: list[dict], iou: float) -> str:
         "abs error x / y / z (m)",
         "z bias (m)",
         "abs error h / w / l (m)",
+        "a constant size's h / w / l (m)",
         "size corr h / w / l",
         "heading (deg)",
         "flipped",
@@ -149,6 +150,7 @@ def errors_table(names: list[str], results: list[dict], iou: float) -> str:
                 " / ".join(f"{e[f'location_{a}_abs']:.3f}" for a in "xyz"),
                 f"{e['location_z_bias']:+.3f}",
                 " / ".join(f"{e[f'dimension_{d}_abs']:.3f}" for d in "hwl"),
+                " / ".join(f"{e[f'dimension_{d}_abs_at_mean']:.3f}" for d in "hwl"),
                 " / ".join(f"{e[f'dimension_{d}_corr']:+.2f}" for d in "hwl"),
                 f"{e['rotation_error_deg']:.2f}",
                 f"{e['flipped']:.3f}",
@@ -166,6 +168,7 @@ def range_table(names: list[str], results: list[dict], iou: float) -> str:
         "abs error x / z (m)",
         "z bias (m)",
         "abs error l (m)",
+        "a constant length's (m)",
         "size corr l",
     ]
     rows = []
@@ -180,6 +183,7 @@ def range_table(names: list[str], results: list[dict], iou: float) -> str:
                     f"{e['location_x_abs']:.3f} / {e['location_z_abs']:.3f}",
                     f"{e['location_z_bias']:+.3f}",
                     f"{e['dimension_l_abs']:.3f}",
+                    f"{e['dimension_l_abs_at_mean']:.3f}",
                     f"{e['dimension_l_corr']:+.2f}",
                 ]
             )

@@ -129,8 +129,10 @@ class MatchedBoxes:
         matches with 3D IoU ``>= iou_threshold``; ``*_abs`` mean absolute and
         ``*_bias`` mean signed errors in metres; ``dimension_*_corr`` the
         Pearson correlation of predicted and true size over the matches (NaN
-        if either is constant), which tells whether the detector estimates a
-        car's size at all or predicts the mean; ``centre_distance`` the mean
+        if either is constant) and ``dimension_*_abs_at_mean`` the mean
+        absolute error a constant size (the matched cars' mean) would make,
+        which together tell whether the detector estimates a car's size at
+        all; ``centre_distance`` the mean
         bird's-eye centre distance (nuScenes' ATE); ``scale_error`` nuScenes'
         ASE; ``rotation_error_deg`` its AOE in degrees; ``flipped`` the share
         of matches heading more than 90 degrees off.
@@ -155,6 +157,9 @@ class MatchedBoxes:
             out[f"dimension_{name}_abs"] = mean(np.abs(dim[:, i]))
             out[f"dimension_{name}_bias"] = mean(dim[:, i])
             out[f"dimension_{name}_corr"] = _correlation(self.det_boxes[:, i], self.gt_boxes[:, i])
+            true = self.gt_boxes[:, i]
+            at_mean = np.abs(true - true.mean()) if n else true
+            out[f"dimension_{name}_abs_at_mean"] = mean(at_mean)
         out["centre_distance"] = mean(np.hypot(loc[:, 0], loc[:, 2]))
         out["scale_error"] = mean(self.scale_error)
         out["rotation_error_deg"] = mean(np.degrees(self.rotation_error))

@@ -106,6 +106,9 @@ def test_matches_by_centre_distance_and_their_errors():
     # rise together; the true heights 1.5 and 1.5 are constant, so no correlation.
     assert s["dimension_l_corr"] == pytest.approx(1.0)
     assert math.isnan(s["dimension_h_corr"])
+    # A constant length of 4.05 m, the two cars' mean, would be 0.15 m off each.
+    assert s["dimension_l_abs_at_mean"] == pytest.approx(0.15)
+    assert s["dimension_h_abs_at_mean"] == 0.0
 
 
 def test_a_detection_beyond_the_distance_is_not_matched_and_the_closest_free_car_wins():
