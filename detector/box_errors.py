@@ -74,7 +74,8 @@ class MatchedBoxes:
     Per match (M,): ``frame``; ``gt_index`` and ``det_index``, rows of that
     frame's ground truth and detections (all classes counted in the row
     numbers); ``gt_boxes``/``det_boxes`` (M, 7); ``iou`` their 3D IoU.
-    ``num_gt``/``num_detections``: the objects and detections of the class.
+    ``num_gt``/``num_detections``: the objects and detections of the class;
+    ``max_distance_m`` the matching distance.
     """
 
     frame: np.ndarray

@@ -93,8 +93,9 @@ class DecoderConfig:
     initial_half_width_m: float = 0.5
     """Quantile offset at initialisation, metres, > 0."""
     point_extents: bool = False
-    """Also feed the frustum points' extents (``EXTENT_FEATURES``): the 4D
-    latent is a bottleneck that carries the box centre but not its size."""
+    """Also feed the frustum points' extents (``EXTENT_FEATURES``), a size cue
+    past the 4D latent: without it the sizes come out no better than a
+    constant (docs/detector.md, "Where the boxes miss")."""
 
     @property
     def geometry_features(self) -> int:
