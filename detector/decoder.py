@@ -40,8 +40,8 @@ height over the image size), frustum centroid (3, scaled), log(1 + points),
 and a has-points flag."""
 
 EXTENT_FEATURES = 3
-"""The frustum points' extents (scaled), after the geometry columns; read only
-with ``DecoderConfig.point_extents``."""
+"""The frustum points' extents (scaled), after the geometry columns, with
+``DecoderConfig.point_extents``."""
 
 # x = l/2 [1 1 -1 -1 1 1 -1 -1], y = -h [0 0 0 0 1 1 1 1], z = w/2 [1 -1 -1 1 1 -1 -1 1]
 _CORNER_SIGNS = torch.tensor(
@@ -133,7 +133,7 @@ _OUTPUTS = 3 + 3 + 2 + 24 + 24 + 1  # centre, size, (cos, sin), lower, upper, sc
 
 
 class BoxDecoder(nn.Module):
-    """(z (B, 4), geometry (B, >= geometry_features), centroid (B, 3), angle (B,)) -> output.
+    """(z (B, 4), geometry (B, geometry_features), centroid (B, 3), angle (B,)) -> output.
 
     Returns a :class:`DecoderOutput`.
     """
@@ -169,13 +169,12 @@ class BoxDecoder(nn.Module):
     def forward(
         self, z: Tensor, geometry: Tensor, centroid: Tensor, angle: Tensor
     ) -> DecoderOutput:
-        if geometry.shape[1] < self.config.geometry_features:
+        if geometry.shape[1] != self.config.geometry_features:
             raise ValueError(
-                f"geometry must have >= {self.config.geometry_features} columns "
+                f"geometry must have {self.config.geometry_features} columns "
                 f"(DecoderConfig.point_extents={self.config.point_extents}), "
                 f"got {geometry.shape[1]}"
             )
-        geometry = geometry[:, : self.config.geometry_features]
         out = self.mlp(torch.cat([z, geometry], dim=1))  # (B, 57)
         centre = centroid + out[:, 0:3] * self.centre_scale  # (B, 3) rotated frame, bottom face
         size = self.mean_size + self.config.size_scale_m * out[:, 3:6]  # (B, 3) h w l

@@ -393,6 +393,7 @@ class MCFFDetector:
             self.model.config.camera.crop_size_px,
             self.model.config.pointnet.num_points,
             rng=None,
+            point_extents=self.model.config.decoder.point_extents,
         )
         return self._network(batch)
 
@@ -500,6 +501,7 @@ class MCFFDetector:
             self.model.config.camera.crop_size_px,
             self.model.config.pointnet.num_points,
             rng=None,
+            point_extents=self.model.config.decoder.point_extents,
         )
         t4 = _timer()
         raw = self._network(batch)

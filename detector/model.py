@@ -24,13 +24,7 @@ import torch
 from torch import nn
 
 from detector.camera_encoder import CameraEncoder, CameraEncoderConfig
-from detector.decoder import (
-    EXTENT_FEATURES,
-    GEOMETRY_FEATURES,
-    BoxDecoder,
-    DecoderConfig,
-    DecoderOutput,
-)
+from detector.decoder import BoxDecoder, DecoderConfig, DecoderOutput
 from detector.frozen import FrozenBranch, freeze
 from detector.fusion import FusionOutput, GaussianLatent, gaussian_product, sample_latent
 from detector.pointnet import PointNet, PointNetConfig
@@ -117,7 +111,7 @@ class MCFFNet(nn.Module):
             copy.lidar = FrozenBranch(freeze(copy.lidar, (points, mask)), GaussianLatent)
         decoder_inputs = (
             torch.rand(2, cfg.camera.latent_dim, generator=gen) * 2.0,
-            torch.randn(2, GEOMETRY_FEATURES + EXTENT_FEATURES, generator=gen),
+            torch.randn(2, cfg.decoder.geometry_features, generator=gen),
             torch.randn(2, 3, generator=gen),
             torch.randn(2, generator=gen),
         )

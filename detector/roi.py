@@ -61,9 +61,9 @@ class FrustumPoints(NamedTuple):
     (the box-centre anchor; on the ray at ``default_depth_m`` when the frustum
     is empty); ``angle`` (K,) the frustum rotation (radians about camera y);
     ``point_count`` (K,) points in the frustum before sampling; ``extent``
-    (K, 3) the span of the sampled points between their 10th and 90th
-    percentiles along each rotated axis (metres, 0 when empty), robust to a
-    few background points.
+    (K, 3), when asked for, the span of the sampled points between their 10th
+    and 90th percentiles along each rotated axis (metres, 0 when empty),
+    robust to a few background points.
     """
 
     points: np.ndarray
@@ -71,7 +71,7 @@ class FrustumPoints(NamedTuple):
     centroid: np.ndarray
     angle: np.ndarray
     point_count: np.ndarray
-    extent: np.ndarray
+    extent: np.ndarray | None = None
 
 
 def frustum_angle(boxes: np.ndarray, calib: Calibration) -> np.ndarray:
@@ -100,19 +100,22 @@ def frustum_points(
     rng: np.random.Generator | None = None,
     default_depth_m: float = 20.0,
     max_depth_m: float = 80.0,
+    extents: bool = False,
 ) -> FrustumPoints:
     """Gather, rotate, centre and sample the points of every proposal's frustum.
 
     ``points`` (N, 4) LiDAR frame; ``boxes`` (K, 4) pixels. With ``rng`` the
     sample is random (training); without, evenly spaced in the frustum's
-    depth order, so inference is deterministic.
+    depth order, so inference is deterministic. ``extents`` also measures the
+    point spans (a percentile per proposal, ~0.1 ms each here, so only when
+    a decoder reads them).
     """
     k = len(boxes)
     out_points = np.zeros((k, num_points, 4), np.float32)
     mask = np.zeros((k, num_points), bool)
     centroid = np.zeros((k, 3))
     count = np.zeros(k, np.int64)
-    extent = np.zeros((k, 3))
+    extent = np.zeros((k, 3)) if extents else None
     angle = frustum_angle(boxes, calib) if k else np.zeros(0)
     if k == 0:
         return FrustumPoints(out_points, mask, centroid, angle, count, extent)
@@ -145,8 +148,9 @@ def frustum_points(
             index, local = index[pick], local[pick]
         n = len(index)
         centroid[i] = local.mean(axis=0)
-        low, high = np.percentile(local, [10.0, 90.0], axis=0)
-        extent[i] = high - low
+        if extent is not None:
+            low, high = np.percentile(local, [10.0, 90.0], axis=0)
+            extent[i] = high - low
         out_points[i, :n, :3] = local - centroid[i]
         out_points[i, :n, 3] = points[index, 3]
         mask[i, :n] = True
@@ -175,9 +179,10 @@ class RoiBatch(NamedTuple):
     """The model's input for B proposals (torch tensors).
 
     ``crops`` (B, 3, S, S) float RGB in [0, 1]; ``points`` (B, P, 4) and
-    ``mask`` (B, P) from :func:`frustum_points`; ``geometry`` (B, 12) the
-    decoder's proposal features (see :data:`detector.decoder.GEOMETRY_FEATURES`
-    and :data:`~detector.decoder.EXTENT_FEATURES`);
+    ``mask`` (B, P) from :func:`frustum_points`; ``geometry`` (B, 9), or
+    (B, 12) with the point extents, the decoder's proposal features (see
+    :data:`detector.decoder.GEOMETRY_FEATURES` and
+    :data:`~detector.decoder.EXTENT_FEATURES`);
     ``centroid`` (B, 3) rotated-frame anchor, metres; ``angle`` (B,) radians.
     """
 
@@ -206,24 +211,26 @@ _EXTENT_SCALE_M = np.array([2.0, 2.0, 4.0])
 def proposal_geometry(
     boxes: np.ndarray, image_hw: tuple[int, int], frustum: FrustumPoints
 ) -> np.ndarray:
-    """(K, 12) decoder features: normalised box centre and size, scaled centroid,
-    log point count, a has-points flag, and last the scaled point extents
-    (which a decoder without ``DecoderConfig.point_extents`` leaves unread)."""
+    """(K, 9) decoder features: normalised box centre and size, scaled centroid,
+    log point count and a has-points flag; (K, 12) with the scaled point
+    extents last when ``frustum`` has them."""
     h, w = image_hw
     centre_u = 0.5 * (boxes[:, 0] + boxes[:, 2]) / w
     centre_v = 0.5 * (boxes[:, 1] + boxes[:, 3]) / h
     width = (boxes[:, 2] - boxes[:, 0]) / w
     height = (boxes[:, 3] - boxes[:, 1]) / h
-    return np.c_[
-        centre_u,
-        centre_v,
-        width,
-        height,
+    columns = [
+        centre_u[:, None],
+        centre_v[:, None],
+        width[:, None],
+        height[:, None],
         frustum.centroid / _CENTROID_SCALE_M,
-        np.log1p(frustum.point_count) / 5.0,
-        (frustum.point_count > 0).astype(np.float64),
-        frustum.extent / _EXTENT_SCALE_M,
-    ].astype(np.float32)
+        np.log1p(frustum.point_count)[:, None] / 5.0,
+        (frustum.point_count > 0)[:, None].astype(np.float64),
+    ]
+    if frustum.extent is not None:
+        columns.append(frustum.extent / _EXTENT_SCALE_M)
+    return np.concatenate(columns, axis=1).astype(np.float32)
 
 
 def build_roi_batch(
@@ -234,16 +241,18 @@ def build_roi_batch(
     crop_size_px: int,
     num_points: int,
     rng: np.random.Generator | None = None,
+    point_extents: bool = False,
 ) -> RoiBatch:
     """One frame's proposals -> :class:`RoiBatch`.
 
     ``image`` (H, W, 3) uint8; ``points`` (N, 4) LiDAR frame, ground already
-    removed by the caller (see :func:`above_ground`); ``boxes`` (K, 4) pixels.
+    removed by the caller (see :func:`above_ground`); ``boxes`` (K, 4) pixels;
+    ``point_extents`` adds the frustum extents to the geometry.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     tensor_image = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
     crops = crop_rois(tensor_image, torch.from_numpy(boxes).float(), crop_size_px)
-    frustum = frustum_points(points, calib, boxes, num_points, rng)
+    frustum = frustum_points(points, calib, boxes, num_points, rng, extents=point_extents)
     geometry = proposal_geometry(boxes, image.shape[:2], frustum)
     return RoiBatch(
         crops=crops,

@@ -386,6 +386,7 @@ def frame_samples(
         model_config.camera.crop_size_px,
         model_config.pointnet.num_points,
         rng,
+        point_extents=model_config.decoder.point_extents,
     )
     crops = rois.crops.mul(255.0).round_().clamp_(0.0, 255.0).to(torch.uint8)
     return RoiSamples(

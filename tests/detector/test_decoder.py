@@ -92,22 +92,21 @@ def test_size_is_unbiased_under_symmetric_output_noise():
     )
 
 
-def test_point_extents_are_read_only_when_configured():
+def test_point_extents_widen_the_decoder_input():
     b = 4
     gen = torch.Generator().manual_seed(0)
     z, geometry = torch.rand(b, 4, generator=gen) * 2, torch.randn(b, 12, generator=gen)
     centroid, angle = torch.randn(b, 3, generator=gen), torch.rand(b, generator=gen)
-    other = geometry.clone()
-    other[:, 9:] += 1.0  # different extents, same first nine columns
-    torch.manual_seed(0)
     plain = BoxDecoder()
     assert plain.mlp[0].in_features == 4 + 9
-    torch.testing.assert_close(
-        plain(z, geometry, centroid, angle).corners, plain(z, other, centroid, angle).corners
-    )
     with_extents = BoxDecoder(DecoderConfig(point_extents=True))
     assert with_extents.mlp[0].in_features == 4 + 12
+    other = geometry.clone()
+    other[:, 9:] += 1.0  # different extents, same first nine columns
     a = with_extents(z, geometry, centroid, angle).corners
     assert not torch.allclose(a, with_extents(z, other, centroid, angle).corners)
+    # Each decoder takes exactly its own width, and names the option otherwise.
     with pytest.raises(ValueError, match="point_extents=True"):
         with_extents(z, geometry[:, :9], centroid, angle)
+    with pytest.raises(ValueError, match="point_extents=False"):
+        plain(z, geometry, centroid, angle)

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from detector.frames import Calibration
-from detector.roi import crop_rois, frustum_angle, frustum_points, rotation_y
+from detector.roi import build_roi_batch, crop_rois, frustum_angle, frustum_points, rotation_y
 
 
 def pinhole_calib(f: float = 100.0, cx: float = 80.0, cy: float = 30.0) -> Calibration:
@@ -94,9 +94,18 @@ def test_extent_is_the_inner_percentile_span_of_the_frustum_points():
     depth, lateral = np.meshgrid(np.linspace(10.0, 15.0, 11), [-0.4, 0.0, 0.4])
     lidar = np.c_[depth.ravel(), -lateral.ravel(), np.full(33, -0.1), np.full(33, 0.5)]
     box = np.array([[60.0, 0.0, 100.0, 60.0], [150.0, 0.0, 160.0, 5.0]])  # the second is empty
-    out = frustum_points(lidar.astype(np.float32), calib, box, num_points=64)
+    out = frustum_points(lidar.astype(np.float32), calib, box, num_points=64, extents=True)
     assert out.point_count.tolist() == [33, 0]
     # 10th to 90th percentile of 11 evenly spaced depths: 10.5 to 14.5 m; of three
     # laterals repeated 11 times: -0.4 to 0.4 m; a constant height spans 0.
     np.testing.assert_allclose(out.extent[0], [0.8, 0.0, 4.0], atol=1e-5)
     np.testing.assert_array_equal(out.extent[1], [0.0, 0.0, 0.0])
+    # Not asked for, they are not measured; the decoder geometry then has 9 columns.
+    assert frustum_points(lidar.astype(np.float32), calib, box, num_points=64).extent is None
+    image = np.zeros((60, 160, 3), np.uint8)
+    plain = build_roi_batch(image, lidar.astype(np.float32), calib, box, 8, 64)
+    wide = build_roi_batch(image, lidar.astype(np.float32), calib, box, 8, 64, point_extents=True)
+    assert plain.geometry.shape == (2, 9) and wide.geometry.shape == (2, 12)
+    torch.testing.assert_close(wide.geometry[:, :9], plain.geometry)
+    expected = np.array([[0.8 / 2.0, 0.0, 4.0 / 4.0], [0.0, 0.0, 0.0]], dtype=np.float32)
+    np.testing.assert_allclose(wide.geometry[:, 9:].numpy(), expected, atol=1e-5)
