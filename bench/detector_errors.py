@@ -80,7 +80,8 @@ def check(args: argparse.Namespace) -> list[str]:
         edges = range_edges(args.ranges)
     except ValueError:
         edges = []
-    if not edges or any(b <= a for a, b in zip(edges, edges[1:], strict=False)) or edges[0] <= 0:
+    increasing = all(b > a for a, b in zip([0.0, *edges], edges, strict=False))
+    if not edges or not all(map(math.isfinite, edges)) or not increasing:
         problems.append(f"--ranges must be increasing positive depths in m, got {args.ranges!r}")
     return problems
 
@@ -105,6 +106,13 @@ def analyse(
 ) -> dict:
     """One folder's error summary, overall and by the cars' depth, and its AP with each fix."""
     loaded = load_split(data, pred, split)
+    if loaded.missing_predictions:
+        print(
+            f"detector_errors: warning: {len(loaded.missing_predictions)} of "
+            f"{len(loaded.frame_ids)} frames have no result file in {pred}; counted as no "
+            "detections",
+            file=sys.stderr,
+        )
     matched = match_boxes(loaded.gt, loaded.dt, config=config, max_distance_m=max_distance_m)
     gt_depth = np.concatenate(
         [g.location[g.of_class(config.current_class), 2] for g in loaded.gt] or [np.zeros(0)]

@@ -75,6 +75,18 @@ def test_errors_and_oracles_of_two_folders(data: Path, tmp_path: Path) -> None:
     assert f["ap"]["box"] == f["ap"]["location_z"]
 
 
+def test_a_frame_without_a_result_file_is_counted_as_missed_with_a_warning(
+    data: Path, tmp_path: Path
+) -> None:
+    a = predictions(tmp_path / "a", [(0.0, 20.0, 4.0), (8.0, 30.0, 4.0)])
+    (a / "000003.txt").unlink()
+    out = tmp_path / "errors.json"
+    done = run("--data", str(data), "--pred", str(a), "--json", str(out))
+    assert done.returncode == 0, done.stderr
+    assert "1 of 21 frames have no result file" in done.stderr
+    assert json.loads(out.read_text())["runs"]["a"]["errors"]["recall"] == pytest.approx(40 / 42)
+
+
 def test_bad_input_is_refused_before_reading(data: Path, tmp_path: Path) -> None:
     a = predictions(tmp_path / "a", [(0.0, 20.0, 4.0)])
     labels = run("--data", str(data), "--pred", str(a), "--labels", "x,y")
@@ -83,7 +95,8 @@ def test_bad_input_is_refused_before_reading(data: Path, tmp_path: Path) -> None
     assert missing.returncode == 2 and "no such folder" in missing.stderr
     distance = run("--data", str(data), "--pred", str(a), "--max-distance", "0")
     assert distance.returncode == 2 and "--max-distance" in distance.stderr
-    ranges = run("--data", str(data), "--pred", str(a), "--ranges", "30,15")
-    assert ranges.returncode == 2 and "--ranges" in ranges.stderr
+    for bad in ("30,15", "0,15", "15,nan", "x"):
+        ranges = run("--data", str(data), "--pred", str(a), "--ranges", bad)
+        assert ranges.returncode == 2 and "--ranges" in ranges.stderr, bad
     split = run("--data", str(data), "--pred", str(a), "--split", "val")
     assert split.returncode == 2 and "ImageSets/val.txt" in split.stderr
