@@ -133,10 +133,10 @@ class MatchedBoxes:
         if either is constant) and ``dimension_*_abs_at_mean`` the mean
         absolute error a constant size (the matched cars' mean) would make,
         which together tell whether the detector estimates a car's size at
-        all; ``centre_distance`` the mean
-        bird's-eye centre distance (nuScenes' ATE); ``scale_error`` nuScenes'
-        ASE; ``rotation_error_deg`` its AOE in degrees; ``flipped`` the share
-        of matches heading more than 90 degrees off.
+        all; ``centre_distance`` the mean bird's-eye centre distance
+        (nuScenes' ATE); ``scale_error`` nuScenes' ASE;
+        ``rotation_error_deg`` its AOE in degrees; ``flipped`` the share of
+        matches heading more than 90 degrees off.
         """
         n = len(self)
         out: dict[str, float] = {
@@ -155,12 +155,13 @@ class MatchedBoxes:
             out[f"location_{axis}_abs"] = mean(np.abs(loc[:, i]))
             out[f"location_{axis}_bias"] = mean(loc[:, i])
         for i, name in enumerate("hwl"):
+            true = self.gt_boxes[:, i]
             out[f"dimension_{name}_abs"] = mean(np.abs(dim[:, i]))
             out[f"dimension_{name}_bias"] = mean(dim[:, i])
-            out[f"dimension_{name}_corr"] = _correlation(self.det_boxes[:, i], self.gt_boxes[:, i])
-            true = self.gt_boxes[:, i]
-            at_mean = np.abs(true - true.mean()) if n else true
-            out[f"dimension_{name}_abs_at_mean"] = mean(at_mean)
+            out[f"dimension_{name}_corr"] = _correlation(self.det_boxes[:, i], true)
+            # With no match ``true`` is empty and its mean would warn; ``mean`` gives NaN.
+            constant = true.mean() if n else 0.0
+            out[f"dimension_{name}_abs_at_mean"] = mean(np.abs(true - constant))
         out["centre_distance"] = mean(np.hypot(loc[:, 0], loc[:, 2]))
         out["scale_error"] = mean(self.scale_error)
         out["rotation_error_deg"] = mean(np.degrees(self.rotation_error))
