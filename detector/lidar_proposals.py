@@ -75,6 +75,16 @@ class LidarProposalConfig:
     """LiDAR height above a flat road, for the fallback plane ``z = -sensor_height_m``."""
     ground_clearance_m: float = 0.25
     """Points less than this above the ground plane count as ground."""
+    near_clutter_cell_m: float = 0.3
+    """Side of the cubic cells (LiDAR frame) in which points near the sensor are counted."""
+    near_clutter_points_1m: float = 60.0
+    """Non-ground points in a cell holding fewer than this over ``r ** 2`` points
+    (``r`` the cell centre's range, metres) are dropped with the ground; 0 keeps all.
+
+    A surface near the sensor is hit by a hundred rays or more a cell, a number
+    that falls as ``1 / r ** 2``; fog backscatter, spread along each ray over
+    metres, leaves a few (a median of 7 a cell at 1-2 m in the sandbox's fog).
+    Beyond ``sqrt(near_clutter_points_1m)`` metres (7.7 m) a lone point passes."""
     max_point_height_m: float = 4.0
     """Points more than this above the ground (bridges, trees) are ignored."""
     cell_m: float = 0.4
@@ -112,6 +122,7 @@ class LidarProposalConfig:
                 )
         positive = (
             "ground_cell_m",
+            "near_clutter_cell_m",
             "ground_band_m",
             "ground_inlier_m",
             "sensor_height_m",
@@ -126,7 +137,13 @@ class LidarProposalConfig:
                 raise ValueError(
                     f"LidarProposalConfig.{name} must be > 0, got {getattr(self, name)}"
                 )
-        non_negative = ("ground_clearance_m", "min_footprint_m", "min_height_m", "min_box_px")
+        non_negative = (
+            "ground_clearance_m",
+            "near_clutter_points_1m",
+            "min_footprint_m",
+            "min_height_m",
+            "min_box_px",
+        )
         for name in non_negative:
             if not getattr(self, name) >= 0:
                 raise ValueError(
@@ -191,6 +208,37 @@ def _columns(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise ValueError(f"points must have shape (N, 3) or (N, 4), got {array.shape}")
     x, y, z = np.ascontiguousarray(array[:, :3].T)
     return x, y, z
+
+
+def near_clutter(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, config: LidarProposalConfig
+) -> np.ndarray:
+    """(N,) mask of the points in sparse cells near the sensor (fog backscatter).
+
+    ``x, y, z`` (N,) LiDAR frame, metres; the test is that of
+    ``LidarProposalConfig.near_clutter_points_1m``. A cell's points share its
+    fate, so the points it keeps pass it again: dropping the clutter of a cloud
+    twice drops nothing more.
+    """
+    clutter = np.zeros(len(x), dtype=bool)
+    bar, side = config.near_clutter_points_1m, config.near_clutter_cell_m
+    if bar == 0.0 or len(x) == 0:
+        return clutter
+    # Only points whose cell centre may lie within sqrt(bar) m can fail.
+    reach = np.sqrt(bar) + side * np.sqrt(3.0)
+    near = np.flatnonzero(x * x + y * y + z * z < reach * reach)
+    if len(near) == 0:
+        return clutter
+    cell = np.floor(np.stack([x[near], y[near], z[near]], axis=1) / side)
+    offset = int(np.ceil(reach / side)) + 1
+    key = cell.astype(np.int64) + offset
+    base = 2 * offset + 1
+    flat = (key[:, 0] * base + key[:, 1]) * base + key[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    centre = (cell + 0.5) * side
+    range_sq = np.einsum("ij,ij->i", centre, centre)
+    clutter[near] = counts[inverse.ravel()] * range_sq < bar
+    return clutter
 
 
 def _grid_shape(config: LidarProposalConfig, cell_m: float) -> tuple[int, int]:
@@ -334,16 +382,18 @@ def cluster_points(
 
     ``ground`` is the road plane from :func:`estimate_ground`, estimated here when
     not given (a caller that also needs it elsewhere passes it to fit it once).
-    Only points above the plane count, so the whole cloud and its part above
-    that plane (:func:`detector.roi.non_ground_points`) give the same clusters.
+    Only points above the plane and outside the near clutter
+    (:func:`near_clutter`) count, so the whole cloud and the part
+    :func:`detector.roi.non_ground_points` keeps give the same clusters.
     """
     ground = estimate_ground(points, config) if ground is None else ground
     x, y, z = _columns(points)
     empty = LidarClusters(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64), ground)
     height = z - (x * ground[0] + y * ground[1] + ground[2])
-    keep = np.flatnonzero(
-        (height > config.ground_clearance_m) & (height < config.max_point_height_m)
-    )
+    above = np.flatnonzero(height > config.ground_clearance_m)
+    # The clutter test counts what non_ground_points counts: every point above the plane.
+    clear = ~near_clutter(x[above], y[above], z[above], config)
+    keep = above[clear & (height[above] < config.max_point_height_m)]
     cell = _grid_index(x[keep], y[keep], config, config.cell_m)
     keep, cell = keep[cell >= 0], cell[cell >= 0]
     if len(keep) == 0:

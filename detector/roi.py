@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from detector.frames import Calibration
-from detector.lidar_proposals import LidarProposalConfig, estimate_ground
+from detector.lidar_proposals import LidarProposalConfig, estimate_ground, near_clutter
 
 
 def crop_rois(image: torch.Tensor, boxes: torch.Tensor, size: int) -> torch.Tensor:
@@ -166,13 +166,15 @@ def above_ground(points: np.ndarray, plane: np.ndarray, clearance_m: float) -> n
 def non_ground_points(
     points: np.ndarray, config: LidarProposalConfig, ground: np.ndarray | None = None
 ) -> np.ndarray:
-    """(N, 4) LiDAR points -> those above the road plane (``ground``, estimated when None).
+    """(N, 4) LiDAR points -> those above the road plane (``ground``, estimated when
+    None), less the sparse clutter near the sensor (:func:`~detector.lidar_proposals.near_clutter`).
 
     The frustums of training and inference both go through here, so the LiDAR
     branch sees the same point sets in both.
     """
     plane = estimate_ground(points, config) if ground is None else ground
-    return points[above_ground(points, plane, config.ground_clearance_m)]
+    above = points[above_ground(points, plane, config.ground_clearance_m)]
+    return above[~near_clutter(above[:, 0], above[:, 1], above[:, 2], config)]
 
 
 class RoiBatch(NamedTuple):

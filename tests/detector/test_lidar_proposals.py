@@ -17,6 +17,7 @@ from detector.lidar_proposals import (
     extent_corners,
     grid_components,
     lidar_proposals,
+    near_clutter,
 )
 from detector.proposals import SOURCE_LIDAR
 from detector.roi import non_ground_points
@@ -87,21 +88,40 @@ def test_two_cars_give_two_proposals_containing_their_points() -> None:
     assert proposals.boxes[:, 3].max() == pytest.approx(road_v, abs=1.0)
 
 
+def backscatter(rng: np.random.Generator, n: int = 1600) -> np.ndarray:
+    """Dense fog's clutter as the sandbox makes it: ``1 + Exp(2)`` m out along ``n``
+    random rays of the sandbox LiDAR's field (90 x 26.8 degrees; 1600 is a tenth of its rays)."""
+    azimuth = rng.uniform(-np.pi / 4, np.pi / 4, n)
+    elevation = np.radians(rng.uniform(-24.8, 2.0, n))
+    direction = np.c_[
+        np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)
+    ]
+    xyz = direction * (1.0 + rng.exponential(2.0, n))[:, None]
+    return np.c_[xyz, rng.uniform(0, 0.1, n)].astype(np.float32)
+
+
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), slope=st.floats(-0.03, 0.03), cars=st.integers(0, 4))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    slope=st.floats(-0.03, 0.03),
+    cars=st.integers(0, 4),
+    clutter_bar=st.sampled_from([0.0, 60.0, 500.0]),
+)
 def test_clusters_of_the_non_ground_points_equal_those_of_the_whole_cloud(
-    seed: int, slope: float, cars: int
+    seed: int, slope: float, cars: int, clutter_bar: float
 ) -> None:
-    # The detector removes the ground once per frame and clusters what is left;
-    # that must give exactly the clusters of the whole cloud.
+    # The detector removes the ground and the near clutter once per frame and
+    # clusters what is left; that must give exactly the clusters of the whole cloud.
     rng = np.random.default_rng(seed)
-    parts = [ground_points(rng, slope_x=slope)]
-    parts += [car_points(rng, (rng.uniform(8, 50), rng.uniform(-12, 12))) for _ in range(cars)]
+    parts = [ground_points(rng, slope_x=slope), backscatter(rng)]
+    parts += [car_points(rng, (rng.uniform(3, 50), rng.uniform(-12, 12))) for _ in range(cars)]
     points = np.concatenate(parts)
-    config = LidarProposalConfig()
+    config = LidarProposalConfig(near_clutter_points_1m=clutter_bar)
     ground = estimate_ground(points, config)
     above = non_ground_points(points, config, ground)
     assert len(above) < len(points)
+    # What is left holds no clutter: the test keeps what it kept.
+    np.testing.assert_array_equal(non_ground_points(above, config, ground), above)
     whole, part = cluster_points(points, config, ground), cluster_points(above, config, ground)
     for a, b in zip(whole, part, strict=True):
         np.testing.assert_array_equal(a, b)
@@ -160,7 +180,8 @@ def test_cluster_behind_or_beside_the_camera_gives_none() -> None:
 def test_car_crossing_the_image_plane_is_clipped_not_dropped() -> None:
     rng = np.random.default_rng(4)
     calib = pinhole()
-    points = np.concatenate([ground_points(rng), car_points(rng, (0.5, -2.5))])
+    # As densely hit as a real car this near (~600 points a square metre).
+    points = np.concatenate([ground_points(rng), car_points(rng, (0.5, -2.5), n=20000)])
     proposals = lidar_proposals(points, calib, IMAGE_HW)
     assert len(proposals) == 1
     left, top, right, bottom = proposals.boxes[0]
@@ -176,6 +197,46 @@ def test_walls_and_small_clutter_are_filtered_out() -> None:
     clutter = car_points(rng, (12.0, -1.0), size_lwh=(0.3, 0.3, 0.3), n=50)
     points = np.concatenate([ground_points(rng), wall, clutter])
     assert len(lidar_proposals(points, calib, IMAGE_HW)) == 0
+
+
+def test_near_clutter_is_dropped_and_a_near_car_kept() -> None:
+    rng = np.random.default_rng(7)
+    calib = pinhole()
+    road, clutter = ground_points(rng), backscatter(rng)
+    # A car whose rear is 3 m ahead, hit as densely as a real one (~600 points a m^2).
+    car = car_points(rng, (5.1, 0.0), n=20000)
+    config, keep_all = LidarProposalConfig(), LidarProposalConfig(near_clutter_points_1m=0.0)
+    foggy = np.concatenate([road, clutter])
+    left = non_ground_points(foggy, config)
+    # A few cells pass 3-8 m out (past sqrt(60) = 7.7 m a lone point does); none nearer.
+    assert np.linalg.norm(left[:, :3], axis=1).min() > 3.0
+    assert len(left) < 0.05 * len(clutter)
+    assert len(non_ground_points(foggy, keep_all)) > 0.9 * len(clutter)
+    # Only cells the car's faces graze, with a sliver of points, fail.
+    near_car = np.concatenate([road, car])
+    car_kept = len(non_ground_points(near_car, config))
+    assert 0.995 * len(non_ground_points(near_car, keep_all)) < car_kept
+    # Together: the car's one proposal; with the clutter kept, car and clutter
+    # join in one cluster too large for a car, and the car is lost.
+    both = np.concatenate([road, clutter, car])
+    assert len(lidar_proposals(both, calib, IMAGE_HW, config)) == 1
+    assert len(lidar_proposals(both, calib, IMAGE_HW, keep_all)) == 0
+
+
+@pytest.mark.parametrize("cell", [(10, 0, 0), (4, -3, 2), (20, 5, -1)])
+def test_a_near_cell_is_kept_from_bar_over_range_squared_points(
+    cell: tuple[int, int, int],
+) -> None:
+    config = LidarProposalConfig()
+    side, bar = config.near_clutter_cell_m, config.near_clutter_points_1m
+    centre = (np.asarray(cell) + 0.5) * side
+    needed = int(np.ceil(bar / (centre @ centre)))
+    rng = np.random.default_rng(8)
+    for n, clutter in ((needed, False), (needed - 1, True)):
+        xyz = (centre + rng.uniform(-0.45, 0.45, (n, 3)) * side).astype(np.float32)
+        mask = near_clutter(xyz[:, 0], xyz[:, 1], xyz[:, 2], config)
+        assert mask.shape == (n,)
+        assert np.all(mask == clutter), (n, needed)
 
 
 def test_score_grows_with_point_count() -> None:
@@ -279,6 +340,8 @@ def test_long_snake_is_one_component() -> None:
         ("ground_stride", 0),
         ("min_footprint_m", 8.0),
         ("min_height_m", -1.0),
+        ("near_clutter_cell_m", 0.0),
+        ("near_clutter_points_1m", -1.0),
         ("max_point_height_m", 0.1),
     ],
 )
