@@ -34,14 +34,19 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from detector.checkpoint import load_checkpoint, resolve_checkpoint, save_checkpoint
+from detector.checkpoint import (
+    config_to_dict,
+    load_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+)
 from detector.conformal import (
     BoxwiseCQR,
     CoordinateCQR,
@@ -207,6 +212,7 @@ def calibrate(
     detector_config: DetectorConfig | None = None,
     nmi_bins: int | None = None,
     nmi_bins_split: str = "train",
+    lidar_overrides: Mapping[str, Any] | None = None,
 ) -> CalibrationSummary:
     """Fit and store the conformal calibrators of a checkpoint (module docstring).
 
@@ -216,6 +222,8 @@ def calibrate(
     ``min_calibration_size(alpha)`` objects: its bounds are then infinite.
     ``nmi_bins``: instead of ``nmi_edges``, that many equal-count bins from the
     detections of split ``nmi_bins_split`` (``nmi_quantile_edges``; not ``split``).
+    ``lidar_overrides`` (as in :meth:`MCFFDetector.from_checkpoint`) changes the
+    LiDAR stage the calibration runs, and the written checkpoint stores it.
     """
     from tqdm.auto import tqdm
 
@@ -231,7 +239,7 @@ def calibrate(
         )
     payload = load_checkpoint(checkpoint_path)
     config = replace(detector_config or DetectorConfig(), calibration="none")
-    detector = MCFFDetector.from_checkpoint(checkpoint_path, config)
+    detector = MCFFDetector.from_checkpoint(checkpoint_path, config, lidar_overrides)
     dataset = KittiDataset(Path(data_dir))
     ids = dataset.ids(split)
     if not ids:
@@ -280,12 +288,16 @@ def calibrate(
         "n": n,
         "mondrian_bins": [int(c) for c in counts],
         "proposals": config.proposals,
+        "lidar_overrides": dict(lidar_overrides or {}),
     }
+    configs = dict(payload.get("configs", {}))
+    if lidar_overrides:
+        configs["lidar"] = config_to_dict(detector.lidar_config)
     calibrators = dict(payload.get("calibrators", {}))
     calibrators.update(states)
     save_checkpoint(
         summary.checkpoint,
-        configs=payload.get("configs", {}),
+        configs=configs,
         models=payload.get("models", {}),
         calibrators=calibrators,
         training=payload.get("training", {}),

@@ -9,9 +9,10 @@ group alone, for tests.
 ``mcff detector train --data DIR --out CKPT [--epochs E] [--seed S] [--modalities M]
 [--fixed-nmi X] [--batch-size B] [--proposal-epochs P] [--proposal-stride 4|8] [--resume]``,
 ``mcff detector calibrate --data DIR --checkpoint CKPT [--split calib] [--alpha 0.1]
-[--out CKPT2]``, ``mcff detector predict --data DIR --split test --checkpoint CKPT|default
-[--calibration coordinate|boxwise|mondrian|none] [--proposals merged|rgb|lidar|oracle]
---out PRED [--overwrite]``, ``mcff detector bench --checkpoint CKPT|default [--data DIR]``
+[--out CKPT2] [--lidar-set FIELD=VALUE]``, ``mcff detector predict --data DIR --split test
+--checkpoint CKPT|default [--calibration coordinate|boxwise|mondrian|none]
+[--proposals merged|rgb|lidar|oracle] --out PRED [--overwrite] [--lidar-set FIELD=VALUE]``,
+``mcff detector bench --checkpoint CKPT|default [--data DIR]``
 and ``mcff detector plot --log CSV --out PNG``: each checks its input (folders, split
 lists, the checkpoint, which must load) and exits 2 on bad input before any work;
 each takes ``--json OUT``. The logic lives in ``detector.train``, ``detector.calibrate``,
@@ -236,6 +237,26 @@ def _add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
 
 
+def _add_lidar_set(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--lidar-set",
+        type=key_value,
+        action="append",
+        metavar="FIELD=VALUE",
+        help="replace a field of the checkpoint's LiDAR stage (LidarProposalConfig), e.g. "
+        "near_clutter_points_1m=0 to run it without the near-clutter test; repeatable",
+    )
+
+
+def _lidar_overrides(pairs: list[tuple[str, Any]] | None) -> dict[str, Any]:
+    pairs = pairs or []
+    names = [name for name, _ in pairs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise InputError(f"--lidar-set {', '.join(twice)} given more than once")
+    return dict(pairs)
+
+
 def _add_progress(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -334,6 +355,7 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         default="train",
         help="split whose detections place the --nmi-bins edges (default train)",
     )
+    _add_lidar_set(ca)
     _add_progress(ca)
     _add_json(ca)
     ca.set_defaults(handler=run_calibrate)
@@ -351,6 +373,7 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     pr.add_argument("--proposals", choices=PROPOSAL_SOURCES, default="merged")
     pr.add_argument("--out", required=True, type=Path, metavar="PRED", help="prediction folder")
     pr.add_argument("--overwrite", action="store_true", help="allow a non-empty PRED")
+    _add_lidar_set(pr)
     _add_progress(pr)
     _add_json(pr)
     pr.set_defaults(handler=run_predict)
@@ -520,9 +543,12 @@ def run_calibrate(args: argparse.Namespace) -> int:
     # --- check the input ------------------------------------------------------
     try:
         _check_split(args.data, args.split, need_labels=True)
+        lidar_overrides = _lidar_overrides(args.lidar_set)
         # Loading the networks, not only the file, so that weights that do not fit
         # their configs are bad input too.
-        MCFFDetector.from_checkpoint(args.checkpoint, DetectorConfig(calibration="none"))
+        MCFFDetector.from_checkpoint(
+            args.checkpoint, DetectorConfig(calibration="none"), lidar_overrides
+        )
         if args.checkpoint == "default" and args.out is None:
             raise InputError("--checkpoint default: give --out (the shipped file is not changed)")
         if args.nmi_bins is not None:
@@ -536,7 +562,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                     "bins drawn from the calibration objects break the per-bin guarantee"
                 )
             _check_split(args.data, args.nmi_bins_split, need_labels=True)
-    except (InputError, CheckpointError) as exc:
+    except (InputError, CheckpointError, ValueError) as exc:
         return usage_error("detector calibrate", exc)
 
     # --- calibrate --------------------------------------------------------------
@@ -555,6 +581,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 detector_config=DetectorConfig(proposals=args.proposals, calibration="none"),
                 nmi_bins=args.nmi_bins,
                 nmi_bins_split=args.nmi_bins_split,
+                lidar_overrides=lidar_overrides,
             )
         except ValueError as exc:
             return usage_error("detector calibrate", exc, status=1)
@@ -593,8 +620,9 @@ def run_predict(args: argparse.Namespace) -> int:
         detector = MCFFDetector.from_checkpoint(
             args.checkpoint,
             DetectorConfig(proposals=args.proposals, calibration=args.calibration),
+            _lidar_overrides(args.lidar_set),
         )
-    except (InputError, CheckpointError) as exc:
+    except (InputError, CheckpointError, ValueError) as exc:
         return usage_error("detector predict", exc)
 
     # --- predict ----------------------------------------------------------------
@@ -622,6 +650,7 @@ def run_predict(args: argparse.Namespace) -> int:
             "calibration": args.calibration,
             "proposals": args.proposals,
             "checkpoint": detector.source,
+            "lidar_overrides": _lidar_overrides(args.lidar_set),
             "median_frame_ms": float(np.median(total_ms)),
             "seconds": seconds,
         },

@@ -44,13 +44,14 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
 
-from detector.checkpoint import CheckpointError, config_from_dict, load_checkpoint
+from detector.checkpoint import CheckpointError, config_from_dict, config_with, load_checkpoint
 from detector.conformal import (
     BoxwiseCQR,
     CoordinateCQR,
@@ -303,10 +304,17 @@ class MCFFDetector:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | os.PathLike[str] = "default", config: DetectorConfig | None = None
+        cls,
+        path: str | os.PathLike[str] = "default",
+        config: DetectorConfig | None = None,
+        lidar_overrides: Mapping[str, Any] | None = None,
     ) -> MCFFDetector:
         """Load a checkpoint (``"default"``: the shipped one).
 
+        ``lidar_overrides`` replaces fields of the stored LiDAR stage
+        (:class:`~detector.lidar_proposals.LidarProposalConfig`, e.g.
+        ``{"near_clutter_points_1m": 0.0}`` to run a checkpoint as it ran before
+        that test existed); a bad name or value raises ``ValueError`` naming it.
         Raises :class:`~detector.checkpoint.CheckpointError` naming the file when it
         is missing, corrupt, from another version, or lacks the configured calibrator.
         """
@@ -320,6 +328,8 @@ class MCFFDetector:
         model_config = config_from_dict(ModelConfig, configs["model"])
         proposal_config = config_from_dict(ProposalNetConfig, configs["proposal_net"])
         lidar_config = config_from_dict(LidarProposalConfig, configs["lidar"])
+        if lidar_overrides:
+            lidar_config = config_with(lidar_config, lidar_overrides)
         model = MCFFNet(model_config)
         proposal_net = ProposalNet(proposal_config)
         try:

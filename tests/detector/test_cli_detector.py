@@ -254,3 +254,55 @@ def test_calibrate_places_equal_count_nmi_bins_from_another_split(tmp_path, data
     assert main([*base, "--out", str(out), "--nmi-bins", "3", "--nmi-bins-split", "calib"]) == 2
     assert main([*base, "--out", str(out), "--nmi-bins", "3", "--nmi-edges", "0.5"]) == 2
     assert main([*base, "--out", str(out), "--nmi-bins", "1"]) == 2
+
+
+@pytest.mark.filterwarnings("ignore::detector.conformal.SmallCalibrationSetWarning")
+def test_lidar_set_replaces_the_lidar_stage_and_calibrate_stores_it(
+    tmp_path, data, checkpoint, capsys
+):
+    base = ["detector", "calibrate", "--data", str(data), "--checkpoint", str(checkpoint)]
+    base += ["--split", "calib", "--match-iou", "0", "--proposals", "oracle", "--no-progress"]
+    out = tmp_path / "no_clutter_test.pt"
+    assert main([*base, "--out", str(out), "--lidar-set", "near_clutter_points_1m=0"]) == 0
+    saved = load_checkpoint(out)
+    assert saved["configs"]["lidar"]["near_clutter_points_1m"] == 0.0
+    assert saved["meta"]["calibration"]["lidar_overrides"] == {"near_clutter_points_1m": 0}
+    uncalibrated = detect.DetectorConfig(calibration="none")
+    for path, bar in ((out, 0.0), (checkpoint, 60.0)):
+        loaded = detect.MCFFDetector.from_checkpoint(path, uncalibrated)
+        assert loaded.lidar_config.near_clutter_points_1m == bar
+
+    pred, pred_json = tmp_path / "pred", tmp_path / "pred.json"
+    args = ["detector", "predict", "--data", str(data), "--checkpoint", str(checkpoint)]
+    args += ["--calibration", "none", "--out", str(pred), "--no-progress", "--json", str(pred_json)]
+    assert main([*args, "--lidar-set", "near_clutter_points_1m=500"]) == 0
+    assert json.loads(pred_json.read_text())["lidar_overrides"] == {"near_clutter_points_1m": 500}
+
+    # A name that is no field, a value out of range or a field given twice: exit 2
+    # naming it, before anything is written.
+    bad_out = tmp_path / "bad.pt"
+    for bad, named in (
+        (["--lidar-set", "no_such_field=1"], "no_such_field"),
+        (["--lidar-set", "near_clutter_points_1m=-1"], "near_clutter_points_1m"),
+        (["--lidar-set", "cell_m=0.5", "--lidar-set", "cell_m=0.6"], "cell_m"),
+    ):
+        assert main([*base, "--out", str(bad_out), *bad]) == 2
+        assert named in capsys.readouterr().err
+        assert not bad_out.exists()
+        assert main([*args, "--out", str(tmp_path / "bad_pred"), *bad]) == 2
+        assert named in capsys.readouterr().err
+        assert not (tmp_path / "bad_pred").exists()
+
+
+def test_the_lidar_overrides_reach_the_frustums(data, checkpoint):
+    frame = kitti_io.KittiDataset(data).frame(kitti_io.read_split(data, "test")[0])
+    boxes = np.array([[0.0, 0.0, frame.image.shape[1] - 1.0, frame.image.shape[0] - 1.0]])
+    counts = []
+    for bar in (0.0, 1e6):  # a bar of 10^6: every cell within 1 km holds too few points
+        detector = detect.MCFFDetector.from_checkpoint(
+            checkpoint,
+            detect.DetectorConfig(calibration="none"),
+            lidar_overrides={"near_clutter_points_1m": bar},
+        )
+        counts.append(detector.raw(frame, boxes).point_count[0])
+    assert counts[0] > 0 and counts[1] == 0

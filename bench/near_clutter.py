@@ -1,0 +1,188 @@
+"""The LiDAR stage's near-clutter test: how dense points near the sensor are, and its bar swept.
+
+    python bench/near_clutter.py cells --data /work/data/test_mix --weather fog [--json OUT]
+    python bench/near_clutter.py sweep --data /work/data/train_mix_f3000 --split test \
+        --checkpoint default --bars 0,15,30,60,120,240 --out /work/near_clutter [--json OUT]
+
+``cells``: over one weather's frames, for each range band, the percentiles of
+the number of points in the cell (``near_clutter_cell_m``) each non-ground
+point lies in, before the test (``LidarProposalConfig.near_clutter_points_1m``,
+``detector/lidar_proposals.py``), and the share of the points the test keeps.
+``sweep``: ``mcff detector predict`` with ``--lidar-set near_clutter_points_1m=B``
+for each bar B (coordinate calibration, the checkpoint's stored calibrators),
+then ``mcff detector eval`` over all frames and over each weather; prints
+moderate AP3D / AP_BEV / AP2D (R40), MAU and per-coordinate coverage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from detector import cli as detector_cli
+from detector import kitti_io
+from detector.arguments import float_list
+from detector.lidar_proposals import LidarProposalConfig, estimate_ground, near_clutter
+from detector.roi import above_ground
+
+BANDS_M = ((1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.0), (6.0, 8.0))
+"""Range bands of the ``cells`` table (metres from the LiDAR)."""
+
+SWEEP_FIGURES = (
+    "Car_3d/moderate_R40",
+    "Car_bev/moderate_R40",
+    "Car_2d/moderate_R40",
+    "MAU",
+    "coverage_coordinate",
+    "num_detections",
+)
+
+
+def frames_of(data: Path, split: str, weather: str | None) -> list[str]:
+    """The split's frame ids, only those of ``weather`` (the frame's meta) when given."""
+    ids = kitti_io.read_split(data, split)
+    if weather is None:
+        return ids
+    return [i for i in ids if kitti_io.read_meta(kitti_io.meta_path(data, i)).weather == weather]
+
+
+def cell_counts(points: np.ndarray, side_m: float) -> np.ndarray:
+    """(N,) for (N, >=3) points: how many of them share each one's cubic cell."""
+    key = np.floor(points[:, :3] / side_m).astype(np.int64)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return counts[inverse.ravel()]
+
+
+def cells(args: argparse.Namespace) -> dict[str, object]:
+    config = LidarProposalConfig()
+    ids = frames_of(args.data, args.split, args.weather)
+    if not ids:
+        raise SystemExit(f"no frames of weather {args.weather!r} in {args.data} ({args.split})")
+    ranges, counts, kept = [], [], []
+    for frame_id in ids:
+        points = kitti_io.read_velodyne(kitti_io.frame_paths(args.data, frame_id).velodyne)
+        plane = estimate_ground(points, config)
+        above = points[above_ground(points, plane, config.ground_clearance_m)]
+        r = np.linalg.norm(above[:, :3], axis=1)
+        near = r < BANDS_M[-1][1]
+        ranges.append(r[near])
+        counts.append(cell_counts(above[near], config.near_clutter_cell_m))
+        x, y, z = above[:, 0], above[:, 1], above[:, 2]
+        kept.append(~near_clutter(x, y, z, config)[near])
+    r, c, k = np.concatenate(ranges), np.concatenate(counts), np.concatenate(kept)
+    rows = []
+    for lo, hi in BANDS_M:
+        band = (r >= lo) & (r < hi)
+        if not band.any():
+            continue
+        p10, p50, p90, p99 = np.percentile(c[band], [10, 50, 90, 99])
+        rows.append(
+            {
+                "band_m": [lo, hi],
+                "points": int(band.sum()),
+                "cell_count_p10_p50_p90_p99": [float(p10), float(p50), float(p90), float(p99)],
+                "kept": float(k[band].mean()),
+            }
+        )
+    weather = args.weather or "all weathers"
+    print(f"{len(ids)} frames ({weather}), cells of {config.near_clutter_cell_m} m")
+    print("| range (m) | points | cell count p10 / p50 / p90 / p99 | kept by the test |")
+    print("|---|---|---|---|")
+    for row in rows:
+        lo, hi = row["band_m"]
+        pct = " / ".join(f"{v:g}" for v in row["cell_count_p10_p50_p90_p99"])
+        print(f"| {lo:g}-{hi:g} | {row['points']} | {pct} | {row['kept']:.3f} |")
+    return {"frames": len(ids), "weather": args.weather, "rows": rows}
+
+
+def sweep(args: argparse.Namespace) -> dict[str, object]:
+    weathers = [None, *args.weather_list]
+    results = []
+    for bar in args.bars:
+        pred = args.out / f"bar_{bar:g}"
+        status = detector_cli.main(
+            [
+                "detector",
+                "predict",
+                "--data",
+                str(args.data),
+                "--split",
+                args.split,
+                "--checkpoint",
+                args.checkpoint,
+                "--calibration",
+                "coordinate",
+                "--lidar-set",
+                f"near_clutter_points_1m={bar}",
+                "--out",
+                str(pred),
+                "--overwrite",
+                "--no-progress",
+            ]
+        )
+        if status != 0:
+            raise SystemExit(status)
+        for weather in weathers:
+            out = args.out / f"bar_{bar:g}_{weather or 'all'}.json"
+            argv = ["detector", "eval", "--data", str(args.data), "--split", args.split]
+            argv += ["--pred", str(pred), "--json", str(out)]
+            argv += ["--weather", weather] if weather else []
+            if detector_cli.main(argv) != 0:
+                raise SystemExit(f"eval of {pred} ({weather or 'all'}) failed")
+            figures = json.loads(out.read_text())
+            results.append(
+                {"bar": bar, "weather": weather or "all"}
+                | {name: figures[name] for name in SWEEP_FIGURES}
+                | {"matched": figures["num_matched"], "frames": figures["num_frames"]}
+            )
+    print(
+        "| weather (frames) | bar | AP3D mod | AP_BEV mod | AP2D mod | MAU (m) | coverage "
+        "| detections |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for row in results:
+        ap3, bev, ap2, mau, cov, n = (row[name] for name in SWEEP_FIGURES)
+        print(
+            f"| {row['weather']} ({row['frames']}) | {row['bar']:g} | {ap3:.2f} | {bev:.2f} | "
+            f"{ap2:.2f} | {mau:.3f} | {cov:.3f} | {n:g} |"
+        )
+    return {
+        "data": str(args.data),
+        "split": args.split,
+        "checkpoint": args.checkpoint,
+        "rows": results,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    modes = parser.add_subparsers(dest="mode", required=True)
+    ce = modes.add_parser("cells", help="cell counts of the non-ground points by range")
+    sw = modes.add_parser("sweep", help="AP, MAU and coverage at each bar of the test")
+    for p in (ce, sw):
+        p.add_argument("--data", type=Path, required=True, help="KITTI-layout folder")
+        p.add_argument("--split", default="test", help="split list (default test)")
+        p.add_argument("--json", type=Path, default=None, help="write the figures here")
+    ce.add_argument("--weather", default=None, help="only this weather's frames (frame meta)")
+    sw.add_argument("--checkpoint", default="default", help="CKPT or 'default'")
+    sw.add_argument("--bars", type=float_list, required=True, help="e.g. 0,30,60")
+    sw.add_argument(
+        "--weather",
+        dest="weather_list",
+        type=lambda text: [w for w in text.split(",") if w],
+        default=["fog", "clear"],
+        help="weathers evaluated apart as well (default fog,clear)",
+    )
+    sw.add_argument("--out", type=Path, required=True, help="folder of the predictions and JSON")
+    args = parser.parse_args(argv)
+    payload = cells(args) if args.mode == "cells" else sweep(args)
+    if args.json is not None:
+        args.json.write_text(json.dumps(payload, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
