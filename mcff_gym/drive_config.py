@@ -9,6 +9,7 @@ allowed range. Nested configs (``reward``, ``camera``, ``lidar``, ``rig``,
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from dataclasses import dataclass, field
@@ -89,6 +90,10 @@ class DriveConfig:
     ``"blind"`` (the detector, uncertainty features zeroed)."""
     detector_checkpoint: str = "default"
     """Checkpoint path, or ``"default"`` for the shipped one (unused by ``"oracle"``)."""
+    detector_lidar: dict[str, Any] = field(default_factory=dict)
+    """Fields of the detector's LiDAR stage (``LidarProposalConfig``) replacing the
+    checkpoint's, e.g. ``{"near_clutter_points_1m": 0}`` to perceive as before
+    2026-12-22, when the near-clutter test came in."""
     calibration: str = "coordinate"
     """The checkpoint's calibrator giving the bounds: one of ``CALIBRATIONS``."""
     detector_threads: int = 1
@@ -215,9 +220,31 @@ class DriveConfig:
                 "DriveConfig.detector_checkpoint must be a non-empty path or 'default', "
                 f"got {self.detector_checkpoint!r}"
             )
+        self._check_detector_lidar()
         # Fails here, naming the traffic's field, rather than at the first reset;
         # TrafficConfig also gives the speeds their canonical tuple form.
         object.__setattr__(self, "target_speeds_mps", self.traffic.target_speeds_mps)
+
+    def _check_detector_lidar(self) -> None:
+        # The numpy-only LiDAR stage: checked here without loading torch.
+        from detector.lidar_proposals import LidarProposalConfig
+
+        if not isinstance(self.detector_lidar, dict):
+            raise ValueError(
+                "DriveConfig.detector_lidar must be a dict of LidarProposalConfig fields, "
+                f"got {type(self.detector_lidar).__name__}"
+            )
+        known = {f.name for f in dataclasses.fields(LidarProposalConfig)}
+        unknown = sorted(set(self.detector_lidar) - known)
+        if unknown:
+            raise ValueError(
+                f"DriveConfig.detector_lidar: {unknown} are not LidarProposalConfig fields"
+            )
+        try:
+            dataclasses.replace(LidarProposalConfig(), **self.detector_lidar)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"DriveConfig.detector_lidar: {exc}") from exc
+        object.__setattr__(self, "detector_lidar", dict(self.detector_lidar))
 
     def _check_mix_weights(self) -> None:
         try:

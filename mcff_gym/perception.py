@@ -132,6 +132,7 @@ class Perception:
                     calibration=config.calibration,  # type: ignore[arg-type]
                     num_threads=config.detector_threads,
                 ),
+                lidar_overrides=config.detector_lidar,
             )
             state = self.detector.calibrators.get(ACI_STATE_KEY)
             self._stored_aci = dict(state) if state is not None else None

@@ -147,3 +147,25 @@ def test_untrained_detector_gives_finite_detections(untrained_checkpoint: Path) 
     for name in ("boxes", "corners", "lower", "upper", "score", "nmi", "mau"):
         assert np.all(np.isfinite(getattr(dets, name))), name
     assert set(result.timings_ms) == {"detector", "coverage"}
+
+
+def test_detector_lidar_replaces_the_checkpoints_lidar_stage(untrained_checkpoint: Path) -> None:
+    config = DriveConfig(perception="mcff", detector_checkpoint=str(untrained_checkpoint))
+    stored = Perception(config).detector
+    assert stored is not None and stored.lidar_config.near_clutter_points_1m == 60.0
+    replaced = Perception(
+        DriveConfig(
+            perception="mcff",
+            detector_checkpoint=str(untrained_checkpoint),
+            detector_lidar={"near_clutter_points_1m": 0},
+        )
+    ).detector
+    assert replaced is not None and replaced.lidar_config.near_clutter_points_1m == 0.0
+    # Bad names and values fail when the config is built, naming the field.
+    for bad, named in (
+        ({"near_clutter": 0}, "near_clutter"),
+        ({"near_clutter_points_1m": -1}, "near_clutter_points_1m"),
+        ([("near_clutter_points_1m", 0)], "dict"),
+    ):
+        with pytest.raises(ValueError, match=named):
+            DriveConfig(detector_lidar=bad)  # type: ignore[arg-type]
