@@ -13,20 +13,64 @@ The table gives, per checkpoint and K, the median over rounds of each stage's
 per-round median, and the whole frame's ratio to the first checkpoint
 (computed round by round, then the median taken). Timings are noisy; compare
 the ratios, not the milliseconds of different runs.
+
+Each round also times a fixed machine reference (:func:`reference_ms`: torch
+matrix products and a numpy sort on one thread, the two kinds of work a
+frame does), so that runs of different days can be read against the
+machine's speed then: ``total / reference`` per checkpoint and K.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from detector import kitti_io
 from detector.arguments import positive_int, positive_int_list
 from detector.bench import BenchConfig, load_bench_detector, run_bench
 from detector.detect import STAGES
+
+
+def reference_ms(repeats: int = 20) -> float:
+    """Ms, on one torch thread, of a fixed workload: a machine-speed yardstick.
+
+    The median of two chained products of 256 x 256 float32 matrices plus the
+    median of ten sorts of 20,000 float32 values (about as much torch as numpy
+    time; timed in separate loops, since interleaved they slow each other
+    several-fold here); inputs from a fixed seed, two warm-up passes each.
+    """
+    rng = np.random.default_rng(0)
+    a = torch.from_numpy(rng.standard_normal((256, 256), dtype=np.float32))
+    values = rng.standard_normal(20_000, dtype=np.float32)
+
+    def products() -> None:
+        b = a
+        for _ in range(2):
+            b = torch.tanh(a @ b)  # tanh keeps the chain's values bounded
+
+    def sorts() -> None:
+        for _ in range(10):
+            np.sort(values)
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        total = 0.0
+        for work in (products, sorts):
+            times = []
+            for _ in range(repeats + 2):
+                start = time.perf_counter()
+                work()
+                times.append((time.perf_counter() - start) * 1e3)
+            total += float(np.median(times[2:]))
+    finally:
+        torch.set_num_threads(previous)
+    return total
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,7 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     medians: list[dict[int, dict[str, list[float]]]] = [
         {k: {s: [] for s in STAGES} for k in args.objects} for _ in detectors
     ]
+    reference: list[float] = []
     for round_ in range(args.rounds):
+        reference.append(reference_ms(args.repeats))
         for c, detector in enumerate(detectors):
             result = run_bench(detector, frames, config)
             for k in args.objects:
@@ -74,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for c, name in enumerate(names):
         for k in args.objects:
-            ratio = np.asarray(medians[c][k]["total"]) / np.asarray(medians[0][k]["total"])
+            total = np.asarray(medians[c][k]["total"])
+            ratio = total / np.asarray(medians[0][k]["total"])
             rows.append(
                 {
                     "checkpoint": name,
@@ -82,19 +129,26 @@ def main(argv: list[str] | None = None) -> int:
                     "median_ms": {s: float(np.median(v)) for s, v in medians[c][k].items()},
                     "round_medians_ms": {s: list(map(float, v)) for s, v in medians[c][k].items()},
                     "total_ratio_to_first": float(np.median(ratio)),
+                    "total_per_reference": float(np.median(total / np.asarray(reference))),
                 }
             )
-    header = "| checkpoint | K | " + " | ".join(STAGES) + " | total / first |"
+    print(f"machine reference: {np.median(reference):.3f} ms (median of {args.rounds} rounds)")
+    header = "| checkpoint | K | " + " | ".join(STAGES) + " | total / first | total / reference |"
     print(header)
-    print("|" + "---|" * (len(STAGES) + 3))
+    print("|" + "---|" * (len(STAGES) + 4))
     for row in rows:
         cells = " | ".join(f"{row['median_ms'][s]:.2f}" for s in STAGES)
         print(
             f"| {row['checkpoint']} | {row['objects']} | {cells} | "
-            f"{row['total_ratio_to_first']:.3f} |"
+            f"{row['total_ratio_to_first']:.3f} | {row['total_per_reference']:.2f} |"
         )
     if args.json is not None:
-        payload = {"rows": rows, "frames": [f.frame_id for f in frames], "rounds": args.rounds}
+        payload = {
+            "rows": rows,
+            "frames": [f.frame_id for f in frames],
+            "rounds": args.rounds,
+            "reference_ms": reference,
+        }
         args.json.write_text(json.dumps(payload, indent=1))
     return 0
 

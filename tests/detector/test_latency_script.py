@@ -52,6 +52,13 @@ def test_two_checkpoints_side_by_side(tmp_path: Path, write_untrained_checkpoint
     ]
     assert small_1["total_ratio_to_first"] == pytest.approx(sum(ratios) / 2)  # round by round
     assert f"| {small} | 3 |" in printed
+    # The machine reference is timed once a round; each row is read against it round by round.
+    reference = json.loads(out.read_text())["reference_ms"]
+    assert len(reference) == 2 and all(v > 0 for v in reference)
+    totals = small_1["round_medians_ms"]["total"]
+    per_reference = [t / r for t, r in zip(totals, reference, strict=True)]
+    assert small_1["total_per_reference"] == pytest.approx(sum(per_reference) / 2)
+    assert "machine reference:" in printed
 
 
 def test_a_checkpoint_named_twice_is_refused(tmp_path: Path) -> None:
