@@ -17,7 +17,10 @@ the ratios, not the milliseconds of different runs.
 Each round also times a fixed machine reference (:func:`reference_ms`: torch
 matrix products and a numpy sort on one thread, the two kinds of work a
 frame does), so that runs of different days can be read against the
-machine's speed then: ``total / reference`` per checkpoint and K.
+machine's speed then: ``total / reference`` per checkpoint and K. It does
+not see other jobs' contention for the caches: on 2026-12-22 it took
+2.1-2.5 ms beside one training and beside two, while a frame took 10.8 and
+18.2 ms; compare runs made under the same load.
 """
 
 from __future__ import annotations
