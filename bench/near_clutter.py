@@ -10,7 +10,8 @@ the number of points in the cell (``near_clutter_cell_m``) each non-ground
 point lies in, before the test (``LidarProposalConfig.near_clutter_points_1m``,
 ``detector/lidar_proposals.py``), and the share of the points the test keeps.
 ``time``: ms a frame of the ground removal and the clustering
-(``non_ground_points`` then ``cluster_points``) with the test and without,
+(``non_ground_points`` then ``cluster_points``, as the detector runs them) with
+the test and without,
 alternated round by round on the same frames, best round of each.
 ``sweep``: ``mcff detector predict`` with ``--lidar-set near_clutter_points_1m=B``
 for each bar B (coordinate calibration, the checkpoint's stored calibrators),
@@ -32,6 +33,7 @@ from detector import kitti_io
 from detector.arguments import float_list, positive_int
 from detector.lidar_proposals import (
     LidarProposalConfig,
+    cell_occupancy,
     cluster_points,
     estimate_ground,
     near_clutter,
@@ -59,13 +61,6 @@ def frames_of(data: Path, split: str, weather: str | None) -> list[str]:
     return [i for i in ids if kitti_io.read_meta(kitti_io.meta_path(data, i)).weather == weather]
 
 
-def cell_counts(points: np.ndarray, side_m: float) -> np.ndarray:
-    """(N,) for (N, >=3) points: how many of them share each one's cubic cell."""
-    key = np.floor(points[:, :3] / side_m).astype(np.int64)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return counts[inverse.ravel()]
-
-
 def cells(args: argparse.Namespace) -> dict[str, object]:
     config = LidarProposalConfig()
     ids = frames_of(args.data, args.split, args.weather)
@@ -79,8 +74,8 @@ def cells(args: argparse.Namespace) -> dict[str, object]:
         r = np.linalg.norm(above[:, :3], axis=1)
         near = r < BANDS_M[-1][1]
         ranges.append(r[near])
-        counts.append(cell_counts(above[near], config.near_clutter_cell_m))
         x, y, z = above[:, 0], above[:, 1], above[:, 2]
+        counts.append(cell_occupancy(x[near], y[near], z[near], config.near_clutter_cell_m)[0])
         kept.append(~near_clutter(x, y, z, config)[near])
     r, c, k = np.concatenate(ranges), np.concatenate(counts), np.concatenate(kept)
     weather = args.weather or "all weathers"
@@ -118,7 +113,8 @@ def timing(args: argparse.Namespace) -> dict[str, object]:
         for name, config in configs.items():
             start = time.perf_counter()
             for points, plane in zip(clouds, planes, strict=True):
-                cluster_points(non_ground_points(points, config, plane), config, plane)
+                above = non_ground_points(points, config, plane)
+                cluster_points(above, config, plane, clutter_removed=True)  # as detect does
             rounds[name].append((time.perf_counter() - start) * 1e3 / len(clouds))
     best = {name: min(values) for name, values in rounds.items()}
     print(

@@ -617,10 +617,11 @@ def run_predict(args: argparse.Namespace) -> int:
             raise InputError(f"--out {args.out} is a file")
         if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
             raise InputError(f"--out {args.out} is not empty: pass --overwrite to write into it")
+        lidar_overrides = _lidar_overrides(args.lidar_set)
         detector = MCFFDetector.from_checkpoint(
             args.checkpoint,
             DetectorConfig(proposals=args.proposals, calibration=args.calibration),
-            _lidar_overrides(args.lidar_set),
+            lidar_overrides,
         )
     except (InputError, CheckpointError, ValueError) as exc:
         return usage_error("detector predict", exc)
@@ -650,7 +651,7 @@ def run_predict(args: argparse.Namespace) -> int:
             "calibration": args.calibration,
             "proposals": args.proposals,
             "checkpoint": detector.source,
-            "lidar_overrides": _lidar_overrides(args.lidar_set),
+            "lidar_overrides": lidar_overrides,
             "median_frame_ms": float(np.median(total_ms)),
             "seconds": seconds,
         },

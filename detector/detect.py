@@ -384,7 +384,12 @@ class MCFFDetector:
         if non_ground is None:
             non_ground = non_ground_points(frame.points, self.lidar_config, ground)
         return lidar_proposals(
-            non_ground, frame.calib, frame.image.shape[:2], self.lidar_config, ground
+            non_ground,
+            frame.calib,
+            frame.image.shape[:2],
+            self.lidar_config,
+            ground,
+            clutter_removed=True,
         )
 
     def raw(self, frame: Frame, boxes: Proposals | np.ndarray) -> RawOutput:

@@ -210,6 +210,28 @@ def _columns(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x, y, z
 
 
+def cell_occupancy(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, side_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic cells of side ``side_m`` (metres, cell edges at multiples of it).
+
+    ``x, y, z`` (N,) LiDAR frame, metres -> ``(counts, centre_range_sq)``, each
+    (N,): how many of the points share each one's cell, and the squared range
+    (m^2) of that cell's centre.
+    """
+    if len(x) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    # Column by column: reductions over an (N, 3) array's axis 0 are several
+    # times slower here than over three contiguous columns.
+    cells = [np.floor(np.asarray(v) / side_m) for v in (x, y, z)]
+    keys = [(c - c.min()).astype(np.int64) for c in cells]
+    ny, nz = int(keys[1].max()) + 1, int(keys[2].max()) + 1
+    flat = (keys[0] * ny + keys[1]) * nz + keys[2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    centre = [(c + 0.5) * side_m for c in cells]
+    return counts[inverse.ravel()], centre[0] ** 2 + centre[1] ** 2 + centre[2] ** 2
+
+
 def near_clutter(
     x: np.ndarray, y: np.ndarray, z: np.ndarray, config: LidarProposalConfig
 ) -> np.ndarray:
@@ -227,17 +249,8 @@ def near_clutter(
     # Only points whose cell centre may lie within sqrt(bar) m can fail.
     reach = np.sqrt(bar) + side * np.sqrt(3.0)
     near = np.flatnonzero(x * x + y * y + z * z < reach * reach)
-    if len(near) == 0:
-        return clutter
-    cell = np.floor(np.stack([x[near], y[near], z[near]], axis=1) / side)
-    offset = int(np.ceil(reach / side)) + 1
-    key = cell.astype(np.int64) + offset
-    base = 2 * offset + 1
-    flat = (key[:, 0] * base + key[:, 1]) * base + key[:, 2]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    centre = (cell + 0.5) * side
-    range_sq = np.einsum("ij,ij->i", centre, centre)
-    clutter[near] = counts[inverse.ravel()] * range_sq < bar
+    counts, range_sq = cell_occupancy(x[near], y[near], z[near], side)
+    clutter[near] = counts * range_sq < bar
     return clutter
 
 
@@ -376,7 +389,10 @@ def cell_components(ids: np.ndarray, nx: int, ny: int) -> np.ndarray:
 
 
 def cluster_points(
-    points: np.ndarray, config: LidarProposalConfig, ground: np.ndarray | None = None
+    points: np.ndarray,
+    config: LidarProposalConfig,
+    ground: np.ndarray | None = None,
+    clutter_removed: bool = False,
 ) -> LidarClusters:
     """(N, >=3) LiDAR points -> the car-sized clusters of their non-ground points.
 
@@ -385,15 +401,19 @@ def cluster_points(
     Only points above the plane and outside the near clutter
     (:func:`near_clutter`) count, so the whole cloud and the part
     :func:`detector.roi.non_ground_points` keeps give the same clusters.
+    ``clutter_removed`` says ``points`` are that part already, whose clutter
+    test would keep them all, and skips it (the detector's per-frame path).
     """
     ground = estimate_ground(points, config) if ground is None else ground
     x, y, z = _columns(points)
     empty = LidarClusters(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64), ground)
     height = z - (x * ground[0] + y * ground[1] + ground[2])
     above = np.flatnonzero(height > config.ground_clearance_m)
-    # The clutter test counts what non_ground_points counts: every point above the plane.
-    clear = ~near_clutter(x[above], y[above], z[above], config)
-    keep = above[clear & (height[above] < config.max_point_height_m)]
+    kept = height[above] < config.max_point_height_m
+    if not clutter_removed:
+        # The clutter test counts what non_ground_points counts: every point above the plane.
+        kept &= ~near_clutter(x[above], y[above], z[above], config)
+    keep = above[kept]
     cell = _grid_index(x[keep], y[keep], config, config.cell_m)
     keep, cell = keep[cell >= 0], cell[cell >= 0]
     if len(keep) == 0:
@@ -444,18 +464,19 @@ def lidar_proposals(
     image_hw: tuple[int, int],
     config: LidarProposalConfig | None = None,
     ground: np.ndarray | None = None,
+    clutter_removed: bool = False,
 ) -> Proposals:
     """(N, 4) LiDAR points -> image proposals ``SOURCE_LIDAR`` of their car-sized clusters.
 
     ``image_hw = (height, width)`` in pixels; boxes are clipped to ``[0, width
-    - 1] x [0, height - 1]``. An empty cloud gives no proposals. ``ground`` as
-    in :func:`cluster_points`.
+    - 1] x [0, height - 1]``. An empty cloud gives no proposals. ``ground`` and
+    ``clutter_removed`` as in :func:`cluster_points`.
     """
     config = LidarProposalConfig() if config is None else config
     height, width = image_hw
     if height <= 0 or width <= 0:
         raise ValueError(f"image_hw must be positive (height, width), got {image_hw}")
-    clusters = cluster_points(points, config, ground)
+    clusters = cluster_points(points, config, ground, clutter_removed)
     if len(clusters.counts) == 0:
         return Proposals.empty()
     corners = calib.lidar_to_rect(extent_corners(clusters.lower, clusters.upper))

@@ -125,6 +125,11 @@ def test_clusters_of_the_non_ground_points_equal_those_of_the_whole_cloud(
     whole, part = cluster_points(points, config, ground), cluster_points(above, config, ground)
     for a, b in zip(whole, part, strict=True):
         np.testing.assert_array_equal(a, b)
+    # The detector tells the clustering that its input is that part already.
+    for a, b in zip(
+        whole, cluster_points(above, config, ground, clutter_removed=True), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
     calib = pinhole()
     whole_boxes = lidar_proposals(points, calib, IMAGE_HW, config, ground)
     part_boxes = lidar_proposals(above, calib, IMAGE_HW, config, ground)
