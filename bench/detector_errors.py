@@ -5,13 +5,17 @@ distance (greedy by score, up to ``--max-distance`` m), so a box too far off
 for IoU 0.7 still counts as found; the first table gives the matches' mean
 errors, the second the same by the car's depth, the third the moderate AP3D
 (R40) with one error component of every matched detection replaced by its
-car's (``detector.box_errors``).
+car's (``detector.box_errors``). Where a folder holds the bounds files of
+its result rows, a fourth table splits its MAU between the detections near a
+car and the rest: MAU averages over every detection, so a few wide boxes
+near no car can move it while the bounds on the cars stay the same.
 
     python bench/detector_errors.py --data /work/data/test_clear --pred PRED [--pred PRED ...] \\
         [--labels A,B,...] [--split test] [--max-distance 2.0] [--iou 0.7] [--ranges 15,30,45] \\
         [--json OUT]
 
-``PRED`` are folders of ``mcff detector predict`` result files.
+``PRED`` are folders of ``mcff detector predict`` result files (and their
+``.npz`` bounds, for the fourth table).
 """
 
 from __future__ import annotations
@@ -26,8 +30,16 @@ from pathlib import Path
 import numpy as np
 from detector_tables import table  # bench/, beside this script
 
-from detector.box_errors import DEFAULT_MAX_DISTANCE_M, FIXES, fix_matched, match_boxes
-from detector.kitti_eval import EvalConfig, evaluate, load_split
+from detector import kitti_io
+from detector.box_errors import (
+    DEFAULT_MAX_DISTANCE_M,
+    FIXES,
+    MatchedBoxes,
+    fix_matched,
+    match_boxes,
+)
+from detector.kitti_eval import EvalConfig, LoadedSplit, evaluate, load_split
+from detector.uncertainty import box_uncertainty
 
 AP_KEY = "Car_3d/moderate_R40"
 
@@ -129,7 +141,53 @@ def analyse(
 
     oracle = {"as predicted": ap(loaded.dt)}
     oracle.update({fix: ap(fix_matched(loaded.dt, matched, fix)) for fix in FIXES})
-    return {"errors": matched.summary(config.iou_threshold), "by_range": by_range, "ap": oracle}
+    return {
+        "errors": matched.summary(config.iou_threshold),
+        "by_range": by_range,
+        "ap": oracle,
+        "bounds": bounds_summary(loaded, matched, pred, config.current_class, bins[-1][0]),
+    }
+
+
+def bounds_summary(
+    loaded: LoadedSplit, matched: MatchedBoxes, pred: Path, cls: str, far_m: float
+) -> dict[str, float] | None:
+    """MAU over the class's detections, split into those matched to a car and the rest.
+
+    ``u`` is a box's mean interval width over its 24 coordinates (m, SPEC 5).
+    ``rest_beyond`` is the share of the rest deeper than ``far_m`` (camera z,
+    m). None when a frame's result rows have no bounds file beside them.
+    """
+    with_rows = [f for f, dt in zip(loaded.frame_ids, loaded.dt, strict=True) if len(dt)]
+    if not all((pred / f"{frame_id}.npz").is_file() for frame_id in with_rows):
+        return None
+    lower, upper = kitti_io.read_split_bounds(pred, loaded.frame_ids, loaded.dt)
+    near_rows = set(zip(matched.frame.tolist(), matched.det_index.tolist(), strict=True))
+    u, near, depth, score = [], [], [], []
+    for i, dt in enumerate(loaded.dt):
+        rows = np.flatnonzero(dt.of_class(cls))
+        u.append(box_uncertainty(lower[i][rows], upper[i][rows]))
+        near.append(np.array([(i, r) in near_rows for r in rows.tolist()], dtype=bool))
+        depth.append(dt.location[rows, 2])
+        score.append(dt.score[rows] if dt.score is not None else np.zeros(len(rows)))
+    u_all, near_all = np.concatenate(u), np.concatenate(near)
+    rest = ~near_all
+    rest_score = np.concatenate(score)[rest]
+
+    def mean(values: np.ndarray) -> float:
+        return float(values.mean()) if len(values) else float("nan")
+
+    return {
+        "num_detections": float(len(u_all)),
+        "mau": mean(u_all),
+        "num_near": float(near_all.sum()),
+        "u_near": mean(u_all[near_all]),
+        "num_rest": float(rest.sum()),
+        "u_rest": mean(u_all[rest]),
+        "rest_beyond": mean(np.concatenate(depth)[rest] > far_m),
+        "far_m": far_m,
+        "rest_score_median": float(np.median(rest_score)) if len(rest_score) else float("nan"),
+    }
 
 
 def errors_table(names: list[str], results: list[dict], iou: float) -> str:
@@ -208,6 +266,36 @@ def oracle_table(names: list[str], results: list[dict]) -> str:
     return table(header, rows)
 
 
+def bounds_table(names: list[str], results: list[dict]) -> str:
+    header = [
+        "predictions",
+        "detections",
+        "MAU (m)",
+        "near a car: n / u (m)",
+        "the rest: n / u (m)",
+        "the rest beyond (m): share",
+        "the rest's median score",
+    ]
+    rows = []
+    for name, result in zip(names, results, strict=True):
+        b = result["bounds"]
+        if b is None:
+            rows.append([name, "no bounds files", "", "", "", "", ""])
+            continue
+        rows.append(
+            [
+                name,
+                f"{b['num_detections']:.0f}",
+                f"{b['mau']:.3f}",
+                f"{b['num_near']:.0f} / {b['u_near']:.3f}",
+                f"{b['num_rest']:.0f} / {b['u_rest']:.3f}",
+                f"{b['far_m']:g}: {b['rest_beyond']:.2f}",
+                f"{b['rest_score_median']:.2f}",
+            ]
+        )
+    return table(header, rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     problems = check(args)
@@ -231,6 +319,11 @@ def main(argv: list[str] | None = None) -> int:
     print(range_table(names, results, args.iou))
     print(f"\nModerate AP3D R40 at IoU {args.iou}, with one error of the cars found fixed")
     print(oracle_table(names, results))
+    print(
+        f"\nBounds: u is a box's mean interval width (m); near a car: matched within "
+        f"{args.max_distance} m"
+    )
+    print(bounds_table(names, results))
     if args.json is not None:
 
         def finite(figures: dict[str, float]) -> dict[str, float | None]:
@@ -247,6 +340,7 @@ def main(argv: list[str] | None = None) -> int:
                     "errors": finite(result["errors"]),
                     "by_range": {d: finite(e) for d, e in result["by_range"].items()},
                     "ap": {fix: finite(ap) for fix, ap in result["ap"].items()},
+                    "bounds": None if result["bounds"] is None else finite(result["bounds"]),
                 }
                 for name, pred, result in zip(names, args.pred, results, strict=True)
             },

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from detector import kitti_io
@@ -100,3 +101,31 @@ def test_bad_input_is_refused_before_reading(data: Path, tmp_path: Path) -> None
         assert ranges.returncode == 2 and "--ranges" in ranges.stderr, bad
     split = run("--data", str(data), "--pred", str(a), "--split", "val")
     assert split.returncode == 2 and "ImageSets/val.txt" in split.stderr
+
+
+def test_bounds_split_the_mau_between_detections_near_a_car_and_the_rest(
+    data: Path, tmp_path: Path
+) -> None:
+    # "far" again: car 0 found (0.5 m off), the detection 3 m off car 1 is near
+    # no car. Their bounds are 0.4 and 3.0 m wide in every coordinate, so the
+    # MAU is their mean, 1.7, while the found car's boxes are 0.4 wide.
+    far = predictions(tmp_path / "far", [(0.0, 20.5, 4.0), (11.0, 30.0, 4.0)])
+    for i in range(FRAMES):
+        corners = np.zeros((2, 8, 3))
+        half = np.array([0.2, 1.5])[:, None, None] * np.ones((2, 8, 3))
+        bounds = kitti_io.PredictionBounds(corners, -half, half, np.full(2, 0.5), 2 * half[:, 0, 0])
+        kitti_io.write_bounds(far / f"{i:06d}.npz", bounds)
+    txt_only = predictions(tmp_path / "txt_only", [(0.0, 20.0, 4.0)])
+    out = tmp_path / "errors.json"
+    args = ["--data", str(data), "--pred", str(far), "--pred", str(txt_only), "--ranges", "25"]
+    done = run(*args, "--json", str(out))
+    assert done.returncode == 0, done.stderr
+    assert "| txt_only | no bounds files |" in done.stdout
+    runs = json.loads(out.read_text())["runs"]
+    b = runs["far"]["bounds"]
+    assert b["num_detections"] == 2 * FRAMES and b["mau"] == pytest.approx(1.7)
+    assert (b["num_near"], b["num_rest"]) == (FRAMES, FRAMES)
+    assert b["u_near"] == pytest.approx(0.4) and b["u_rest"] == pytest.approx(3.0)
+    assert b["rest_beyond"] == 1.0 and b["far_m"] == 25.0  # the rest lies at 30 m
+    assert b["rest_score_median"] == pytest.approx(0.9)
+    assert runs["txt_only"]["bounds"] is None
