@@ -162,12 +162,13 @@ def bounds_summary(
     if not all((pred / f"{frame_id}.npz").is_file() for frame_id in with_rows):
         return None
     lower, upper = kitti_io.read_split_bounds(pred, loaded.frame_ids, loaded.dt)
-    near_rows = set(zip(matched.frame.tolist(), matched.det_index.tolist(), strict=True))
     u, near, depth, score = [], [], [], []
     for i, dt in enumerate(loaded.dt):
         rows = np.flatnonzero(dt.of_class(cls))
         u.append(box_uncertainty(lower[i][rows], upper[i][rows]))
-        near.append(np.array([(i, r) in near_rows for r in rows.tolist()], dtype=bool))
+        matched_here = np.zeros(len(dt), dtype=bool)
+        matched_here[matched.det_index[matched.frame == i]] = True
+        near.append(matched_here[rows])
         depth.append(dt.location[rows, 2])
         score.append(dt.score[rows] if dt.score is not None else np.zeros(len(rows)))
     u_all, near_all = np.concatenate(u), np.concatenate(near)
