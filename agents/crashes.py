@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 
 from agents.evaluate import ENV_ID, Policy, run_episode
-from agents.sampled_policy import sampled
+from agents.policies.sampled import sampled
+from detector.errors import ConfigError
 from mcff_gym.observation import (
     DX_SCALE_M,
     DY_SCALE_M,
@@ -68,11 +69,13 @@ class CrashConfig:
     def __post_init__(self) -> None:
         lookback = self.lookback
         if isinstance(lookback, bool) or not isinstance(lookback, int) or lookback < 1:
-            raise ValueError(f"CrashConfig.lookback must be an integer >= 1, got {self.lookback!r}")
+            raise ConfigError(
+                f"CrashConfig.lookback must be an integer >= 1, got {self.lookback!r}"
+            )
         for name in ("match_m", "corridor_half_width_m"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"CrashConfig.{name} must be finite and > 0, got {value!r}")
+                raise ConfigError(f"CrashConfig.{name} must be finite and > 0, got {value!r}")
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ A policy is anything with SB3's ``predict(obs, state, episode_start,
 deterministic) -> (action, state)``. With a fixed seed the output is
 reproducible: the env is reset with seeds drawn from ``seed``, and policies are
 run deterministically, or with ``stochastic`` their actions are drawn as in
-training by :class:`agents.sampled_policy.SampledPolicy` from a generator
+training by :class:`agents.policies.sampled.SampledPolicy` from a generator
 reseeded with each episode's seed.
 """
 
@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 if TYPE_CHECKING:
-    from agents.rule_policy import CautiousRuleConfig
+    from agents.policies.rule import CautiousRuleConfig
 
 ENV_ID = "mcff_gym:MCFFDrive-v0"
 """Gymnasium id with the module prefix, so that the env registers in any process."""
@@ -231,7 +231,7 @@ def run_episode(
     """
     from gymnasium import spaces
 
-    from agents.sampled_policy import SampledPolicy
+    from agents.policies.sampled import SampledPolicy
 
     deterministic = True
     if isinstance(policy, SampledPolicy):
@@ -335,7 +335,8 @@ class EvalConfig:
     """What ``evaluate`` runs."""
 
     presets: tuple[str, ...] = ("clear",)
-    """Weather presets (``mcff_gym.degradation.PRESET_NAMES``), each evaluated separately."""
+    """Weather presets (``mcff_gym.sensing.degradation.PRESET_NAMES``), each evaluated
+    separately."""
     episodes: int = 50
     """Episodes per preset, >= 1."""
     seed: int = 0
@@ -350,7 +351,7 @@ class EvalConfig:
     """Draw actions from the policy's distribution (PPO only) instead of taking its mode."""
 
     def __post_init__(self) -> None:
-        from mcff_gym.degradation import PRESET_NAMES
+        from mcff_gym.sensing.degradation import PRESET_NAMES
 
         if not self.presets:
             raise ValueError("presets must name at least one weather preset")
@@ -385,7 +386,7 @@ def evaluate(
     """
     import gymnasium as gym
 
-    from agents.sampled_policy import sampled
+    from agents.policies.sampled import sampled
 
     if config.stochastic:
         # Refuses a policy without an actor-critic distribution before any episode runs.
@@ -456,8 +457,8 @@ def load_policy(
     ``FileNotFoundError`` naming the file when the zip (or the shipped default)
     is missing, ``ValueError`` naming it when it is not an SB3 model.
     """
-    from agents.constant_policy import ConstantPolicy
-    from agents.rule_policy import CautiousRulePolicy
+    from agents.policies.constant import ConstantPolicy
+    from agents.policies.rule import CautiousRulePolicy
 
     if rule is not None and spec != "cautious-rule":
         raise ValueError(f"a rule configuration applies to cautious-rule only, not {spec!r}")

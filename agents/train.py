@@ -79,7 +79,8 @@ class TrainConfig:
     perception: str = "mcff"
     """The env's perception: ``"mcff"``, ``"blind"`` or ``"oracle"``."""
     weather: str = "clear"
-    """A preset of ``mcff_gym.degradation.PRESET_NAMES`` (``"mix"``: one drawn per episode)."""
+    """A preset of ``mcff_gym.sensing.degradation.PRESET_NAMES`` (``"mix"``: one drawn per
+    episode)."""
     timesteps: int = 100_000
     """Total environment steps of the run (over all envs), >= 1."""
     seed: int = 0
@@ -134,7 +135,7 @@ class TrainConfig:
     trains on the reward alone. A dict is read as ``CostConstraint`` fields."""
 
     def __post_init__(self) -> None:
-        from mcff_gym.degradation import PRESET_NAMES
+        from mcff_gym.sensing.degradation import PRESET_NAMES
 
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {tuple(ALGORITHMS)}, got {self.algo!r}")

@@ -1,7 +1,7 @@
 """Latency of several detector checkpoints side by side, on the same frames.
 
-    OMP_NUM_THREADS=1 python bench/detector_latency.py --data /work/data/test_clear \
-        --checkpoint default --checkpoint /work/runs/mcff_fast_cal.pt --rounds 3 --json OUT
+    OMP_NUM_THREADS=1 python bench/detector_latency.py --data data/test_clear \
+        --checkpoint default --checkpoint runs/mcff_fast_cal.pt --rounds 3 --json OUT
 
 ``--eager`` adds, after each checkpoint, the same checkpoint with its eager
 networks (``DetectorConfig.frozen_graphs=False``).
@@ -33,10 +33,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from detector import kitti_io
-from detector.arguments import positive_int, positive_int_list
 from detector.bench import BenchConfig, load_bench_detector, run_bench
 from detector.detect import STAGES
+from detector.io import kitti as kitti_io
+from mcff.arguments import positive_int, positive_int_list
 
 
 def reference_ms(repeats: int = 20) -> float:

@@ -25,7 +25,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from detector.iou import iou_3d  # noqa: E402
+from detector.boxes.iou import iou_3d  # noqa: E402
 
 
 def kitti_like_scene(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:

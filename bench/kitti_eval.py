@@ -24,10 +24,10 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from detector.boxes.geometry import boxes_to_corners  # noqa: E402
 from detector.frames import ObjectLabels  # noqa: E402
-from detector.geometry import boxes_to_corners  # noqa: E402
-from detector.kitti_eval import evaluate  # noqa: E402
-from detector.uncertainty import evaluate_with_uncertainty  # noqa: E402
+from detector.metrics.kitti_eval import evaluate  # noqa: E402
+from detector.metrics.uncertainty import evaluate_with_uncertainty  # noqa: E402
 
 FOCAL_PX = 721.5
 """KITTI's P2 focal length: the 2D box height is about f h / z."""

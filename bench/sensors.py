@@ -28,11 +28,11 @@ from collections.abc import Callable
 import numpy as np
 import pybullet
 
-from mcff_gym.camera import Camera, CameraConfig
-from mcff_gym.lidar import RAY_BATCH_SIZE, Lidar, LidarConfig
-from mcff_gym.rig import RigConfig
-from mcff_gym.scene import Scene, SceneConfig
-from mcff_gym.traffic import Traffic, TrafficConfig
+from mcff_gym.sensing.camera import Camera, CameraConfig
+from mcff_gym.sensing.lidar import RAY_BATCH_SIZE, Lidar, LidarConfig
+from mcff_gym.sensing.rig import RigConfig
+from mcff_gym.world.scene import Scene, SceneConfig
+from mcff_gym.world.traffic import Traffic, TrafficConfig
 
 
 def compare(

@@ -3,7 +3,7 @@
     python bench/soak.py --steps 10000 --json OUT [--cycles 500] [--perception oracle]
 
 1. ``--steps`` random actions spread evenly over every weather preset
-   (``mcff_gym.degradation.PRESET_NAMES``, severity drawn per episode):
+   (``mcff_gym.sensing.degradation.PRESET_NAMES``, severity drawn per episode):
    every observation must be finite and inside the observation space, and
    no step may raise. Resident memory (``/proc/self/status`` VmRSS) is
    sampled after a warm-up episode and at the end; its growth is reported.
@@ -29,7 +29,7 @@ import numpy as np
 import pybullet
 
 import mcff_gym  # noqa: F401  (registers the environments)
-from mcff_gym.degradation import PRESET_NAMES
+from mcff_gym.sensing.degradation import PRESET_NAMES
 
 MAX_CLIENT_ID = 256
 """Client ids probed for open pybullet connections."""

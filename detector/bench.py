@@ -30,10 +30,11 @@ from typing import cast
 import numpy as np
 import torch
 
+from detector.boxes.geometry import alpha_from_box, boxes_to_corners, corners_to_bbox2d
 from detector.detect import STAGES, CalibrationKind, DetectorConfig, MCFFDetector
+from detector.errors import ConfigError
 from detector.frames import Calibration, Frame, FrameMeta, ObjectLabels
-from detector.geometry import alpha_from_box, boxes_to_corners, corners_to_bbox2d
-from detector.proposals import SOURCE_ORACLE, Proposals
+from detector.proposals.proposal_set import SOURCE_ORACLE, Proposals
 
 SYNTHETIC_IMAGE_HW = (128, 416)
 """(H, W) of the synthetic frames, the sandbox's default camera."""
@@ -60,17 +61,17 @@ class BenchConfig:
 
     def __post_init__(self) -> None:
         if not self.objects or any(not 1 <= int(k) <= 100 for k in self.objects):
-            raise ValueError(f"BenchConfig.objects must be counts in [1, 100], got {self.objects}")
+            raise ConfigError(f"BenchConfig.objects must be counts in [1, 100], got {self.objects}")
         if not self.threads or any(int(t) < 1 for t in self.threads):
-            raise ValueError(f"BenchConfig.threads must be counts >= 1, got {self.threads}")
+            raise ConfigError(f"BenchConfig.threads must be counts >= 1, got {self.threads}")
         if self.repeats < 1:
-            raise ValueError(f"BenchConfig.repeats must be >= 1, got {self.repeats}")
+            raise ConfigError(f"BenchConfig.repeats must be >= 1, got {self.repeats}")
         if self.warmup < 0:
-            raise ValueError(f"BenchConfig.warmup must be >= 0, got {self.warmup}")
+            raise ConfigError(f"BenchConfig.warmup must be >= 0, got {self.warmup}")
         if self.max_frames < 1:
-            raise ValueError(f"BenchConfig.max_frames must be >= 1, got {self.max_frames}")
+            raise ConfigError(f"BenchConfig.max_frames must be >= 1, got {self.max_frames}")
         if self.seed < 0:
-            raise ValueError(f"BenchConfig.seed must be >= 0, got {self.seed}")
+            raise ConfigError(f"BenchConfig.seed must be >= 0, got {self.seed}")
 
 
 @dataclass(frozen=True)

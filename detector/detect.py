@@ -6,13 +6,13 @@ Pipeline of :meth:`MCFFDetector.detect_timed` (each stage timed, see
 
 1. ``proposals``: the RGB proposal network on the image (a blank image gives none);
 2. ``lidar_proposals``: clusters of non-ground LiDAR points projected into the
-   image, merged with the RGB ones (:func:`detector.proposals.merge_proposals`),
+   image, merged with the RGB ones (:func:`detector.proposals.proposal_set.merge_proposals`),
    so that a camera failure still yields objects (SPEC 2, "Proposals");
 3. ``roi``: the deterministic RoI batch (``rng=None``) on the frame's
-   non-ground points (:func:`detector.roi.non_ground_points`, as in training;
+   non-ground points (:func:`detector.model.roi.non_ground_points`, as in training;
    the road fit and the ground removal run once per frame before the stages,
    for the LiDAR proposals and the frustums alike, and count in ``total`` only);
-4. ``network``: :class:`~detector.model.MCFFNet` in eval mode under
+4. ``network``: :class:`~detector.model.mcff_net.MCFFNet` in eval mode under
    ``torch.inference_mode`` (``z = mu_joint``, Monte-Carlo free);
 5. ``nms``: score, score threshold and greedy BEV NMS between the 3D boxes;
 6. ``calibration``: the stored conformal calibrator of the configured kind
@@ -34,7 +34,7 @@ Rows with any non-finite network output are dropped (counted in
 ``StageTimings.dropped_nonfinite``), so the result never holds NaN.
 
 Both networks run as frozen TorchScript graphs by default
-(``DetectorConfig.frozen_graphs``, :mod:`detector.frozen`): bit-identical to
+(``DetectorConfig.frozen_graphs``, :mod:`detector.model.frozen`): bit-identical to
 the eager modules, with less Python dispatch per frame. They are copies made
 at construction; ``MCFFDetector.model`` stays the eager network.
 """
@@ -51,21 +51,22 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 import torch
 
-from detector.checkpoint import CheckpointError, config_from_dict, config_with, load_checkpoint
-from detector.conformal import (
+from detector.boxes.nms import nms_bev
+from detector.conformal.calibrators import (
     BoxwiseCQR,
     CoordinateCQR,
     MondrianCQR,
     load_calibrator,
 )
+from detector.errors import ConfigError
 from detector.frames import Detections, Frame
-from detector.frozen import FreezeError, FrozenProposalHeads
-from detector.lidar_proposals import LidarProposalConfig, estimate_ground, lidar_proposals
-from detector.model import MCFFNet, ModelConfig
-from detector.nms import nms_bev
-from detector.proposal_net import ProposalHeads, ProposalNet, ProposalNetConfig
-from detector.proposals import Proposals, merge_proposals, oracle_proposals
-from detector.roi import build_roi_batch, non_ground_points
+from detector.io.checkpoint import CheckpointError, config_from_dict, config_with, load_checkpoint
+from detector.model.frozen import FreezeError, FrozenProposalHeads
+from detector.model.mcff_net import MCFFNet, ModelConfig
+from detector.model.roi import build_roi_batch, non_ground_points
+from detector.proposals.lidar import LidarProposalConfig, estimate_ground, lidar_proposals
+from detector.proposals.proposal_net import ProposalHeads, ProposalNet, ProposalNetConfig
+from detector.proposals.proposal_set import Proposals, merge_proposals, oracle_proposals
 
 ProposalSource = Literal["merged", "rgb", "lidar", "oracle"]
 PROPOSAL_SOURCES: tuple[str, ...] = ("merged", "rgb", "lidar", "oracle")
@@ -107,17 +108,17 @@ class DetectorConfig:
     num_threads: int | None = None
     """torch intra-op threads while detecting (a process-wide setting); None leaves it."""
     frozen_graphs: bool = True
-    """Run the networks as frozen TorchScript graphs (:mod:`detector.frozen`; the
+    """Run the networks as frozen TorchScript graphs (:mod:`detector.model.frozen`; the
     same outputs, less dispatch per frame); False runs the eager modules."""
 
     def __post_init__(self) -> None:
         if self.proposals not in PROPOSAL_SOURCES:
-            raise ValueError(
+            raise ConfigError(
                 f"DetectorConfig.proposals must be one of {PROPOSAL_SOURCES}, "
                 f"got {self.proposals!r}"
             )
         if self.calibration not in CALIBRATION_KINDS:
-            raise ValueError(
+            raise ConfigError(
                 f"DetectorConfig.calibration must be one of {CALIBRATION_KINDS}, "
                 f"got {self.calibration!r}"
             )
@@ -130,24 +131,24 @@ class DetectorConfig:
         ):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
-                raise ValueError(f"DetectorConfig.{name} must lie in [0, 1], got {value}")
+                raise ConfigError(f"DetectorConfig.{name} must lie in [0, 1], got {value}")
         if isinstance(self.max_proposals, bool) or self.max_proposals < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"DetectorConfig.max_proposals must be an int >= 1, got {self.max_proposals}"
             )
         if not (np.isfinite(self.max_half_width_m) and self.max_half_width_m > 0):
-            raise ValueError(
+            raise ConfigError(
                 f"DetectorConfig.max_half_width_m must be finite and > 0, "
                 f"got {self.max_half_width_m}"
             )
         if self.num_threads is not None and (
             isinstance(self.num_threads, bool) or self.num_threads < 1
         ):
-            raise ValueError(
+            raise ConfigError(
                 f"DetectorConfig.num_threads must be None or an int >= 1, got {self.num_threads}"
             )
         if not isinstance(self.frozen_graphs, bool):
-            raise ValueError(
+            raise ConfigError(
                 f"DetectorConfig.frozen_graphs must be True or False, got {self.frozen_graphs!r}"
             )
 
@@ -312,10 +313,10 @@ class MCFFDetector:
         """Load a checkpoint (``"default"``: the shipped one).
 
         ``lidar_overrides`` replaces fields of the stored LiDAR stage
-        (:class:`~detector.lidar_proposals.LidarProposalConfig`, e.g.
+        (:class:`~detector.proposals.lidar.LidarProposalConfig`, e.g.
         ``{"near_clutter_points_1m": 0.0}`` to run a checkpoint as it ran before
         that test existed); a bad name or value raises ``ValueError`` naming it.
-        Raises :class:`~detector.checkpoint.CheckpointError` naming the file when it
+        Raises :class:`~detector.io.checkpoint.CheckpointError` naming the file when it
         is missing, corrupt, from another version, or lacks the configured calibrator.
         """
         payload = load_checkpoint(path)
@@ -377,7 +378,7 @@ class MCFFDetector:
         """Image boxes of the car-sized non-ground LiDAR clusters.
 
         ``ground`` (3,) the frame's road plane and ``non_ground`` (M, 4) its points
-        above it (:func:`~detector.roi.non_ground_points`), each found here when None.
+        above it (:func:`~detector.model.roi.non_ground_points`), each found here when None.
         """
         if ground is None:
             ground = estimate_ground(frame.points, self.lidar_config)

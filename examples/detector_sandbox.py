@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from detector.calibrate import calibrate
+from detector.boxes.geometry import boxes_to_corners
+from detector.conformal.calibrate import calibrate
 from detector.detect import DetectorConfig, MCFFDetector
-from detector.geometry import boxes_to_corners
-from detector.kitti_eval import evaluate_folder
-from detector.kitti_io import KittiDataset, read_split, write_predictions
-from detector.train import TrainConfig, train
-from detector.training_log import plot_training_log
+from detector.io.kitti import KittiDataset, read_split, write_predictions
+from detector.metrics.kitti_eval import evaluate_folder
+from detector.training.train import TrainConfig, train
+from detector.training.training_log import plot_training_log
 from mcff_gym.rendering import draw_camera_overlay
 from mcff_gym.sandbox import SandboxConfig, generate
 

@@ -20,7 +20,7 @@ import numpy as np
 from PIL import Image
 
 import mcff_gym  # noqa: F401  (registers MCFFDrive-v0)
-from detector.checkpoint import default_checkpoint_path
+from detector.io.checkpoint import default_checkpoint_path
 from mcff_gym.observation import DX_SCALE_M, MAX_HALF_WIDTH_M, OBJ_DX, OBJ_MAU, OBJ_NMI
 
 

@@ -15,21 +15,22 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
-from mcff_gym.camera import CameraConfig
-from mcff_gym.degradation import (
+from detector.errors import ConfigError
+from mcff_gym.reward import RewardConfig
+from mcff_gym.sensing.camera import CameraConfig
+from mcff_gym.sensing.degradation import (
     MIX,
     PRESET_NAMES,
     UNIFORM_MIX,
     DegradationConfig,
     SeveritySchedule,
 )
-from mcff_gym.lidar import LidarConfig
-from mcff_gym.reward import RewardConfig
-from mcff_gym.rig import RigConfig
-from mcff_gym.road_image import ROAD_RENDERERS
-from mcff_gym.scene import SceneConfig
+from mcff_gym.sensing.lidar import LidarConfig
+from mcff_gym.sensing.rig import RigConfig
+from mcff_gym.sensing.road_image import ROAD_RENDERERS
 from mcff_gym.tracking import TrackerConfig
-from mcff_gym.traffic import TrafficConfig
+from mcff_gym.world.scene import SceneConfig
+from mcff_gym.world.traffic import TrafficConfig
 
 PERCEPTION_MODES: tuple[str, ...] = ("mcff", "oracle", "blind")
 CALIBRATIONS: tuple[str, ...] = ("coordinate", "boxwise", "mondrian", "none")
@@ -74,7 +75,8 @@ class DriveConfig:
     episodes, with this default in 1 (docs/agents.md)."""
     # --- weather ---
     weather: str = "clear"
-    """A ``mcff_gym.degradation.PRESET_NAMES`` preset, or ``"mix"`` (one drawn per episode)."""
+    """A ``mcff_gym.sensing.degradation.PRESET_NAMES`` preset, or ``"mix"`` (one drawn per
+    episode)."""
     weather_mix_weights: tuple[float, ...] = UNIFORM_MIX
     """Relative odds of each ``WEATHER_PRESETS`` entry (clear, fog, night, rain,
     camera_failure, lidar_dropout) under ``weather="mix"``: six finite numbers >= 0,
@@ -129,7 +131,7 @@ class DriveConfig:
     """Sensor mounting on the ego."""
     road_renderer: str = "analytic"
     """How the camera draws the road: ``"analytic"`` (closed form) or ``"tinyrenderer"``
-    (``mcff_gym.scene.SceneConfig.road_renderer``; the pixels agree but for the odd
+    (``mcff_gym.world.scene.SceneConfig.road_renderer``; the pixels agree but for the odd
     sample on a marking's edge)."""
 
     def __post_init__(self) -> None:
@@ -146,7 +148,7 @@ class DriveConfig:
                 value = kind(**value)
                 object.__setattr__(self, name, value)
             if not isinstance(value, kind):
-                raise ValueError(
+                raise ConfigError(
                     f"DriveConfig.{name} must be a {kind.__name__} (or a dict of its fields), "
                     f"got {type(value).__name__}"
                 )
@@ -160,28 +162,28 @@ class DriveConfig:
         ):
             value = getattr(self, name)
             if not (_is_int(value) and low <= value <= high):
-                raise ValueError(
+                raise ConfigError(
                     f"DriveConfig.{name} must be an integer in [{low}, {high}], got {value!r}"
                 )
         sim = self.simulation_frequency_hz
         if not (
             _is_int(sim) and sim >= self.policy_frequency_hz and sim % self.policy_frequency_hz == 0
         ):
-            raise ValueError(
+            raise ConfigError(
                 "DriveConfig.simulation_frequency_hz must be an integer multiple of "
                 f"policy_frequency_hz={self.policy_frequency_hz}, got {sim!r}"
             )
         for name in ("vehicles_density", "duration_s", "ttc_threshold_s", "aci_gamma"):
             value = getattr(self, name)
             if not (_is_real(value) and math.isfinite(value) and value > 0):
-                raise ValueError(f"DriveConfig.{name} must be a finite number > 0, got {value!r}")
+                raise ConfigError(f"DriveConfig.{name} must be a finite number > 0, got {value!r}")
         if not (_is_real(self.aci_alpha) and 0.0 < self.aci_alpha < 1.0):
-            raise ValueError(f"DriveConfig.aci_alpha must lie in (0, 1), got {self.aci_alpha!r}")
+            raise ConfigError(f"DriveConfig.aci_alpha must lie in (0, 1), got {self.aci_alpha!r}")
         if not (_is_real(self.match_iou) and 0.0 < self.match_iou <= 1.0):
-            raise ValueError(f"DriveConfig.match_iou must lie in (0, 1], got {self.match_iou!r}")
+            raise ConfigError(f"DriveConfig.match_iou must lie in (0, 1], got {self.match_iou!r}")
         lane = self.initial_lane_id
         if lane is not None and not (_is_int(lane) and 0 <= lane < self.lanes_count):
-            raise ValueError(
+            raise ConfigError(
                 f"DriveConfig.initial_lane_id must be None or in [0, {self.lanes_count - 1}], "
                 f"got {lane!r}"
             )
@@ -194,19 +196,19 @@ class DriveConfig:
         ):
             value = getattr(self, name)
             if value not in allowed:
-                raise ValueError(
+                raise ConfigError(
                     f"DriveConfig.{name} must be one of {list(allowed)}, got {value!r}"
                 )
         self._check_mix_weights()
         if self.severity is not None and not (
             _is_real(self.severity) and 0.0 <= self.severity <= 1.0
         ):
-            raise ValueError(
+            raise ConfigError(
                 f"DriveConfig.severity must be None or in [0, 1], got {self.severity!r}"
             )
         if self.severity_schedule is not None:
             if not isinstance(self.severity_schedule, SeveritySchedule):
-                raise ValueError(
+                raise ConfigError(
                     "DriveConfig.severity_schedule must be a SeveritySchedule or None, "
                     f"got {type(self.severity_schedule).__name__}"
                 )
@@ -214,9 +216,9 @@ class DriveConfig:
                 raise ValueError("DriveConfig: give either severity or severity_schedule, not both")
         for name in ("online_calibration", "include_raw_sensors"):
             if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"DriveConfig.{name} must be a bool, got {getattr(self, name)!r}")
+                raise ConfigError(f"DriveConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if not isinstance(self.detector_checkpoint, str) or not self.detector_checkpoint:
-            raise ValueError(
+            raise ConfigError(
                 "DriveConfig.detector_checkpoint must be a non-empty path or 'default', "
                 f"got {self.detector_checkpoint!r}"
             )
@@ -227,32 +229,32 @@ class DriveConfig:
 
     def _check_detector_lidar(self) -> None:
         # The numpy-only LiDAR stage: checked here without loading torch.
-        from detector.lidar_proposals import LidarProposalConfig
+        from detector.proposals.lidar import LidarProposalConfig
 
         if not isinstance(self.detector_lidar, dict):
-            raise ValueError(
+            raise ConfigError(
                 "DriveConfig.detector_lidar must be a dict of LidarProposalConfig fields, "
                 f"got {type(self.detector_lidar).__name__}"
             )
         known = {f.name for f in dataclasses.fields(LidarProposalConfig)}
         unknown = sorted(set(self.detector_lidar) - known)
         if unknown:
-            raise ValueError(
+            raise ConfigError(
                 f"DriveConfig.detector_lidar: {unknown} are not LidarProposalConfig fields"
             )
         try:
             dataclasses.replace(LidarProposalConfig(), **self.detector_lidar)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"DriveConfig.detector_lidar: {exc}") from exc
+            raise ConfigError(f"DriveConfig.detector_lidar: {exc}") from exc
         object.__setattr__(self, "detector_lidar", dict(self.detector_lidar))
 
     def _check_mix_weights(self) -> None:
         try:
             weights = DegradationConfig(mix_weights=self.weather_mix_weights).mix_weights
         except ValueError as error:
-            raise ValueError(f"DriveConfig.weather_mix_weights: {error}") from None
+            raise ConfigError(f"DriveConfig.weather_mix_weights: {error}") from None
         if self.weather != MIX and weights != UNIFORM_MIX:
-            raise ValueError(
+            raise ConfigError(
                 "DriveConfig.weather_mix_weights applies only to weather='mix', "
                 f"got weather={self.weather!r}"
             )

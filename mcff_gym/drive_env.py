@@ -17,7 +17,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from mcff_gym.degradation import Degradation
 from mcff_gym.drive_config import DriveConfig
 from mcff_gym.observation import (
     EgoDetections,
@@ -29,10 +28,11 @@ from mcff_gym.observation import (
 )
 from mcff_gym.perception import Perception, PerceptionResult
 from mcff_gym.reward import cost, reward, time_to_collision
-from mcff_gym.rig import ego_from_camera
-from mcff_gym.sensors import Capture, SensorSuite
+from mcff_gym.sensing.degradation import Degradation
+from mcff_gym.sensing.rig import ego_from_camera
+from mcff_gym.sensing.sensors import Capture, SensorSuite
 from mcff_gym.tracking import Tracker
-from mcff_gym.traffic import LANE_WIDTH_M, Traffic, TrafficState, lane_center_y_m
+from mcff_gym.world.traffic import LANE_WIDTH_M, Traffic, TrafficState, lane_center_y_m
 
 TIMING_STAGES: tuple[str, ...] = (
     "traffic",
@@ -361,7 +361,7 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
             return None
         if self.last_capture is None or self.last_perception is None:
             raise RuntimeError("MCFFDriveEnv.render called before reset")
-        from detector.geometry import boxes_to_corners
+        from detector.boxes.geometry import boxes_to_corners
         from mcff_gym.rendering import render_scene
 
         capture = self.last_capture

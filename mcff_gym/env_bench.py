@@ -31,6 +31,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from detector.errors import ConfigError
+
 PERCEPTIONS: tuple[str, ...] = ("mcff", "oracle", "blind")
 POLICIES: tuple[str, ...] = ("random", "idle")
 STAGES: tuple[str, ...] = (
@@ -89,21 +91,21 @@ class BenchConfig:
         for name, low in (("steps", 1), ("warmup", 0), ("threads", 1), ("seed", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"BenchConfig.{name} must be an integer >= {low}, got {value!r}")
+                raise ConfigError(f"BenchConfig.{name} must be an integer >= {low}, got {value!r}")
         for name, low in (("vehicles_count", 0), ("lanes_count", 1)):
             value = getattr(self, name)
             if value is not None and (
                 isinstance(value, bool) or not isinstance(value, int) or value < low
             ):
-                raise ValueError(
+                raise ConfigError(
                     f"BenchConfig.{name} must be None or an integer >= {low}, got {value!r}"
                 )
         if self.perception not in PERCEPTIONS:
-            raise ValueError(
+            raise ConfigError(
                 f"BenchConfig.perception must be one of {PERCEPTIONS}, got {self.perception!r}"
             )
         if self.policy not in POLICIES:
-            raise ValueError(f"BenchConfig.policy must be one of {POLICIES}, got {self.policy!r}")
+            raise ConfigError(f"BenchConfig.policy must be one of {POLICIES}, got {self.policy!r}")
 
 
 @dataclass(frozen=True)

@@ -37,9 +37,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 from gymnasium import spaces
 
+from detector.boxes.geometry import boxes_camera_to_lidar
 from detector.frames import Calibration, Detections
-from detector.geometry import boxes_camera_to_lidar
-from mcff_gym.rig import RigConfig, ego_from_camera, ego_from_lidar
+from mcff_gym.sensing.rig import RigConfig, ego_from_camera, ego_from_lidar
 
 if TYPE_CHECKING:
     from mcff_gym.drive_config import DriveConfig

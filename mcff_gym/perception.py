@@ -11,11 +11,11 @@ Modes:
 
 Ground truth of the step (the camera-visible vehicles' labels) is matched
 to the detections greedily by score at 3D IoU ``>= match_iou``
-(``detector.uncertainty.match_detections``); coverage is measured on the
+(``detector.metrics.uncertainty.match_detections``); coverage is measured on the
 matched pairs.
 
 Online calibration (``online_calibration=True``): adaptive conformal
-inference (Gibbs & Candes 2021, ``detector.conformal.AdaptiveConformal``,
+inference (Gibbs & Candes 2021, ``detector.conformal.calibrators.AdaptiveConformal``,
 box-wise scores) widens or narrows each step's bounds ``[lo, hi]`` to
 ``[lo - q_t w, hi + q_t w]`` *before* the step's ground truth is seen, then
 updates ``alpha_t`` from the matched objects' coverage. Its score set starts
@@ -38,10 +38,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from detector.conformal import AdaptiveConformal, load_calibrator, min_calibration_size
+from detector.boxes.geometry import boxes_to_corners
+from detector.conformal.calibrators import AdaptiveConformal, load_calibrator, min_calibration_size
 from detector.frames import Detections, Frame, ObjectLabels
-from detector.geometry import boxes_to_corners
-from detector.uncertainty import coverage, match_detections
+from detector.metrics.uncertainty import coverage, match_detections
 
 if TYPE_CHECKING:
     from detector.detect import MCFFDetector

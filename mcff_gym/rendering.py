@@ -16,7 +16,7 @@ stays visible where lines overlap.
 
 Frames: camera-frame inputs are KITTI's rectified camera frame (x right, y
 down, z forward, metres; corners in the devkit's order, see
-:mod:`detector.geometry`); bird's-eye inputs are in the ego frame (x forward,
+:mod:`detector.boxes.geometry`); bird's-eye inputs are in the ego frame (x forward,
 y left, z up, metres, origin at the ego's footprint centre). In the bird's-eye
 panel forward is up and left is left, as a driver sees the road.
 """
@@ -476,7 +476,7 @@ def render_scene(
     corners in the camera frame (e.g. ``boxes_to_corners(frame.labels.boxes)``);
     ``detections`` in the camera frame; ``gt_boxes_ego`` (M, 7) ego-frame boxes
     ``x, y, z, l, w, h, yaw`` (``info["gt_boxes"]``); ``ego_from_camera`` (4, 4)
-    (``mcff_gym.rig.ego_from_camera``). The bird's-eye panel is as tall as the
+    (``mcff_gym.sensing.rig.ego_from_camera``). The bird's-eye panel is as tall as the
     enlarged camera image (at least 160 px, so its read-outs stay legible).
     Returns (H', W', 3) uint8 with even ``H'`` and ``W'`` (padded white), which
     H.264 video in yuv420p (``RecordVideo``'s MP4) requires.

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from detector.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class RewardConfig:
@@ -42,15 +44,15 @@ class RewardConfig:
         for name in ("speed_weight", "right_lane_weight"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"RewardConfig.{name} must be finite and >= 0, got {value!r}")
+                raise ConfigError(f"RewardConfig.{name} must be finite and >= 0, got {value!r}")
         if not (math.isfinite(self.collision_weight) and self.collision_weight <= 0):
-            raise ValueError(
+            raise ConfigError(
                 f"RewardConfig.collision_weight must be finite and <= 0, "
                 f"got {self.collision_weight!r}"
             )
         low, high = (float(v) for v in self.speed_range_mps)
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
-            raise ValueError(
+            raise ConfigError(
                 "RewardConfig.speed_range_mps must be (v_low, v_high) finite with v_low < v_high, "
                 f"got {self.speed_range_mps!r}"
             )

@@ -35,16 +35,17 @@ import numpy as np
 from gymnasium import spaces
 from tqdm import tqdm
 
+from detector.errors import ConfigError
 from detector.frames import KITTI_IMAGE_HEIGHT_PX, Frame
-from detector.kitti_io import SPLITS, format_frame_id, write_frame, write_split
-from mcff_gym.camera import CameraConfig, CameraImage
-from mcff_gym.degradation import PRESET_NAMES, Degradation, DegradationConfig
-from mcff_gym.ground_truth import GroundTruth
-from mcff_gym.lidar import LidarConfig, LidarScan
-from mcff_gym.rig import RigConfig
-from mcff_gym.scene import SceneConfig
-from mcff_gym.sensors import SensorSuite
-from mcff_gym.traffic import Traffic, TrafficConfig, TrafficState
+from detector.io.kitti import SPLITS, format_frame_id, write_frame, write_split
+from mcff_gym.sensing.camera import CameraConfig, CameraImage
+from mcff_gym.sensing.degradation import PRESET_NAMES, Degradation, DegradationConfig
+from mcff_gym.sensing.lidar import LidarConfig, LidarScan
+from mcff_gym.sensing.rig import RigConfig
+from mcff_gym.sensing.sensors import SensorSuite
+from mcff_gym.world.ground_truth import GroundTruth
+from mcff_gym.world.scene import SceneConfig
+from mcff_gym.world.traffic import Traffic, TrafficConfig, TrafficState
 
 POLICIES = ("lane_keep", "random")
 
@@ -90,24 +91,24 @@ class SandboxConfig:
         for name in ("frames", "frames_per_episode", "steps_between_frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"SandboxConfig.{name} must be an integer >= 1, got {value!r}")
+                raise ConfigError(f"SandboxConfig.{name} must be an integer >= 1, got {value!r}")
         if (
             isinstance(self.seed, bool)
             or not isinstance(self.seed, (int, np.integer))
             or self.seed < 0
         ):
-            raise ValueError(f"SandboxConfig.seed must be an integer >= 0, got {self.seed!r}")
+            raise ConfigError(f"SandboxConfig.seed must be an integer >= 0, got {self.seed!r}")
         if self.weather not in PRESET_NAMES:
-            raise ValueError(
+            raise ConfigError(
                 f"SandboxConfig.weather must be one of {list(PRESET_NAMES)}, got {self.weather!r}"
             )
         if self.policy not in POLICIES:
-            raise ValueError(
+            raise ConfigError(
                 f"SandboxConfig.policy must be one of {list(POLICIES)}, got {self.policy!r}"
             )
         lo_hi = tuple(float(v) for v in self.severity_range)
         if len(lo_hi) != 2 or not 0.0 <= lo_hi[0] <= lo_hi[1] <= 1.0:
-            raise ValueError(
+            raise ConfigError(
                 "SandboxConfig.severity_range must be (lo, hi) with 0 <= lo <= hi <= 1, "
                 f"got {self.severity_range!r}"
             )
@@ -118,7 +119,7 @@ class SandboxConfig:
             or min(fractions) < 0
             or not np.isclose(sum(fractions), 1.0)
         ):
-            raise ValueError(
+            raise ConfigError(
                 "SandboxConfig.split_fractions must be 3 fractions (train, calib, test), "
                 f"each >= 0, summing to 1, got {self.split_fractions!r}"
             )
@@ -132,13 +133,13 @@ class SandboxConfig:
         }
         for name, kind in kinds.items():
             if not isinstance(getattr(self, name), kind):
-                raise ValueError(
+                raise ConfigError(
                     f"SandboxConfig.{name} must be a {kind.__name__}, "
                     f"got {type(getattr(self, name)).__name__}"
                 )
 
         if self.scene.lanes_count != self.traffic.lanes_count:
-            raise ValueError(
+            raise ConfigError(
                 f"SandboxConfig.scene.lanes_count ({self.scene.lanes_count}) must equal "
                 f"traffic.lanes_count ({self.traffic.lanes_count})"
             )

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from detector.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class TrackerConfig:
@@ -37,9 +39,9 @@ class TrackerConfig:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gate_m) and self.gate_m > 0):
-            raise ValueError(f"TrackerConfig.gate_m must be finite and > 0, got {self.gate_m!r}")
+            raise ConfigError(f"TrackerConfig.gate_m must be finite and > 0, got {self.gate_m!r}")
         if not (math.isfinite(self.newborn_speed_mps) and self.newborn_speed_mps >= 0):
-            raise ValueError(
+            raise ConfigError(
                 "TrackerConfig.newborn_speed_mps must be finite and >= 0, "
                 f"got {self.newborn_speed_mps!r}"
             )

@@ -2,7 +2,7 @@
 
 The detector-in-the-loop tests (inference, calibration, the CLI, the env,
 the demo) need a checkpoint but not a trained one: an untrained, seeded MCFF
-network written with ``detector.checkpoint.save_checkpoint`` exercises the
+network written with ``detector.io.checkpoint.save_checkpoint`` exercises the
 same code paths in a fraction of the time.
 """
 
@@ -20,13 +20,13 @@ WriteCheckpoint = Callable[..., Path]
 def _write_untrained(path: Path, *, small: bool = False, calibrators: Sequence[str] = ()) -> Path:
     import torch
 
-    from detector.camera_encoder import CameraEncoderConfig
-    from detector.checkpoint import save_checkpoint
-    from detector.conformal import BoxwiseCQR, CoordinateCQR
-    from detector.lidar_proposals import LidarProposalConfig
-    from detector.model import MCFFNet, ModelConfig
-    from detector.pointnet import PointNetConfig
-    from detector.proposal_net import ProposalNet, ProposalNetConfig
+    from detector.conformal.calibrators import BoxwiseCQR, CoordinateCQR
+    from detector.io.checkpoint import save_checkpoint
+    from detector.model.camera_encoder import CameraEncoderConfig
+    from detector.model.mcff_net import MCFFNet, ModelConfig
+    from detector.model.pointnet import PointNetConfig
+    from detector.proposals.lidar import LidarProposalConfig
+    from detector.proposals.proposal_net import ProposalNet, ProposalNetConfig
 
     model_config, proposal_config = ModelConfig(), ProposalNetConfig()
     if small:

@@ -10,8 +10,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.cli import main
-from agents.constant_policy import ConstantPolicy
 from agents.crashes import (
     CAUSES,
     CrashConfig,
@@ -24,6 +22,8 @@ from agents.crashes import (
     trace_step,
 )
 from agents.evaluate import EvalConfig, evaluate, write_json
+from agents.policies.constant import ConstantPolicy
+from mcff.cli import main
 from mcff_gym.observation import (
     DX_SCALE_M,
     DY_SCALE_M,
@@ -234,7 +234,7 @@ def test_a_rule_report_is_replayed_with_its_recorded_config(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from agents import evaluate as evaluate_module
-    from agents.rule_policy import CautiousRuleConfig
+    from agents.policies.rule import CautiousRuleConfig
 
     report = evaluate(
         ConstantPolicy("FASTER"),

@@ -20,7 +20,6 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from test_train_eval import ENV_ARGS, _config
 
-from agents.cli import main
 from agents.lagrangian import (
     LOG_FIELDS,
     CostConstraint,
@@ -29,6 +28,7 @@ from agents.lagrangian import (
     restore_multiplier,
 )
 from agents.train import LAGRANGIAN_LOG, TrainConfig, train
+from mcff.cli import main
 
 
 class CostlyEnv(gym.Env):

@@ -9,7 +9,6 @@ import gymnasium as gym
 import pytest
 
 from agents import evaluate as evaluate_module
-from agents.cli import main
 from agents.evaluate import (
     DEFAULT_POLICY_PATH,
     DEFAULT_POLICY_PERCEPTION,
@@ -18,6 +17,7 @@ from agents.evaluate import (
     load_policy,
     run_episode,
 )
+from mcff.cli import main
 
 
 def test_the_default_policy_ships_small_and_loads() -> None:

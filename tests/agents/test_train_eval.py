@@ -13,7 +13,6 @@ from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.type_aliases import TrainFreq
 
 from agents import evaluate as evaluate_module
-from agents.cli import main
 from agents.compare import compare
 from agents.evaluate import (
     EpisodeStats,
@@ -25,8 +24,9 @@ from agents.evaluate import (
     t_two_sided_p,
     wilson_interval,
 )
-from agents.rule_policy import CautiousRuleConfig, CautiousRulePolicy
+from agents.policies.rule import CautiousRuleConfig, CautiousRulePolicy
 from agents.train import TrainConfig, latest_checkpoint, restore_eval_history, train
+from mcff.cli import main
 
 # Oracle perception, few cars and tiny sensors: the training loop is the point, not the detector.
 ENV_KWARGS: dict[str, Any] = {

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from detector.bench import synthetic_frame
-from detector.checkpoint import CheckpointError
+from detector.boxes.geometry import boxes_to_corners
 from detector.detect import DetectorConfig, MCFFDetector, finalise_bounds
 from detector.frames import Detections, Frame
-from detector.geometry import boxes_to_corners
-from detector.proposals import Proposals
+from detector.io.checkpoint import CheckpointError
+from detector.proposals.proposal_set import Proposals
 
 
 @pytest.fixture(scope="module")

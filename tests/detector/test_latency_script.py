@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from detector import kitti_io
 from detector.detect import STAGES
+from detector.io import kitti as kitti_io
 
 SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "detector_latency.py"
 

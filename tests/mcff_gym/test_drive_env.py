@@ -13,16 +13,16 @@ import numpy as np
 import pybullet
 import pytest
 
-import detector.checkpoint
+import detector.io.checkpoint
 import mcff_gym
-from detector.checkpoint import CheckpointError
-from mcff_gym.camera import CameraConfig, CameraImage
-from mcff_gym.degradation import PRESET_NAMES
+from detector.io.checkpoint import CheckpointError
 from mcff_gym.drive_config import DriveConfig
 from mcff_gym.drive_env import TIMING_STAGES, MCFFDriveEnv
-from mcff_gym.lidar import LidarConfig
 from mcff_gym.observation import UNCERTAINTY_FEATURES
-from mcff_gym.sensors import Capture
+from mcff_gym.sensing.camera import CameraConfig, CameraImage
+from mcff_gym.sensing.degradation import PRESET_NAMES
+from mcff_gym.sensing.lidar import LidarConfig
+from mcff_gym.sensing.sensors import Capture
 
 SMALL: dict[str, Any] = {
     "vehicles_count": 5,
@@ -308,7 +308,7 @@ def test_missing_default_checkpoint_fails_at_construction_without_leaks(
     tmp_path, monkeypatch
 ) -> None:
     missing = tmp_path / "mcff_default.pt"
-    monkeypatch.setattr(detector.checkpoint, "default_checkpoint_path", lambda: missing)
+    monkeypatch.setattr(detector.io.checkpoint, "default_checkpoint_path", lambda: missing)
     soak = load_soak()
     before = soak.open_pybullet_clients()
     with pytest.raises(CheckpointError, match=str(missing)):

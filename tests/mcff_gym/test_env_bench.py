@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.cli import build_parser
+from mcff.cli import build_parser
 from mcff_gym.env_bench import (
     IDLE,
     BenchConfig,

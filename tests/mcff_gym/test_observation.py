@@ -7,9 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from detector.boxes.geometry import boxes_to_corners
 from detector.frames import Detections
-from detector.geometry import boxes_to_corners
-from mcff_gym.camera import CameraConfig
 from mcff_gym.drive_config import DriveConfig
 from mcff_gym.observation import (
     MAX_HALF_WIDTH_M,
@@ -33,7 +32,8 @@ from mcff_gym.observation import (
     observation_space,
     without_uncertainty,
 )
-from mcff_gym.rig import RigConfig, calibration
+from mcff_gym.sensing.camera import CameraConfig, calibration
+from mcff_gym.sensing.rig import RigConfig
 
 RIG = RigConfig()
 CALIB = calibration(CameraConfig(), RIG)

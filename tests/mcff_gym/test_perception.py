@@ -7,15 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import detector.checkpoint
-from detector.checkpoint import CheckpointError
-from detector.conformal import aci_error_bound
+import detector.io.checkpoint
+from detector.boxes.geometry import boxes_to_corners
+from detector.conformal.calibrators import aci_error_bound
 from detector.frames import Detections, Frame, ObjectLabels
-from detector.geometry import boxes_to_corners
-from mcff_gym.camera import CameraConfig
+from detector.io.checkpoint import CheckpointError
 from mcff_gym.drive_config import DriveConfig
 from mcff_gym.perception import Perception, oracle_detections
-from mcff_gym.rig import RigConfig, calibration
+from mcff_gym.sensing.camera import CameraConfig, calibration
+from mcff_gym.sensing.rig import RigConfig
 
 CALIB = calibration(CameraConfig(), RigConfig())
 
@@ -123,7 +123,7 @@ def test_missing_default_checkpoint_fails_at_construction_naming_the_file(
     tmp_path, monkeypatch
 ) -> None:
     missing = tmp_path / "mcff_default.pt"
-    monkeypatch.setattr(detector.checkpoint, "default_checkpoint_path", lambda: missing)
+    monkeypatch.setattr(detector.io.checkpoint, "default_checkpoint_path", lambda: missing)
     with pytest.raises(CheckpointError, match=str(missing)):
         Perception(DriveConfig(perception="mcff", detector_checkpoint="default"))
 

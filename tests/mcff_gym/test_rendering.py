@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from detector.boxes.geometry import boxes_to_corners
 from detector.frames import Calibration, Detections
-from detector.geometry import boxes_to_corners
 from mcff_gym.rendering import (
     BOUND_RGB,
     EGO_RGB,
@@ -25,7 +25,7 @@ from mcff_gym.rendering import (
     ego_to_bev_pixels,
     render_scene,
 )
-from mcff_gym.rig import RigConfig, ego_from_camera
+from mcff_gym.sensing.rig import RigConfig, ego_from_camera
 
 W, H = 416, 128
 F_PX = 250.0

@@ -11,15 +11,15 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-import mcff_gym.cli as cli
+import mcff.env_commands as cli
 import mcff_gym.sandbox as sandbox
-from detector.geometry import boxes_to_corners, points_in_boxes, project_corners
-from detector.kitti_io import KittiDataset, frame_paths, read_calib, read_labels, read_split
-from mcff_gym.camera import CameraConfig
-from mcff_gym.ground_truth import difficulty_level
-from mcff_gym.lidar import LidarConfig
+from detector.boxes.geometry import boxes_to_corners, points_in_boxes, project_corners
+from detector.io.kitti import KittiDataset, frame_paths, read_calib, read_labels, read_split
 from mcff_gym.sandbox import SandboxConfig, generate, iter_frames, split_episodes
-from mcff_gym.traffic import TrafficConfig
+from mcff_gym.sensing.camera import CameraConfig
+from mcff_gym.sensing.lidar import LidarConfig
+from mcff_gym.world.ground_truth import difficulty_level
+from mcff_gym.world.traffic import TrafficConfig
 
 H, W = 64, 208
 SMALL = {

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from detector.checkpoint import default_checkpoint_path, load_checkpoint
+from detector.boxes.iou import iou_2d
 from detector.detect import DetectorConfig, MCFFDetector
-from detector.iou import iou_2d
+from detector.io.checkpoint import default_checkpoint_path, load_checkpoint
 from mcff_gym.sandbox import SandboxConfig, iter_frames
 
 

@@ -1,0 +1,1 @@
+"""Policies beside the learned ones: constant and rule-based baselines, sampled PPO."""

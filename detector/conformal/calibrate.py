@@ -1,0 +1,306 @@
+"""Split-conformal calibration of a checkpoint on held-out frames (SPEC section 4).
+
+``calibrate`` runs the detector *uncalibrated* (raw quantile corners) on the
+frames of a calibration split, exactly as it runs at test time (same
+proposals, score threshold and NMS), matches its detections to the ground-truth
+cars greedily by score at 3D IoU ``>= match_iou``
+(:func:`detector.boxes.matching.match_detections`), and fits on the matched
+pairs ``(Q_l, Q_h, y = gt corners, nmi)``:
+
+- ``"coordinate"``: :class:`~detector.conformal.calibrators.CoordinateCQR` (each of the 24
+  coordinates at level ``1 - alpha``, the paper's per-dimension bounds);
+- ``"boxwise"``: :class:`~detector.conformal.calibrators.BoxwiseCQR` (all 24 at once);
+- ``"mondrian"``: :class:`~detector.conformal.calibrators.MondrianCQR` in coordinate mode
+  with the fixed NMI bin edges ``nmi_edges`` (default (0.25, 0.5, 0.75)):
+  fixed edges do not depend on the calibration set, which the per-bin
+  guarantee needs.
+
+Which population the guarantee is about: coverage is evaluated (``mcff
+detector eval``) over detections matched at the evaluation IoU, 0.7 by
+default. Calibrating on the detections matched at the same IoU makes the
+calibration and test objects exchangeable, so the coverage there is in
+``[1 - alpha, 1 - alpha + 1/(n + 1)]``; a lower ``match_iou`` adds worse
+localised objects, which widens the bounds (conservative at IoU 0.7). Hence
+the default ``match_iou = 0.7``. Unmatched detections (false positives) get
+bounds too, but no guarantee speaks about them.
+
+The calibrators' ``state_dict()``s go into the checkpoint's ``calibrators``
+under those three names, and the settings and counts into
+``meta["calibration"]``; every other entry is kept. The file is written
+atomically, in place unless ``out_path`` is given.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from detector.boxes.geometry import boxes_to_corners
+from detector.boxes.matching import match_detections
+from detector.conformal.calibrators import (
+    BoxwiseCQR,
+    CoordinateCQR,
+    MondrianCQR,
+    SmallCalibrationSetWarning,
+    min_calibration_size,
+)
+from detector.detect import DetectorConfig, MCFFDetector
+from detector.frames import Frame
+from detector.io.checkpoint import (
+    config_to_dict,
+    load_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+)
+
+DEFAULT_NMI_EDGES = (0.25, 0.5, 0.75)
+"""Interior NMI bin edges of the Mondrian calibrator."""
+
+
+@dataclass(frozen=True)
+class CalibrationSet:
+    """Matched calibration objects: ``q_lo``, ``q_hi``, ``y`` (n, 8, 3) camera frame,
+    metres (``y`` the ground-truth corners); ``nmi`` (n,) raw NMI."""
+
+    q_lo: np.ndarray
+    q_hi: np.ndarray
+    y: np.ndarray
+    nmi: np.ndarray
+    num_detections: int = 0
+    """Detections before matching (matched or not)."""
+    num_gt: int = 0
+    """Ground-truth cars in the frames."""
+
+    def __len__(self) -> int:
+        return len(self.nmi)
+
+
+@dataclass(frozen=True)
+class CalibrationSummary:
+    """What ``calibrate`` did; ``n`` the objects per calibrator (per NMI bin for
+    ``mondrian_bins``); ``warnings`` the small-set warnings raised."""
+
+    checkpoint: Path
+    split: str
+    alpha: float
+    match_iou: float
+    num_frames: int
+    num_detections: int
+    num_gt: int
+    n: dict[str, int]
+    mondrian_bins: tuple[int, ...]
+    nmi_edges: tuple[float, ...]
+    raw_coverage: float
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dict(vars(self))
+        out["checkpoint"] = str(self.checkpoint)
+        out["mondrian_bins"] = list(self.mondrian_bins)
+        out["nmi_edges"] = list(self.nmi_edges)
+        out["warnings"] = list(self.warnings)
+        out["raw_coverage"] = self.raw_coverage if np.isfinite(self.raw_coverage) else None
+        return out
+
+
+def collect_calibration_set(
+    detector: MCFFDetector, frames: Sequence[Frame] | Any, match_iou: float
+) -> CalibrationSet:
+    """Run ``detector`` (its calibration switched off) on labelled frames and keep
+    the detections matched to a ground-truth car at 3D IoU ``>= match_iou``."""
+    if not 0.0 <= match_iou <= 1.0:
+        raise ValueError(f"match_iou must lie in [0, 1], got {match_iou}")
+    raw = detector.with_config(replace(detector.config, calibration="none"))
+    q_lo, q_hi, y, nmi = [], [], [], []
+    n_det = n_gt = 0
+    for frame in frames:
+        if frame.labels is None:
+            raise ValueError(f"frame {frame.frame_id} has no labels to calibrate on")
+        cars = frame.labels.select(frame.labels.type == "Car")
+        det = raw.detect(frame)
+        n_det += len(det)
+        n_gt += len(cars)
+        match = match_detections(det.boxes, det.score, cars.boxes, match_iou)
+        hit = match >= 0
+        q_lo.append(det.lower[hit])
+        q_hi.append(det.upper[hit])
+        y.append(boxes_to_corners(cars.boxes[match[hit]]).reshape(-1, 8, 3))
+        nmi.append(det.nmi[hit])
+
+    def stack(parts: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+        return np.concatenate(parts) if parts else np.zeros(shape)
+
+    return CalibrationSet(
+        q_lo=stack(q_lo, (0, 8, 3)),
+        q_hi=stack(q_hi, (0, 8, 3)),
+        y=stack(y, (0, 8, 3)),
+        nmi=stack(nmi, (0,)),
+        num_detections=n_det,
+        num_gt=n_gt,
+    )
+
+
+def nmi_quantile_edges(
+    detector: MCFFDetector, frames: Sequence[Frame] | Any, match_iou: float, bins: int
+) -> tuple[float, ...]:
+    """``bins - 1`` interior edges splitting the clipped NMI of the matched detections
+    of ``frames`` into ``bins`` equal-count bins.
+
+    For the Mondrian calibrator when NMI lies in a narrow band, where fixed edges
+    would put every object in one bin. Take ``frames`` apart from the calibration
+    split (e.g. the training split): edges drawn from the calibration objects
+    themselves would make the bins depend on the data the guarantee is about.
+    """
+    if not (isinstance(bins, int) and bins >= 2):
+        raise ValueError(f"bins must be an integer >= 2, got {bins!r}")
+    nmi = np.clip(collect_calibration_set(detector, frames, match_iou).nmi, 0.0, 1.0)
+    if len(nmi) < bins:
+        raise ValueError(
+            f"{len(nmi)} matched detections cannot give {bins} NMI bins (at 3D IoU >= {match_iou})"
+        )
+    edges = np.quantile(nmi, np.arange(1, bins) / bins)
+    if np.any(np.diff(edges) <= 0):
+        raise ValueError(f"NMI quantile edges {edges.tolist()} are not increasing: NMI is constant")
+    return tuple(float(e) for e in edges)
+
+
+def fit_calibrators(
+    data: CalibrationSet, alpha: float, nmi_edges: Sequence[float] = DEFAULT_NMI_EDGES
+) -> tuple[dict[str, dict[str, Any]], tuple[str, ...]]:
+    """Fit the three calibrators on ``data`` -> (their state dicts, warning messages).
+
+    Raises ValueError when ``data`` is empty (nothing to calibrate on).
+    """
+    if len(data) == 0:
+        raise ValueError(
+            "no detection matched a ground-truth car: nothing to calibrate on (a lower "
+            "match_iou, more calibration frames or a better-trained checkpoint helps)"
+        )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", SmallCalibrationSetWarning)
+        coordinate = CoordinateCQR(alpha=alpha).fit(data.q_lo, data.q_hi, data.y)
+        boxwise = BoxwiseCQR(alpha=alpha).fit(data.q_lo, data.q_hi, data.y)
+        mondrian = MondrianCQR(alpha=alpha, bin_edges=tuple(nmi_edges)).fit(
+            data.q_lo, data.q_hi, data.y, data.nmi
+        )
+    messages = tuple(
+        str(w.message) for w in caught if issubclass(w.category, SmallCalibrationSetWarning)
+    )
+    states = {
+        "coordinate": coordinate.state_dict(),
+        "boxwise": boxwise.state_dict(),
+        "mondrian": mondrian.state_dict(),
+    }
+    return states, messages
+
+
+def calibrate(
+    checkpoint_path: str | os.PathLike[str],
+    data_dir: str | os.PathLike[str],
+    split: str = "calib",
+    alpha: float = 0.1,
+    out_path: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+    match_iou: float = 0.7,
+    nmi_edges: Sequence[float] = DEFAULT_NMI_EDGES,
+    detector_config: DetectorConfig | None = None,
+    nmi_bins: int | None = None,
+    nmi_bins_split: str = "train",
+    lidar_overrides: Mapping[str, Any] | None = None,
+) -> CalibrationSummary:
+    """Fit and store the conformal calibrators of a checkpoint (module docstring).
+
+    ``detector_config`` (its ``calibration`` is ignored) must be the one used
+    at test time, so that the calibration objects are drawn like the test ones.
+    Warns (``SmallCalibrationSetWarning``) when a calibrator has fewer than
+    ``min_calibration_size(alpha)`` objects: its bounds are then infinite.
+    ``nmi_bins``: instead of ``nmi_edges``, that many equal-count bins from the
+    detections of split ``nmi_bins_split`` (``nmi_quantile_edges``; not ``split``).
+    ``lidar_overrides`` (as in :meth:`MCFFDetector.from_checkpoint`) changes the
+    LiDAR stage the calibration runs, and the written checkpoint stores it.
+    """
+    from tqdm.auto import tqdm
+
+    from detector.io.kitti import KittiDataset
+
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
+    source = resolve_checkpoint(checkpoint_path)
+    if str(checkpoint_path) == "default" and out_path is None:
+        raise ValueError(
+            "calibrating the shipped default checkpoint needs an out_path: it is not "
+            "overwritten inside the installed package"
+        )
+    payload = load_checkpoint(checkpoint_path)
+    config = replace(detector_config or DetectorConfig(), calibration="none")
+    detector = MCFFDetector.from_checkpoint(checkpoint_path, config, lidar_overrides)
+    dataset = KittiDataset(Path(data_dir))
+    ids = dataset.ids(split)
+    if not ids:
+        raise ValueError(f"split {split!r} of {data_dir} lists no frames")
+    edges_source = "fixed"
+    if nmi_bins is not None:
+        if nmi_bins_split == split:
+            raise ValueError(
+                f"nmi_bins_split {nmi_bins_split!r} is the calibration split: bins drawn "
+                "from the calibration objects break the per-bin guarantee"
+            )
+        bin_frames = (dataset.frame(i) for i in dataset.ids(nmi_bins_split))
+        nmi_edges = nmi_quantile_edges(detector, bin_frames, match_iou, nmi_bins)
+        edges_source = f"{nmi_bins} equal-count bins of split {nmi_bins_split!r}"
+    frames = (dataset.frame(i) for i in ids)
+    iterator = tqdm(frames, total=len(ids), desc="calibrate", disable=not progress)
+    data = collect_calibration_set(detector, iterator, match_iou)
+    states, messages = fit_calibrators(data, alpha, nmi_edges)
+    for message in messages:
+        warnings.warn(message, SmallCalibrationSetWarning, stacklevel=2)
+    counts = np.asarray(states["mondrian"]["counts"]).astype(int)
+    raw_inside = (data.y >= data.q_lo) & (data.y <= data.q_hi)
+    n = len(data)
+    summary = CalibrationSummary(
+        checkpoint=Path(out_path) if out_path is not None else source,
+        split=split,
+        alpha=float(alpha),
+        match_iou=float(match_iou),
+        num_frames=len(ids),
+        num_detections=data.num_detections,
+        num_gt=data.num_gt,
+        n={"coordinate": n, "boxwise": n, "mondrian": n, "min_needed": min_calibration_size(alpha)},
+        mondrian_bins=tuple(int(c) for c in counts),
+        nmi_edges=tuple(float(e) for e in nmi_edges),
+        raw_coverage=float(raw_inside.mean()),
+        warnings=messages,
+    )
+    meta = dict(payload.get("meta", {}))
+    meta["calibration"] = {
+        "data": str(data_dir),
+        "split": split,
+        "alpha": float(alpha),
+        "match_iou": float(match_iou),
+        "nmi_edges": [float(e) for e in nmi_edges],
+        "nmi_edges_source": edges_source,
+        "n": n,
+        "mondrian_bins": [int(c) for c in counts],
+        "proposals": config.proposals,
+        "lidar_overrides": dict(lidar_overrides or {}),
+    }
+    configs = dict(payload.get("configs", {}))
+    if lidar_overrides:
+        configs["lidar"] = config_to_dict(detector.lidar_config)
+    calibrators = dict(payload.get("calibrators", {}))
+    calibrators.update(states)
+    save_checkpoint(
+        summary.checkpoint,
+        configs=configs,
+        models=payload.get("models", {}),
+        calibrators=calibrators,
+        training=payload.get("training", {}),
+        meta=meta,
+    )
+    return summary

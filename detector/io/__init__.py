@@ -1,0 +1,1 @@
+"""Files: the KITTI object benchmark's folder layout and the detector checkpoint."""

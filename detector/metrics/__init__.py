@@ -1,0 +1,1 @@
+"""Metrics of a detector's output: KITTI AP, MAU and coverage (``docs/design.md`` §5)."""

@@ -1,0 +1,1 @@
+"""Training of the MCFF detector: RoI samples, the paper's loss, the loop and its log."""

@@ -1,0 +1,1 @@
+"""The ego's sensors: the rig, the camera, the LiDAR and their degradation."""

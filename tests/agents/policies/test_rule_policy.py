@@ -1,0 +1,196 @@
+"""CautiousRulePolicy and ConstantPolicy on constructed observations."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.policies.constant import ACTION_INDEX, ConstantPolicy
+from agents.policies.rule import (
+    CautiousRuleConfig,
+    CautiousRulePolicy,
+    desired_gap_m,
+    rule_config,
+)
+from mcff_gym.observation import (
+    DX_SCALE_M,
+    DY_SCALE_M,
+    LENGTH_SCALE_M,
+    MAX_HALF_WIDTH_M,
+    MAX_SPEED_MPS,
+    OBJ_DX,
+    OBJ_DY,
+    OBJ_HALF_X,
+    OBJ_HALF_Y,
+    OBJ_LENGTH,
+    OBJ_MAU,
+    OBJ_VX,
+    OBJ_WIDTH,
+    OBJECT_FEATURES,
+    WIDTH_SCALE_M,
+)
+
+K = 10
+SLOWER = ACTION_INDEX["SLOWER"]
+CONFIG = CautiousRuleConfig()
+
+
+def _obs(
+    cars: list[dict[str, float]], speed_mps: float = 25.0, lane: int = 1, lanes: int = 3
+) -> dict[str, np.ndarray]:
+    """One observation with ``cars`` (dx, dy, half_x, half_y, mau, vx in metres and m/s)."""
+    objects = np.zeros((K, OBJECT_FEATURES), dtype=np.float32)
+    mask = np.zeros(K, dtype=np.float32)
+    for i, car in enumerate(cars):
+        objects[i, OBJ_DX] = car["dx"] / DX_SCALE_M
+        objects[i, OBJ_DY] = car.get("dy", 0.0) / DY_SCALE_M
+        objects[i, OBJ_LENGTH] = 5.0 / LENGTH_SCALE_M
+        objects[i, OBJ_WIDTH] = 2.0 / WIDTH_SCALE_M
+        objects[i, OBJ_HALF_X] = car.get("half_x", 0.0) / MAX_HALF_WIDTH_M
+        objects[i, OBJ_HALF_Y] = car.get("half_y", 0.0) / MAX_HALF_WIDTH_M
+        objects[i, OBJ_MAU] = car.get("mau", 0.0) / MAX_HALF_WIDTH_M
+        objects[i, OBJ_VX] = car.get("vx", 0.0) / MAX_SPEED_MPS
+        mask[i] = 1.0
+    ego = np.array(
+        [speed_mps / MAX_SPEED_MPS, 0.0, 1.0, lane / max(1, lanes - 1), 0.0, 0.5],
+        dtype=np.float32,
+    )
+    return {"ego": ego, "objects": objects, "mask": mask, "scene": np.zeros(3, np.float32)}
+
+
+def _act(cars: list[dict[str, float]], **kwargs: Any) -> int:
+    action, state = CautiousRulePolicy().predict(_obs(cars, **kwargs))
+    assert np.shape(action) == () and state.shape == (1, 3)
+    return int(action)
+
+
+def test_desired_gap_is_idm() -> None:
+    # s0 + v T + v dv / (2 sqrt(ab)) = 5 + 20 * 1.5 + 20 * 6 / (2 sqrt(15))
+    expected = 5.0 + 30.0 + 120.0 / (2.0 * np.sqrt(15.0))
+    assert desired_gap_m(20.0, 6.0, CONFIG) == pytest.approx(expected)
+    assert desired_gap_m(0.0, -3.0, CONFIG) == pytest.approx(CONFIG.min_gap_m)
+
+
+def _braking_distance(half_x: float, mau: float) -> float:
+    """Centre distance of a same-speed lead below which the rule brakes (closed form)."""
+    return float(desired_gap_m(25.0, 0.0, CONFIG)) + 5.0 + half_x + CONFIG.mau_margin * mau
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    half_x=st.floats(0.0, 5.0),
+    mau=st.floats(0.0, 5.0),
+    extra=st.floats(0.5, 5.0),
+)
+def test_wider_bounds_brake_earlier(half_x: float, mau: float, extra: float) -> None:
+    # Both ego neighbours blocked by a car right beside it, so braking is the only way out.
+    beside = [{"dx": 0.0, "dy": 4.0}, {"dx": 0.0, "dy": -4.0}]
+    narrow = _braking_distance(half_x, mau)
+    wide = _braking_distance(half_x + extra, mau + extra)
+    assert wide == pytest.approx(narrow + extra * (1.0 + CONFIG.mau_margin))
+    for dx, expect_narrow, expect_wide in ((narrow - 0.2, True, True), (narrow + 0.2, False, True)):
+        lead_narrow = {"dx": dx, "half_x": half_x, "mau": mau}
+        lead_wide = {"dx": dx, "half_x": half_x + extra, "mau": mau + extra}
+        assert (_act([lead_narrow, *beside]) == SLOWER) is expect_narrow
+        assert (_act([lead_wide, *beside]) == SLOWER) is expect_wide
+
+
+def test_uncertain_neighbour_blocks_own_lane() -> None:
+    # A car 20 m ahead in the left lane: no lead with tight bounds, a lead with wide lateral ones.
+    beside = [{"dx": 0.0, "dy": -4.0}]
+    sure = {"dx": 20.0, "dy": 4.0, "half_y": 0.2}
+    unsure = {"dx": 20.0, "dy": 4.0, "half_y": 2.0}
+    assert _act([sure, *beside]) != SLOWER
+    assert _act([unsure, *beside]) == SLOWER
+
+
+def test_lane_change_only_when_safe() -> None:
+    lead = {"dx": 25.0}
+    # Right lane empty -> move right rather than brake.
+    assert _act([lead]) == ACTION_INDEX["LANE_RIGHT"]
+    # A car alongside on the right, left free -> move left.
+    assert _act([lead, {"dx": -2.0, "dy": -4.0}]) == ACTION_INDEX["LANE_LEFT"]
+    # A fast follower closing in the left lane too -> brake.
+    follower = {"dx": -15.0, "dy": 4.0, "vx": 10.0}
+    assert _act([lead, {"dx": -2.0, "dy": -4.0}, follower]) == SLOWER
+    # In the leftmost lane, there is no lane to the left.
+    assert _act([lead, {"dx": -2.0, "dy": -4.0}], lane=0) == SLOWER
+
+
+def test_clear_road_accelerates_and_keeps_right() -> None:
+    assert _act([], lane=2, speed_mps=20.0) == ACTION_INDEX["FASTER"]
+    assert _act([], lane=2, speed_mps=30.0) == ACTION_INDEX["IDLE"]
+    assert _act([], lane=1, speed_mps=30.0) == ACTION_INDEX["LANE_RIGHT"]
+
+
+def test_lane_stays_unsafe_after_a_neighbour_vanishes() -> None:
+    policy = CautiousRulePolicy(CautiousRuleConfig(blind_hold_steps=2))
+    lead = {"dx": 25.0}
+    right_blocked = {"dx": -2.0, "dy": -4.0}
+    beside_left = {"dx": 1.0, "dy": 4.0}
+    action, state = policy.predict(_obs([lead, right_blocked, beside_left]))
+    assert int(action) == SLOWER
+    # The car on the left drew alongside and left the sensors' view: still no LANE_LEFT.
+    for _ in range(2):
+        action, state = policy.predict(_obs([lead, right_blocked]), state=state)
+        assert int(action) == SLOWER
+    action, state = policy.predict(_obs([lead, right_blocked]), state=state)
+    assert int(action) == ACTION_INDEX["LANE_LEFT"]
+    # A new episode forgets.
+    action, _ = policy.predict(
+        _obs([lead, right_blocked, beside_left]), state=state, episode_start=np.ones(1, bool)
+    )
+    fresh, _ = policy.predict(_obs([lead, right_blocked]), state=None)
+    assert int(fresh) == ACTION_INDEX["LANE_LEFT"]
+
+
+def test_masked_slots_are_ignored() -> None:
+    obs = _obs([{"dx": 10.0}], lane=2, speed_mps=20.0)
+    obs["mask"][0] = 0.0
+    action, _ = CautiousRulePolicy().predict(obs)
+    assert int(action) == ACTION_INDEX["FASTER"]
+
+
+def test_batched_predict_matches_single() -> None:
+    cases = [
+        _obs([{"dx": 25.0}]),
+        _obs([], lane=2, speed_mps=20.0),
+        _obs([{"dx": 30.0, "half_x": 8.0}, {"dx": 0.0, "dy": 4.0}, {"dx": 0.0, "dy": -4.0}]),
+    ]
+    batch = {key: np.stack([c[key] for c in cases]) for key in cases[0]}
+    policy = CautiousRulePolicy()
+    actions, _ = policy.predict(batch)
+    assert actions.shape == (3,)
+    assert list(actions) == [int(policy.predict(c)[0]) for c in cases]
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="clear_factor"):
+        CautiousRuleConfig(clear_factor=0.5)
+    with pytest.raises(ValueError, match="lanes_count"):
+        CautiousRuleConfig(lanes_count=0)
+
+
+def test_rule_config_applies_overrides_and_names_unknown_fields() -> None:
+    config = rule_config({"mau_margin": 2, "blind_hold_steps": 3})
+    assert config == CautiousRuleConfig(mau_margin=2.0, blind_hold_steps=3)
+    assert rule_config({}) == CautiousRuleConfig()
+    with pytest.raises(ValueError, match=r"unknown CautiousRuleConfig field\(s\) \['gap'\]"):
+        rule_config({"gap": 1.0})
+    with pytest.raises(ValueError, match="mau_margin"):
+        rule_config({"mau_margin": "wide"})
+
+
+def test_constant_policy() -> None:
+    obs = _obs([])
+    action, state = ConstantPolicy("slower").predict(obs)
+    assert int(action) == SLOWER and state is None
+    batch = {key: np.stack([obs[key]] * 4) for key in obs}
+    actions, _ = ConstantPolicy("IDLE").predict(batch)
+    assert actions.shape == (4,) and set(actions.tolist()) == {ACTION_INDEX["IDLE"]}
+    with pytest.raises(ValueError, match="action"):
+        ConstantPolicy("BRAKE")

@@ -1,0 +1,51 @@
+"""Greedy matching by score, with IoU and with an arbitrary affinity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from detector.boxes.iou import iou_3d
+from detector.boxes.matching import greedy_match, match_detections
+
+
+def boxes(x: list[float]) -> np.ndarray:
+    """(N, 7) cars 20 m ahead, side by side at lateral offsets ``x`` (m)."""
+    return np.array([[1.5, 1.6, 3.9, xi, 1.6, 20.0, 0.0] for xi in x]).reshape(len(x), 7)
+
+
+def test_matching_is_greedy_by_score():
+    gt = boxes([0.0, 10.0])
+    # Det 0 (score 0.6) sits exactly on gt 0; det 1 (0.9) is 0.3 m off it and
+    # takes it first; det 0 then finds gt 0 taken and gt 1 too far.
+    dets = boxes([0.0, 0.3, 30.0])
+    match = match_detections(dets, [0.6, 0.9, 0.8], gt, 0.7)
+    np.testing.assert_array_equal(match, [-1, 0, -1])
+    # IoU >= threshold is inclusive: a pair matches at exactly its own IoU.
+    iou = float(iou_3d(dets[1:2], gt[:1])[0, 0])
+    assert iou == pytest.approx(3.6 / 4.2)
+    np.testing.assert_array_equal(match_detections(dets[1:2], [1.0], gt, iou), [0])
+    above = np.nextafter(iou, 1.0)
+    np.testing.assert_array_equal(match_detections(dets[1:2], [1.0], gt, above), [-1])
+
+
+def test_no_detections_or_no_ground_truth_match_nothing():
+    assert match_detections(np.zeros((0, 7)), [], boxes([0.0]), 0.5).shape == (0,)
+    no_gt = np.zeros((0, 7))
+    np.testing.assert_array_equal(match_detections(boxes([0.0]), [1.0], no_gt, 0.5), [-1])
+
+
+def test_greedy_match_takes_the_best_free_row_and_ties_keep_the_lower_index():
+    # Scores tie for detections 0 and 2: the stable order lets detection 0 go
+    # first. It takes column 1 (affinity 5); detection 2 then gets column 0,
+    # and detection 1 finds only column 2, below the threshold.
+    affinity = np.array([[1.0, 5.0, 0.0], [0.0, 4.0, 0.5], [3.0, 6.0, 0.0]])
+    np.testing.assert_array_equal(greedy_match(affinity, [0.5, 0.1, 0.5], 1.0), [1, -1, 0])
+    # A negative threshold accepts negated distances.
+    distance = np.array([[1.5], [0.5]])
+    np.testing.assert_array_equal(greedy_match(-distance, [0.9, 0.1], -2.0), [0, -1])
+
+
+def test_greedy_match_refuses_an_affinity_of_the_wrong_shape():
+    with pytest.raises(ValueError, match="affinity"):
+        greedy_match(np.zeros((3, 2)), [1.0, 2.0], 0.5)
