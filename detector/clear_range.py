@@ -381,7 +381,10 @@ class ScoreThreshold(NamedTuple):
 
     ``threshold`` the chosen ``lambda`` (``-inf``: every reported detection;
     never above a matched score that is needed); ``detected_share`` the pooled
-    share of the part's visible cars matched at ``lambda``; ``risk_bound`` the
+    share of the part's visible cars matched at ``lambda``;
+    ``frame_detected_share`` the mean over the part's frames of each frame's
+    detected share (1 for a frame without visible cars), the quantity the
+    ``"crc"`` rule controls in expectation; ``risk_bound`` the
     bound on the expected per-frame missed share the rule certified
     (``(sum_i L_i + 1) / (n + 1)`` for ``"crc"``, the plain mean for
     ``"empirical"``); ``feasible`` whether it meets ``1 - target``.
@@ -389,6 +392,7 @@ class ScoreThreshold(NamedTuple):
 
     threshold: float
     detected_share: float
+    frame_detected_share: float
     risk_bound: float
     feasible: bool
 
@@ -468,7 +472,13 @@ def choose_score_threshold(
                 UserWarning,
                 stacklevel=2,
             )
-        return ScoreThreshold(-np.inf, 0.0 if len(scores) else 1.0, lowest_risk, bool(feasible))
+        return ScoreThreshold(
+            -np.inf,
+            0.0 if len(scores) else 1.0,
+            1.0 - unmatched_loss / n,
+            lowest_risk,
+            bool(feasible),
+        )
     if len(ok) == 0:
         warnings.warn(
             f"choose_score_threshold: even the lowest threshold misses too many cars for "
@@ -483,7 +493,8 @@ def choose_score_threshold(
         j = int(ok[-1])
     lam = float(candidates[j])
     share = float(np.sum(scores >= lam)) / total_cars if len(scores) else 1.0
-    return ScoreThreshold(lam, share, float(risk[j]), bool(len(ok)))
+    frame_share = 1.0 - float(total_loss[j]) / n
+    return ScoreThreshold(lam, share, frame_share, float(risk[j]), bool(len(ok)))
 
 
 # --------------------------------------------------------------------------- #
@@ -892,6 +903,13 @@ class ClearRangeCalibrator:
         self._require_fitted()
         features = self._check_phi(phi, expected=self._n_features())
         out = self._nominal(features)
+        return out[0] if np.ndim(phi) == 1 else out
+
+    def mondrian_bin(self, phi: np.ndarray) -> np.ndarray:
+        """(F,) or (n, F) -> (C,) or (n, C) int Mondrian bin of each corridor's nominal range."""
+        self._require_fitted()
+        features = self._check_phi(phi, expected=self._n_features())
+        out = self._bins(self._nominal(features))
         return out[0] if np.ndim(phi) == 1 else out
 
     def _n_features(self) -> int:
