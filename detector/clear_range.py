@@ -102,7 +102,8 @@ is the conformal part):
 3. conformal part: ``t_c``.
 
 Disjoint parts make each step's guarantee hold given the earlier steps'
-output, without the correction SeqCRC needs when the steps share their data;
+output by the plain split-conformal argument (SeqCRC itself reuses one
+calibration set for both steps, which needs its own, more involved argument);
 the price is fewer frames per step. A threshold fixed in advance (``fit(...,
 score_threshold=...)``) skips step 1 and its part.
 """
