@@ -789,7 +789,10 @@ class ClearRangeCalibrator:
 
         ``phi`` (n_frames, F) the frames' condition features; ``rng`` draws the
         split of the frames into the parts; ``score_threshold`` fixes
-        ``lambda`` in advance (skipping step 1 and its part).
+        ``lambda`` in advance (skipping step 1 and its part; the model part is
+        then ``model_share / (1 - threshold_share)`` of the frames). Parts are
+        rounded shares of ``n_frames``, each at least one frame, the
+        conformal part the rest.
         """
         cfg = self.config
         if not isinstance(rng, np.random.Generator):
