@@ -1,4 +1,4 @@
-"""Soak test of MCFFDrive-v0 (issue 5, "Bad input and reliability").
+"""Soak test of MCFFDrive-v0.
 
     python bench/soak.py --steps 10000 --json OUT [--cycles 500] [--perception oracle]
 

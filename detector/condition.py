@@ -39,6 +39,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from detector.errors import ConfigError
+
 __all__ = [
     "CONDITION_FEATURES",
     "EMPTY_AGREEMENT",
@@ -78,12 +80,12 @@ class ConditionConfig:
         object.__setattr__(self, "range_bands_m", bands)
         edges = np.asarray(bands)
         if edges.size < 2 or not np.all(np.isfinite(edges)) or np.any(np.diff(edges) <= 0):
-            raise ValueError(
+            raise ConfigError(
                 "ConditionConfig.range_bands_m must hold at least two finite, strictly "
                 f"increasing edges (metres), got {self.range_bands_m}"
             )
         if not (np.isfinite(self.lateral_half_width_m) and self.lateral_half_width_m > 0):
-            raise ValueError(
+            raise ConfigError(
                 "ConditionConfig.lateral_half_width_m must be finite and > 0 (metres), "
                 f"got {self.lateral_half_width_m}"
             )
@@ -92,11 +94,11 @@ class ConditionConfig:
             or not isinstance(self.image_stride, (int, np.integer))
             or self.image_stride < 1
         ):
-            raise ValueError(
+            raise ConfigError(
                 f"ConditionConfig.image_stride must be an int >= 1, got {self.image_stride!r}"
             )
         if not 0.0 < self.agreement_iou <= 1.0:
-            raise ValueError(
+            raise ConfigError(
                 f"ConditionConfig.agreement_iou must lie in (0, 1], got {self.agreement_iou}"
             )
 

@@ -7,7 +7,7 @@ Pipeline of :meth:`MCFFDetector.detect_timed` (each stage timed, see
 1. ``proposals``: the RGB proposal network on the image (a blank image gives none);
 2. ``lidar_proposals``: clusters of non-ground LiDAR points projected into the
    image, merged with the RGB ones (:func:`detector.proposals.proposal_set.merge_proposals`),
-   so that a camera failure still yields objects (SPEC 2, "Proposals");
+   so that a camera failure still yields objects (docs/design.md §2, "Proposals");
 3. ``roi``: the deterministic RoI batch (``rng=None``) on the frame's
    non-ground points (:func:`detector.model.roi.non_ground_points`, as in training;
    the road fit and the ground removal run once per frame before the stages,

@@ -1,6 +1,6 @@
 """Typed containers shared by the sandbox, the environment and the detector.
 
-Frames follow the KITTI object benchmark (see SPEC section 1):
+Frames follow the KITTI object benchmark (see docs/design.md §1):
 
 - LiDAR frame: x forward, y left, z up (metres).
 - Rectified camera frame: x right, y down, z forward (metres).

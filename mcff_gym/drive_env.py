@@ -1,6 +1,6 @@
 """MCFFDrive-v0: highway driving with the MCFF detector in the loop.
 
-One step (ARCHITECTURE.md)::
+One step (docs/design.md §6)::
 
     action -> traffic.step -> sensors.capture (scene sync, camera, LiDAR, ground truth,
            degradation) -> perception (detector, optional ACI) -> tracking -> observation

@@ -2,7 +2,7 @@
 
 One run times, on the same machine and in the same process:
 
-1. ``highway-fast-v0`` (highway-env's own fast preset, the yardstick of issue 5);
+1. ``highway-fast-v0`` (highway-env's own fast preset, the yardstick of the speed targets);
 2. ``MCFFDrive-v0`` with the chosen perception (default ``"mcff"``: render,
    LiDAR, degradation, detector, observation);
 3. unless that already is it, ``MCFFDrive-v0`` with ``perception="oracle"``
@@ -16,7 +16,7 @@ reset are excluded, so lazy initialisation does not count. The per-stage
 breakdown is the mean of the env's ``info["timings_ms"]`` over the timed steps;
 ``other`` is the rest of the measured step (Gymnasium's wrappers, info assembly).
 
-torch runs on ``threads`` intra-op threads (default 1: issue 5's targets are
+torch runs on ``threads`` intra-op threads (default 1: the speed targets are
 for one core), a process-wide setting made by the entry point.
 """
 
@@ -55,9 +55,9 @@ N_META_ACTIONS = 5
 IDLE = 1
 """highway-env's DiscreteMetaAction: 0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER."""
 TARGET_RATIO = 0.5
-"""Issue 5: full perception at least half of highway-fast-v0's steps/s on one core."""
+"""Target: full perception at least half of highway-fast-v0's steps/s on one core."""
 TARGET_ORACLE_RATIO = 1.0
-"""Issue 5: oracle perception at least as fast as highway-fast-v0."""
+"""Target: oracle perception at least as fast as highway-fast-v0."""
 
 
 @dataclass(frozen=True)

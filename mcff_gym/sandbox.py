@@ -3,7 +3,7 @@
 ``generate(out_dir, config)`` runs episodes of traffic, mirrors each saved
 step into the pybullet scene, renders the camera and the LiDAR, computes the
 ground truth (before degradation), degrades the sensors (weather preset and
-severity drawn per episode) and writes, per frame (ARCHITECTURE.md)::
+severity drawn per episode) and writes, per frame (docs/sandbox.md)::
 
     OUT/training/image_2/NNNNNN.png      degraded RGB
     OUT/training/velodyne/NNNNNN.bin     degraded points, float32 x y z intensity

@@ -154,7 +154,7 @@ def bounds_summary(
 ) -> dict[str, float] | None:
     """MAU over the class's detections, split into those matched to a car and the rest.
 
-    ``u`` is a box's mean interval width over its 24 coordinates (m, SPEC 5).
+    ``u`` is a box's mean interval width over its 24 coordinates (m, docs/design.md §5).
     ``rest_beyond`` is the share of the rest deeper than ``far_m`` (camera z,
     m). None when a frame's result rows have no bounds file beside them.
     """

@@ -46,4 +46,6 @@ def test_readme_snippet_runs(index: int, tmp_path: Path) -> None:
         timeout=600,
         check=False,
     )
-    assert done.returncode == 0, f"snippet {index}:\n{snippet}\n--- stderr ---\n{done.stderr[-3000:]}"
+    assert done.returncode == 0, (
+        f"snippet {index}:\n{snippet}\n--- stderr ---\n{done.stderr[-3000:]}"
+    )

@@ -1,4 +1,4 @@
-"""Box geometry in KITTI's frames (SPEC section 1): corners, fitting, transforms.
+"""Box geometry in KITTI's frames (docs/design.md §1): corners, fitting, transforms.
 
 A *camera box* is the (N, 7) array ``h, w, l, x, y, z, ry`` of
 ``ObjectLabels.boxes``: size in metres, ``(x, y, z)`` the centre of the bottom

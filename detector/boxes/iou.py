@@ -1,4 +1,4 @@
-"""Exact IoU of image boxes and of rotated 3D boxes (SPEC section 5).
+"""Exact IoU of image boxes and of rotated 3D boxes (docs/design.md §5).
 
 3D boxes are camera boxes ``h, w, l, x, y, z, ry`` (see ``detector.boxes.geometry``):
 upright cuboids whose footprint is a rotated rectangle in the camera's x-z

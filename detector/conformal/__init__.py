@@ -2,6 +2,10 @@
 
 The calibrators (:mod:`detector.conformal.calibrators`) are re-exported here;
 :mod:`detector.conformal.calibrate` fits them for a checkpoint on held-out frames.
+
+The certified clear range (:mod:`detector.conformal.clear_range`) bounds the
+cars the detector misses; its calibrator and the object-level accounted share
+are re-exported too.
 """
 
 from detector.conformal.calibrators import (
@@ -22,8 +26,18 @@ from detector.conformal.calibrators import (
     min_calibration_size,
     nmi_bin_edges,
 )
+from detector.conformal.clear_range import (
+    DEFAULT_EDGES,
+    ClearRangeCalibrator,
+    ClearRangeConfig,
+    accounted_share,
+)
 
 __all__ = [
+    "DEFAULT_EDGES",
+    "ClearRangeCalibrator",
+    "ClearRangeConfig",
+    "accounted_share",
     "AdaptiveConformal",
     "BoxwiseCQR",
     "Calibrator",

@@ -1,4 +1,4 @@
-"""Split-conformal calibration of a checkpoint on held-out frames (SPEC section 4).
+"""Split-conformal calibration of a checkpoint on held-out frames (docs/design.md §4).
 
 ``calibrate`` runs the detector *uncalibrated* (raw quantile corners) on the
 frames of a calibration split, exactly as it runs at test time (same

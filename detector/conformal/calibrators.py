@@ -1,4 +1,4 @@
-"""Split-conformal calibration of the detector's quantile corners (SPEC section 4).
+"""Split-conformal calibration of the detector's quantile corners (docs/design.md §4).
 
 Training shapes the quantile corners ``Q_l, Q_h``; the coverage guarantee comes
 from calibrating them on held-out objects. Every calibrator here has

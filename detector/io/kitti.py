@@ -10,7 +10,7 @@ download::
     ROOT/meta/NNNNNN.json                sandbox conditions (absent in real KITTI)
     ROOT/ImageSets/{train,calib,test}.txt
 
-Predictions (ARCHITECTURE.md): ``PRED/NNNNNN.txt`` in KITTI's result format and
+Predictions (docs/design.md §1): ``PRED/NNNNNN.txt`` in KITTI's result format and
 beside it ``PRED/NNNNNN.npz`` with ``corners``, ``lower``, ``upper`` (K, 8, 3,
 camera frame, metres), ``nmi`` and ``mau`` (K) in the same row order.
 

@@ -1,4 +1,4 @@
-"""KITTI object-benchmark average precision (SPEC section 5).
+"""KITTI object-benchmark average precision (docs/design.md §5).
 
 A numpy re-implementation of the official devkit's ``cpp/evaluate_object.cpp``
 as ported to Python in OpenPCDet / second.pytorch

@@ -1,4 +1,4 @@
-"""Uncertainty metrics of boxes with corner bounds (SPEC section 5).
+"""Uncertainty metrics of boxes with corner bounds (docs/design.md §5).
 
 All corner arrays are (K, 8, 3) in the rectified camera frame, metres, in
 the KITTI devkit corner order (``detector.boxes.geometry``); ``lower <= upper``
@@ -16,7 +16,7 @@ implies).
   fraction of matched boxes with all 24 inside.
 - Interval width per camera axis (x, y, z): mean of ``upper - lower`` over all
   detected boxes and their 8 corners; the three average to the MAU.
-- Uncertainty-aware AP (SPEC 5's reading of the paper's Table I, second
+- Uncertainty-aware AP (docs/design.md §5's reading of the paper's Table I, second
   row): a detection also matches a ground truth when the box fitted
   (``corners_to_boxes``) to the ground-truth corners clipped into the
   detection's ``[lower, upper]`` overlaps it by the threshold. Its overlap is

@@ -1,4 +1,4 @@
-"""Camera branch: a MobileNetV2-style encoder on fixed-size RoI crops (SPEC 2.1).
+"""Camera branch: a MobileNetV2-style encoder on fixed-size RoI crops (docs/design.md §2).
 
 Sandler et al. 2018 ("MobileNetV2: Inverted Residuals and Linear Bottlenecks"):
 a strided 3 x 3 stem, then inverted residual blocks (1 x 1 expansion, ReLU6,

@@ -1,6 +1,6 @@
 """The MCFF decoder: fused latent + proposal geometry -> corners and quantile corners.
 
-SPEC 2.7: the decoder takes ``z`` concatenated with the normalised 2D box and
+docs/design.md §2: the decoder takes ``z`` concatenated with the normalised 2D box and
 simple frustum geometry, and outputs the mean corners ``y_hat`` and the
 quantile corners ``Q_l <= y_hat <= Q_h`` (each (8, 3), camera frame, metres).
 
@@ -96,7 +96,7 @@ class DecoderConfig:
     point_extents: bool = False
     """Also feed the frustum points' extents (``EXTENT_FEATURES``), a size cue
     past the 4D latent: without it the sizes come out no better than a
-    constant (docs/detector.md, "Where the boxes miss")."""
+    constant (docs/notes/2026-12-21-detector-seeds-and-box-errors.md, "Where the boxes miss")."""
 
     @property
     def geometry_features(self) -> int:

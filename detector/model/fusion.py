@@ -2,11 +2,11 @@
 
 Each branch (camera, LiDAR) emits a 4D Gaussian latent ``N(mu_i, V_i)`` with
 ``V_i = L_i L_i^T``. The fused latent is their normalised product (paper eq. 1,
-SPEC 2.4)::
+docs/design.md §2)::
 
     V_joint = (sum_i V_i^-1)^-1,    mu_joint = V_joint sum_i V_i^-1 mu_i
 
-and the information terms are, in bits, from log-determinants (SPEC 2.5)::
+and the information terms are, in bits, from log-determinants (docs/design.md §2)::
 
     MI  = 0.5 (sum_i logdet V_i - logdet V_joint) / ln 2
     H_i = 0.5 (d log2(2 pi e) + logdet V_i / ln 2)
@@ -112,7 +112,7 @@ class LatentHeadConfig:
 
 
 class GaussianHead(nn.Module):
-    """Features (B, F) -> :class:`GaussianLatent` (paper Sec. III-A/B, SPEC 2.3).
+    """Features (B, F) -> :class:`GaussianLatent` (paper Sec. III-A/B, docs/design.md §2).
 
     ``mu = softsign(a) + 1`` puts each component in (0, 2). The factor is
     ``L = diag(s) U`` with ``s = softplus(.) + chol_eps`` and ``U`` unit lower
@@ -301,7 +301,7 @@ def sample_latent(
     fusion: FusionOutput, generator: torch.Generator | None = None, training: bool = True
 ) -> Tensor:
     """The decoder's latent (B, d): ``mu + chol @ eps`` with ``eps ~ N(0, I)``
-    when ``training`` (SPEC 2.6), else the Monte-Carlo-free ``mu``.
+    when ``training`` (docs/design.md §2), else the Monte-Carlo-free ``mu``.
 
     ``generator=None`` draws from torch's default generator, which only an
     entry point may seed.

@@ -1,13 +1,13 @@
 """The MCFF network: two Gaussian encoders, their product, and the box decoder.
 
-Paper Sec. III, restated in SPEC 2: the camera branch (MobileNetV2-style, on
+Paper Sec. III, restated in docs/design.md §2: the camera branch (MobileNetV2-style, on
 the RoI crop) and the LiDAR branch (PointNet, on the frustum points) each emit
 a 4D Gaussian latent; :func:`detector.model.fusion.gaussian_product` fuses them
 (eq. 1) and gives MI / NMI in bits (eqs. 2-4); the decoder maps the latent
 ``z`` (a sample in training, the mean at inference) and the proposal geometry
 to mean and quantile corners.
 
-``modalities`` selects the ablations of issue 4: ``"camera"`` or ``"lidar"``
+``modalities`` selects the ablations: ``"camera"`` or ``"lidar"``
 use one branch (the joint is that branch; MI = NMI = 0).
 
 :meth:`MCFFNet.frozen` is the inference copy the detector runs: the branches and

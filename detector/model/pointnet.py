@@ -1,4 +1,4 @@
-"""LiDAR branch: a PointNet on a proposal's frustum points (SPEC 2.2).
+"""LiDAR branch: a PointNet on a proposal's frustum points (docs/design.md §2).
 
 Qi et al. 2017: a shared per-point MLP (a 1 x 1 convolution over the points,
 written as ``nn.Linear`` on the channel axis of (B, N, C), which is the same

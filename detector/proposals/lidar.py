@@ -1,7 +1,7 @@
 """LiDAR proposals: car-sized clusters of non-ground points, projected into the image.
 
 Pure numpy, so that a camera failure (black, dark or fogged image) still
-yields proposals (SPEC section 2, "Proposals"). The pipeline, all in the LiDAR
+yields proposals (docs/design.md §2, "Proposals"). The pipeline, all in the LiDAR
 frame (x forward, y left, z up, metres):
 
 1. Ground: every ``ground_stride``-th point is binned into coarse

@@ -1,7 +1,7 @@
 """A tiny anchor-free 2D proposal network (CenterNet-style), trained from scratch.
 
 The paper takes its 2D proposals from YOLOv5s, whose weights cannot be
-fetched here (SPEC section 2, "Proposals"); this network replaces it. It
+fetched here (docs/design.md §2, "Proposals"); this network replaces it. It
 follows CenterNet (Zhou et al. 2019, "Objects as Points"):
 
 - A backbone: a 4 x 4 patch convolution to stride 4, then strided 3 x 3

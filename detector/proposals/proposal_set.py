@@ -2,7 +2,7 @@
 
 A proposal is an image box ``left, top, right, bottom`` in pixels of the RGB
 image (camera 2) with a score in [0, 1] and the source that produced it. The
-detector runs its camera and LiDAR branches on each proposal (SPEC section 2);
+detector runs its camera and LiDAR branches on each proposal (docs/design.md §2);
 merging the LiDAR cluster proposals into the RGB ones keeps objects coming out
 when the camera fails.
 """

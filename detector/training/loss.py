@@ -1,4 +1,4 @@
-"""The paper's training loss (eqs. 5-8) as restated by SPEC 3.
+"""The paper's training loss (eqs. 5-8) as restated by docs/design.md §3.
 
 ::
 
@@ -57,7 +57,7 @@ class LossConfig:
     smooth_l1_beta_m: float = 1.0
     """SmoothL1's quadratic-to-linear switch, metres, > 0 (PyTorch's default 1)."""
     cal: Literal["chung", "paper"] = "chung"
-    """CAL form: ``"chung"`` (SPEC 3) or ``"paper"`` (eq. 8b literally, ablation only)."""
+    """CAL form: ``"chung"`` (docs/design.md §3) or ``"paper"`` (eq. 8b literally; ablation)."""
     nmi_override: float | None = None
     """Fixed COMCAL balance in [0, 1] (the fixed-NMI ablation); None uses the batch NMI."""
 
@@ -214,7 +214,7 @@ def mcff_loss(
     config: LossConfig | None = None,
     update_coverage: bool = True,
 ) -> LossOutput:
-    """The MCFF loss of one batch (SPEC 3).
+    """The MCFF loss of one batch (docs/design.md §3).
 
     ``y``, ``y_hat``, ``q_lo``, ``q_hi`` (B, 8, 3) corners in metres (any equal
     shapes with B first work); ``fusion`` the batch's fused latents (B rows).

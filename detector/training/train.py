@@ -1,4 +1,4 @@
-"""Training of the MCFF detector (issue 4 item 6): proposals, RoI samples, the MCFF loss.
+"""Training of the MCFF detector: proposals, RoI samples, the MCFF loss.
 
 ``train(data_dir, out_path, config)`` reads the ``train`` split of a
 KITTI-layout folder and, top to bottom:
@@ -10,7 +10,7 @@ KITTI-layout folder and, top to bottom:
    the net just trained, merged with the LiDAR proposals);
 3. trains :class:`detector.model.mcff_net.MCFFNet` with AdamW (cosine learning-rate
    decay over all steps to ``min_lr_fraction``, gradient-norm clipping): per
-   batch, the SPEC 3 loss :func:`detector.training.loss.mcff_loss` on the positives
+   batch, the docs/design.md §3 loss :func:`detector.training.loss.mcff_loss` on the positives
    plus ``score_weight`` times the score head's BCE on every sample, with a
    fresh :class:`detector.training.loss.CoverageTracker` each epoch;
 4. after the proposal stage and after every epoch writes the checkpoint

@@ -64,7 +64,7 @@ class CameraConfig:
     """Pinhole camera with square pixels and a centred principal point.
 
     The default 416 x 128 px keeps KITTI's aspect ratio (1242 x 375) and field
-    of view at a size the environment can render every step (issue 5).
+    of view at a size the environment can render every step.
     """
 
     width_px: int = 416

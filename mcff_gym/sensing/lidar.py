@@ -9,7 +9,7 @@ becomes a point; misses produce nothing.
 Default field of view: the env only detects what the camera sees, so the
 default LiDAR covers 90 degrees (just wider than the camera's 81.4) with 250
 steps of 0.36 degrees: 64 x 250 = 16,000 rays, one pybullet batch, which keeps
-the env's per-step cost within issue 5's target. ``LidarConfig.dense()`` is a
+the env's per-step cost within the speed target. ``LidarConfig.dense()`` is a
 full 360-degree sweep for the sandbox.
 
 Two casters see the same geometry (the ground and every vehicle's

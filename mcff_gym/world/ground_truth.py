@@ -4,7 +4,7 @@ Pure numpy (no pybullet): the labels come from the traffic state (poses and
 sizes), the camera's per-pixel ``vehicle_id`` mask and the LiDAR's per-hit
 ``vehicle_id``, all taken *before* any sensor degradation.
 
-Conventions (SPEC section 1):
+Conventions (docs/design.md §1):
 
 - World frame: right-handed, z up, the road at z = 0 (``TrafficState``).
   Vehicle frame: x forward, y left, z up, origin at the centre of the
@@ -141,7 +141,7 @@ class GroundTruth:
 
 
 def occlusion_level(visible_fraction: np.ndarray) -> np.ndarray:
-    """(N,) visible fractions -> (N,) int64 KITTI occlusion levels 0-3 (SPEC 1)."""
+    """(N,) visible fractions -> (N,) int64 KITTI occlusion levels 0-3 (docs/design.md §1)."""
     f = np.asarray(visible_fraction, dtype=np.float64)
     return np.select([f > 0.8, f > 0.4, f > 0.1], [0, 1, 2], default=3).astype(np.int64)
 

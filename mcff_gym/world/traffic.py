@@ -72,7 +72,7 @@ class TrafficConfig:
 
     The defaults are highway-env's ``highway-fast-v0`` (3 lanes, 20 vehicles, a
     5 Hz simulation, one decision per second, 30 s episodes, collision checks
-    for the ego only), so that the environment's speed target (issue 5)
+    for the ego only), so that the environment's speed target
     compares like with like. Vehicle sizes default to the spread of KITTI's
     cars (mean l, w, h about 3.9, 1.6, 1.5 m).
     """

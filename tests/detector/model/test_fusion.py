@@ -1,4 +1,4 @@
-"""Gaussian-product fusion against closed forms (SPEC 2.4-2.5)."""
+"""Gaussian-product fusion against closed forms (docs/design.md §2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The MCFF loss (SPEC 3) on a hand-computed batch."""
+"""The MCFF loss (docs/design.md §3) on a hand-computed batch."""
 
 from __future__ import annotations
 

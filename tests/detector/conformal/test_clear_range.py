@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from detector.clear_range import (
+from detector.conformal.clear_range import (
     DEFAULT_EDGES,
     ClearRangeCalibrator,
     ClearRangeConfig,

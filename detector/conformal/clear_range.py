@@ -118,6 +118,9 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
+from detector.conformal.calibrators import NotFittedError, SmallCalibrationSetWarning
+from detector.errors import ConfigError
+
 __all__ = [
     "DEFAULT_EDGES",
     "AccountedShare",
@@ -152,7 +155,7 @@ _IRLS_EPS = 1e-6
 """Residual floor (log metres) of the quantile regression's reweighting."""
 
 
-class ClearRangeNotFittedError(ValueError):
+class ClearRangeNotFittedError(NotFittedError):
     """The calibrator was used or saved before ``fit`` (or ``from_dict``)."""
 
 
@@ -635,49 +638,49 @@ class ClearRangeConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:
-            raise ValueError(f"ClearRangeConfig.alpha must lie in (0, 1), got {self.alpha!r}")
+            raise ConfigError(f"ClearRangeConfig.alpha must lie in (0, 1), got {self.alpha!r}")
         try:
             edges = check_edges(self.edges)
         except ValueError as error:
-            raise ValueError(f"ClearRangeConfig.edges: {error}") from None
+            raise ConfigError(f"ClearRangeConfig.edges: {error}") from None
         object.__setattr__(self, "edges", edges)
         if not (math.isfinite(self.horizon_m) and self.horizon_m > 0):
-            raise ValueError(
+            raise ConfigError(
                 "ClearRangeConfig.horizon_m must be finite and > 0 (metres), "
                 f"got {self.horizon_m!r}"
             )
         target = self.target_detected_share
         if target is not None and not 0.0 < target < 1.0:
-            raise ValueError(
+            raise ConfigError(
                 f"ClearRangeConfig.target_detected_share must be None or lie in (0, 1), "
                 f"got {target!r}"
             )
         if self.threshold_rule not in ("crc", "empirical"):
-            raise ValueError(
+            raise ConfigError(
                 "ClearRangeConfig.threshold_rule must be 'crc' or 'empirical', "
                 f"got {self.threshold_rule!r}"
             )
         for name in ("threshold_share", "model_share"):
             value = getattr(self, name)
             if not 0.0 < value < 1.0:
-                raise ValueError(f"ClearRangeConfig.{name} must lie in (0, 1), got {value!r}")
+                raise ConfigError(f"ClearRangeConfig.{name} must lie in (0, 1), got {value!r}")
         if not self.threshold_share + self.model_share < 1.0:
-            raise ValueError(
+            raise ConfigError(
                 "ClearRangeConfig.model_share must be < 1 - threshold_share "
                 f"({1.0 - self.threshold_share:g}) so that a conformal part is left, "
                 f"got {self.model_share!r}"
             )
         if not 0.0 < self.min_nominal_m <= self.horizon_m:
-            raise ValueError(
+            raise ConfigError(
                 f"ClearRangeConfig.min_nominal_m must lie in (0, horizon_m] = "
                 f"(0, {self.horizon_m:g}] metres, got {self.min_nominal_m!r}"
             )
         if not (math.isfinite(self.ridge) and self.ridge >= 0):
-            raise ValueError(f"ClearRangeConfig.ridge must be finite and >= 0, got {self.ridge!r}")
+            raise ConfigError(f"ClearRangeConfig.ridge must be finite and >= 0, got {self.ridge!r}")
         for name in ("iterations", "mondrian_bins"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"ClearRangeConfig.{name} must be an int >= 1, got {value!r}")
+                raise ConfigError(f"ClearRangeConfig.{name} must be an int >= 1, got {value!r}")
 
     @property
     def n_corridors(self) -> int:
@@ -874,7 +877,7 @@ class ClearRangeCalibrator:
                 f"ClearRangeCalibrator: {int(short.sum())} (corridor, bin) cells hold fewer "
                 f"than {math.ceil(1.0 / cfg.alpha - 1.0 - _RANK_SLACK)} conformal frames "
                 f"(counts {counts.tolist()}); their clear range is 0",
-                UserWarning,
+                SmallCalibrationSetWarning,
                 stacklevel=2,
             )
         self.t_ = t
