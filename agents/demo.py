@@ -32,11 +32,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from detector.errors import ConfigError, MissingCheckpointError
+from mcff_gym import PERCEPTION_MODES as PERCEPTIONS
 from mcff_gym.sensing.degradation import PRESET_NAMES
 
 VIDEO_PREFIX = "mcff-demo"
 SUMMARY_NAME = "summary.json"
-PERCEPTIONS: tuple[str, ...] = ("mcff", "oracle", "blind")
 
 
 class Policy(Protocol):

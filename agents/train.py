@@ -55,12 +55,13 @@ from agents.lagrangian import (
     LagrangeMultiplierCallback,
     restore_multiplier,
 )
+from mcff_gym import PERCEPTION_MODES as PERCEPTIONS
 
 ENV_ID = "mcff_gym:MCFFDrive-v0"
 """The env id with its module prefix: subprocess workers import ``mcff_gym`` from it."""
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "dqn": DQN, "sac": SAC}
-PERCEPTIONS = ("mcff", "blind", "oracle")
+
 CHECKPOINT_PREFIX = "model"
 MANIFEST = "manifest.json"
 FINAL_MODEL = "final_model.zip"

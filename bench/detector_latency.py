@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from detector.bench import BenchConfig, load_bench_detector, run_bench
+from detector.bench import LatencyBenchConfig, load_bench_detector, run_bench
 from detector.detect import STAGES
 from detector.io import kitti as kitti_io
 from mcff.arguments import positive_int, positive_int_list
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             detectors.append(load_bench_detector(checkpoint, frozen_graphs=False))
     dataset = kitti_io.KittiDataset(args.data)
     frames = [dataset.frame(i) for i in kitti_io.read_split(args.data, args.split)[: args.frames]]
-    config = BenchConfig(objects=args.objects, threads=(1,), repeats=args.repeats)
+    config = LatencyBenchConfig(objects=args.objects, threads=(1,), repeats=args.repeats)
 
     # medians[c][k][stage]: one per-round median per round
     medians: list[dict[int, dict[str, list[float]]]] = [

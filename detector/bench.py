@@ -43,7 +43,7 @@ _CAMERA_HEIGHT_M = 1.65
 
 
 @dataclass(frozen=True)
-class BenchConfig:
+class LatencyBenchConfig:
     """What ``run_bench`` measures."""
 
     objects: tuple[int, ...] = (1, 5, 10)
@@ -61,17 +61,19 @@ class BenchConfig:
 
     def __post_init__(self) -> None:
         if not self.objects or any(not 1 <= int(k) <= 100 for k in self.objects):
-            raise ConfigError(f"BenchConfig.objects must be counts in [1, 100], got {self.objects}")
+            raise ConfigError(
+                f"LatencyBenchConfig.objects must be counts in [1, 100], got {self.objects}"
+            )
         if not self.threads or any(int(t) < 1 for t in self.threads):
-            raise ConfigError(f"BenchConfig.threads must be counts >= 1, got {self.threads}")
+            raise ConfigError(f"LatencyBenchConfig.threads must be counts >= 1, got {self.threads}")
         if self.repeats < 1:
-            raise ConfigError(f"BenchConfig.repeats must be >= 1, got {self.repeats}")
+            raise ConfigError(f"LatencyBenchConfig.repeats must be >= 1, got {self.repeats}")
         if self.warmup < 0:
-            raise ConfigError(f"BenchConfig.warmup must be >= 0, got {self.warmup}")
+            raise ConfigError(f"LatencyBenchConfig.warmup must be >= 0, got {self.warmup}")
         if self.max_frames < 1:
-            raise ConfigError(f"BenchConfig.max_frames must be >= 1, got {self.max_frames}")
+            raise ConfigError(f"LatencyBenchConfig.max_frames must be >= 1, got {self.max_frames}")
         if self.seed < 0:
-            raise ConfigError(f"BenchConfig.seed must be >= 0, got {self.seed}")
+            raise ConfigError(f"LatencyBenchConfig.seed must be >= 0, got {self.seed}")
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,7 @@ class BenchResult:
     stats: tuple[StageStats, ...]
     replicated: dict[int, float]
     frames: tuple[str, ...]
-    config: BenchConfig
+    config: LatencyBenchConfig
     environment: dict[str, str] = field(default_factory=dict)
 
     def get(self, objects: int, threads: int, stage: str) -> StageStats:
@@ -260,7 +262,7 @@ def _now_ms() -> float:
 def run_bench(
     detector: MCFFDetector,
     frames: Sequence[Frame] | None,
-    config: BenchConfig | None = None,
+    config: LatencyBenchConfig | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> BenchResult:
     """Time every stage of ``detector`` for each K and thread count (module docstring).
@@ -269,7 +271,7 @@ def run_bench(
     synthetic ones with ``max(objects)`` cars. The detector's score threshold
     and NMS are switched off here so that all K boxes reach calibration.
     """
-    config = BenchConfig() if config is None else config
+    config = LatencyBenchConfig() if config is None else config
     rng = np.random.default_rng(config.seed)
     if frames is None:
         count = max(config.objects)

@@ -2,7 +2,7 @@
 :class:`~detector.frames.Detections` out.
 
 Pipeline of :meth:`MCFFDetector.detect_timed` (each stage timed, see
-:class:`StageTimings`):
+:class:`DetectorTimings`):
 
 1. ``proposals``: the RGB proposal network on the image (a blank image gives none);
 2. ``lidar_proposals``: clusters of non-ground LiDAR points projected into the
@@ -31,7 +31,7 @@ infinite conformal offset (a calibration set too small for alpha) is capped at
 ``max_half_width_m`` around the mean corners so that everything downstream stays
 finite; such bounds carry no information and the calibrator warned at fit time.
 Rows with any non-finite network output are dropped (counted in
-``StageTimings.dropped_nonfinite``), so the result never holds NaN.
+``DetectorTimings.dropped_nonfinite``), so the result never holds NaN.
 
 Both networks run as frozen TorchScript graphs by default
 (``DetectorConfig.frozen_graphs``, :mod:`detector.model.frozen`): bit-identical to
@@ -59,7 +59,7 @@ from detector.conformal.calibrators import (
     load_calibrator,
 )
 from detector.errors import ConfigError
-from detector.frames import Detections, Frame
+from detector.frames import Detections, Frame, box_uncertainty
 from detector.io.checkpoint import CheckpointError, config_from_dict, config_with, load_checkpoint
 from detector.model.frozen import FreezeError, FrozenProposalHeads
 from detector.model.mcff_net import MCFFNet, ModelConfig
@@ -154,7 +154,7 @@ class DetectorConfig:
 
 
 @dataclass(frozen=True)
-class StageTimings:
+class DetectorTimings:
     """Wall-clock milliseconds of one :meth:`MCFFDetector.detect_timed` call, per stage.
 
     ``total_ms`` spans the whole call (so it includes the small glue between
@@ -185,12 +185,12 @@ STAGES: tuple[str, ...] = (
     "calibration",
     "total",
 )
-"""Stage names; ``StageTimings.<stage>_ms`` holds each."""
+"""Stage names; ``DetectorTimings.<stage>_ms`` holds each."""
 
 
 class TimedDetections(NamedTuple):
     detections: Detections
-    timings: StageTimings
+    timings: DetectorTimings
 
 
 class RawOutput(NamedTuple):
@@ -253,7 +253,7 @@ class MCFFDetector:
         self.calibrators = dict(calibrators or {})
         self.calibrator = self._pick_calibrator(self.config.calibration)
         self._set_networks()
-        self.last_timings = StageTimings()
+        self.last_timings = DetectorTimings()
 
     def _set_networks(self) -> None:
         """What ``detect`` runs: the frozen copies (``config.frozen_graphs``) or the
@@ -357,7 +357,7 @@ class MCFFDetector:
         out.calibrator = self._pick_calibrator(config.calibration)
         if config.frozen_graphs != self.config.frozen_graphs:
             out._set_networks()
-        out.last_timings = StageTimings()
+        out.last_timings = DetectorTimings()
         return out
 
     # --- stages -----------------------------------------------------------------
@@ -456,7 +456,7 @@ class MCFFDetector:
         return self.detect_timed(frame).detections
 
     def detect_timed(self, frame: Frame, proposals: Proposals | None = None) -> TimedDetections:
-        """:meth:`detect` with its :class:`StageTimings` (also kept in ``last_timings``).
+        """:meth:`detect` with its :class:`DetectorTimings` (also kept in ``last_timings``).
 
         ``proposals``, when given, replace the configured proposal source (both
         proposal stages then take 0 ms); the benchmark feeds K boxes this way.
@@ -504,7 +504,7 @@ class MCFFDetector:
 
         t3 = _timer()
         if len(proposals) == 0:
-            timings = StageTimings(
+            timings = DetectorTimings(
                 proposals_ms=t_rgb, lidar_proposals_ms=t_lidar, total_ms=_timer() - start
             )
             self.last_timings = timings
@@ -547,10 +547,10 @@ class MCFFDetector:
             bbox=proposals.boxes[keep],
             score=score[keep],
             nmi=raw.nmi[keep],
-            mau=(upper - lower).reshape(len(keep), 24).mean(axis=1),
+            mau=box_uncertainty(lower, upper),
         )
         end = _timer()
-        timings = StageTimings(
+        timings = DetectorTimings(
             proposals_ms=t_rgb,
             lidar_proposals_ms=t_lidar,
             roi_ms=t4 - t3,
@@ -578,7 +578,7 @@ __all__ = [
     "DetectorConfig",
     "MCFFDetector",
     "RawOutput",
-    "StageTimings",
+    "DetectorTimings",
     "TimedDetections",
     "detect",
     "finalise_bounds",

@@ -14,7 +14,7 @@ once and read by every stage without conversion.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -282,15 +282,35 @@ class Frame:
         return self.image.shape[0] / KITTI_IMAGE_HEIGHT_PX
 
 
+def box_uncertainty(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """(K, 8, 3) bounds -> (K,) ``u``: the mean of ``upper - lower`` over the 24
+    coordinates, metres (the per-object MAU of docs/design.md §5; infinite bounds
+    give an infinite ``u``). The one home of the formula."""
+    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    return (upper - lower).reshape(len(lower), 24).mean(axis=1)
+
+
+_PER_OBJECT = ("boxes", "corners", "lower", "upper", "bbox", "score", "nmi", "mau")
+
+
 @dataclass(frozen=True)
 class Detections:
     """K detected objects with calibrated bounds, in the rectified camera frame.
 
-    ``boxes`` (K, 7) ``h, w, l, x, y, z, ry``; ``corners``, ``lower``,
-    ``upper`` (K, 8, 3) mean corners and their bounds in metres (KITTI devkit
-    corner order); ``bbox`` (K, 4) 2D boxes in pixels; ``score`` (K,) the
-    ranking confidence; ``nmi`` (K,) raw normalised mutual information (not
-    clipped); ``mau`` (K,) per-object mean interval width, metres.
+    Per object: ``boxes`` (K, 7) ``h, w, l, x, y, z, ry``; ``corners``,
+    ``lower``, ``upper`` (K, 8, 3) mean corners and their bounds in metres
+    (KITTI devkit corner order); ``bbox`` (K, 4) 2D boxes in pixels; ``score``
+    (K,) the ranking confidence; ``nmi`` (K,) raw normalised mutual
+    information (not clipped); ``mau`` (K,) per-object mean interval width,
+    metres (:func:`box_uncertainty`).
+
+    Per frame: ``clear_range_m`` (C,) the certified clear range of each
+    lateral corridor, metres forward (docs/design.md §4), and
+    ``corridor_edges_m`` (C + 1,) the corridors' edges on camera x (right
+    positive, metres); both empty (C = 0) when the detector has no clear-range
+    calibration. ``condition`` (F,) the sensor-condition features the detector
+    measured on the frame (:data:`detector.condition.CONDITION_FEATURES`;
+    empty when not measured).
     """
 
     boxes: np.ndarray
@@ -301,6 +321,9 @@ class Detections:
     score: np.ndarray
     nmi: np.ndarray
     mau: np.ndarray
+    clear_range_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    corridor_edges_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    condition: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         k = len(np.asarray(self.score).reshape(-1))
@@ -321,12 +344,23 @@ class Detections:
             if array.shape != shape:
                 raise ValueError(f"Detections.{name} must have shape {shape}, got {array.shape}")
             object.__setattr__(self, name, array)
+        for name in ("clear_range_m", "corridor_edges_m", "condition"):
+            array = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
+            object.__setattr__(self, name, array)
+        c = len(self.clear_range_m)
+        if len(self.corridor_edges_m) != (c + 1 if c else 0):
+            raise ValueError(
+                f"Detections.corridor_edges_m must have C + 1 = {c + 1 if c else 0} entries "
+                f"for {c} clear ranges, got {len(self.corridor_edges_m)}"
+            )
 
     def __len__(self) -> int:
         return len(self.score)
 
     @classmethod
-    def empty(cls) -> Detections:
+    def empty(cls, **per_frame: np.ndarray) -> Detections:
+        """No objects; ``per_frame`` may give ``clear_range_m``, ``corridor_edges_m``,
+        ``condition``."""
         return cls(
             boxes=np.zeros((0, 7)),
             corners=np.zeros((0, 8, 3)),
@@ -336,16 +370,13 @@ class Detections:
             score=np.zeros(0),
             nmi=np.zeros(0),
             mau=np.zeros(0),
+            **per_frame,
         )
 
     def select(self, index: np.ndarray) -> Detections:
-        return Detections(
-            boxes=self.boxes[index],
-            corners=self.corners[index],
-            lower=self.lower[index],
-            upper=self.upper[index],
-            bbox=self.bbox[index],
-            score=self.score[index],
-            nmi=self.nmi[index],
-            mau=self.mau[index],
-        )
+        """The objects picked by ``index``; the per-frame fields are kept."""
+        return replace(self, **{name: getattr(self, name)[index] for name in _PER_OBJECT})
+
+    def with_bounds(self, lower: np.ndarray, upper: np.ndarray) -> Detections:
+        """The same objects with new (K, 8, 3) bounds and their MAU."""
+        return replace(self, lower=lower, upper=upper, mau=box_uncertainty(lower, upper))

@@ -668,7 +668,7 @@ def run_predict(args: argparse.Namespace) -> int:
 
 def run_bench(args: argparse.Namespace) -> int:
     """Handler of ``mcff detector bench``."""
-    from detector.bench import BenchConfig, load_bench_detector
+    from detector.bench import LatencyBenchConfig, load_bench_detector
     from detector.bench import run_bench as bench
     from detector.io import kitti as kitti_io
     from detector.io.checkpoint import CheckpointError
@@ -677,7 +677,7 @@ def run_bench(args: argparse.Namespace) -> int:
     try:
         if args.data is not None:
             ids = _check_split(args.data, args.split, need_labels=False)
-        config = BenchConfig(
+        config = LatencyBenchConfig(
             objects=args.objects,
             threads=args.threads,
             repeats=args.repeats,

@@ -16,11 +16,10 @@ import sys
 from pathlib import Path
 
 from mcff.arguments import float_list, folder, non_negative_int, positive_int, usage_error
+from mcff_gym import PERCEPTION_MODES as PERCEPTIONS
 from mcff_gym.sensing.degradation import PRESET_NAMES
 from mcff_gym.sensing.raycast import CASTERS
 from mcff_gym.sensing.road_image import ROAD_RENDERERS
-
-PERCEPTIONS = ("mcff", "oracle", "blind")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -178,13 +177,13 @@ def _format_stages(stages: dict[str, float]) -> str:
 
 def run_env_bench(args: argparse.Namespace) -> int:
     """``mcff env bench``: parse, time the three envs, print, save."""
-    from mcff_gym.env_bench import BenchConfig, run_bench
+    from mcff_gym.env_bench import EnvBenchConfig, run_bench
 
     command = "env bench"
     if args.json is not None and args.json.is_dir():
         return usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
     try:
-        config = BenchConfig(
+        config = EnvBenchConfig(
             steps=args.steps,
             warmup=args.warmup,
             perception=args.perception,

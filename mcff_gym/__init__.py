@@ -24,6 +24,10 @@ MAX_EPISODE_STEPS = int(DEFAULT_DURATION_S * DEFAULT_POLICY_FREQUENCY_HZ)
 """``duration_s * policy_frequency_hz`` of the defaults (``DriveConfig``); a test checks
 they agree."""
 
+PERCEPTION_MODES: tuple[str, ...] = ("mcff", "oracle", "blind")
+"""What the observation holds: the detector's boxes and bounds, the ground truth, or the
+detector's boxes with the uncertainty zeroed. The one home of the modes."""
+
 ENV_IDS: dict[str, str] = {
     "MCFFDrive-v0": "mcff",
     "MCFFDriveOracle-v0": "oracle",

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from detector.errors import ConfigError
+from mcff_gym import PERCEPTION_MODES
 from mcff_gym.reward import RewardConfig
 from mcff_gym.sensing.camera import CameraConfig
 from mcff_gym.sensing.degradation import (
@@ -32,7 +33,6 @@ from mcff_gym.tracking import TrackerConfig
 from mcff_gym.world.scene import SceneConfig
 from mcff_gym.world.traffic import TrafficConfig
 
-PERCEPTION_MODES: tuple[str, ...] = ("mcff", "oracle", "blind")
 CALIBRATIONS: tuple[str, ...] = ("coordinate", "boxwise", "mondrian", "none")
 """The detector's stored calibrators (``detector.detect.CALIBRATION_KINDS``)."""
 ACTION_TYPES: tuple[str, ...] = ("discrete", "continuous")

@@ -52,7 +52,7 @@ TIMING_STAGES: tuple[str, ...] = (
 _SEED_BOUND = 2**63 - 1
 
 
-class StageTimings(Mapping[str, float]):
+class StepTimings(Mapping[str, float]):
     """Read-only ``{stage: milliseconds}`` of one step (``info["timings_ms"]``).
 
     Wall-clock times are measurements, not state: two of them compare equal
@@ -74,13 +74,13 @@ class StageTimings(Mapping[str, float]):
         return len(self._values)
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, StageTimings) and self._values.keys() == other._values.keys()
+        return isinstance(other, StepTimings) and self._values.keys() == other._values.keys()
 
     def __hash__(self) -> int:
         return hash(tuple(self._values))
 
     def __repr__(self) -> str:
-        return f"StageTimings({self._values!r})"
+        return f"StepTimings({self._values!r})"
 
 
 class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
@@ -236,7 +236,7 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         truncated = bool(state.time_s >= cfg.duration_s - 1e-9)
         timings["reward"] = 1e3 * (time.perf_counter() - t1)
         timings["total"] = 1e3 * (time.perf_counter() - t0)
-        info["timings_ms"] = StageTimings(timings)
+        info["timings_ms"] = StepTimings(timings)
         if self.render_mode == "human":
             self.render()
         return obs, step_reward, terminated, truncated, info
@@ -282,7 +282,7 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         info = self._info(state, capture, percept, detections, timings)
         timings.setdefault("reward", 0.0)
         timings["total"] = 1e3 * (time.perf_counter() - t0)
-        info["timings_ms"] = StageTimings(timings)
+        info["timings_ms"] = StepTimings(timings)
         return obs, info
 
     def _ego_state(self, state: TrafficState) -> EgoState:
@@ -331,7 +331,7 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
             "severity": float(meta.severity),
             # None, not 0, when no LiDAR was simulated (the oracle): nothing was lost.
             "lidar_points": len(capture.frame.points) if self._render_sensors else None,
-            "detector_timings_ms": StageTimings(percept.detector_timings_ms),
+            "detector_timings_ms": StepTimings(percept.detector_timings_ms),
         }
 
     def _checked_action(self, action: Any) -> Any:

@@ -32,25 +32,9 @@ from typing import Any, Literal
 import numpy as np
 
 from detector.errors import ConfigError
+from mcff_gym import PERCEPTION_MODES as PERCEPTIONS
 
-PERCEPTIONS: tuple[str, ...] = ("mcff", "oracle", "blind")
 POLICIES: tuple[str, ...] = ("random", "idle")
-STAGES: tuple[str, ...] = (
-    "traffic",
-    "scene_sync",
-    "camera",
-    "lidar",
-    "ground_truth",
-    "degradation",
-    "detector",
-    "online_calibration",
-    "tracking",
-    "observation",
-    "reward",
-)
-"""Keys of the env's ``info["timings_ms"]`` in pipeline order (``drive_env.TIMING_STAGES``);
-other keys are listed after them, and the env's ``"total"`` is left out (the step
-time is measured here)."""
 N_META_ACTIONS = 5
 IDLE = 1
 """highway-env's DiscreteMetaAction: 0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER."""
@@ -61,7 +45,7 @@ TARGET_ORACLE_RATIO = 1.0
 
 
 @dataclass(frozen=True)
-class BenchConfig:
+class EnvBenchConfig:
     """What ``mcff env bench`` measures."""
 
     steps: int = 200
@@ -91,21 +75,25 @@ class BenchConfig:
         for name, low in (("steps", 1), ("warmup", 0), ("threads", 1), ("seed", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ConfigError(f"BenchConfig.{name} must be an integer >= {low}, got {value!r}")
+                raise ConfigError(
+                    f"EnvBenchConfig.{name} must be an integer >= {low}, got {value!r}"
+                )
         for name, low in (("vehicles_count", 0), ("lanes_count", 1)):
             value = getattr(self, name)
             if value is not None and (
                 isinstance(value, bool) or not isinstance(value, int) or value < low
             ):
                 raise ConfigError(
-                    f"BenchConfig.{name} must be None or an integer >= {low}, got {value!r}"
+                    f"EnvBenchConfig.{name} must be None or an integer >= {low}, got {value!r}"
                 )
         if self.perception not in PERCEPTIONS:
             raise ConfigError(
-                f"BenchConfig.perception must be one of {PERCEPTIONS}, got {self.perception!r}"
+                f"EnvBenchConfig.perception must be one of {PERCEPTIONS}, got {self.perception!r}"
             )
         if self.policy not in POLICIES:
-            raise ConfigError(f"BenchConfig.policy must be one of {POLICIES}, got {self.policy!r}")
+            raise ConfigError(
+                f"EnvBenchConfig.policy must be one of {POLICIES}, got {self.policy!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -156,8 +144,12 @@ def mean_stage_ms(timings: Iterable[dict[str, float]]) -> dict[str, float]:
     rows = list(timings)
     if not rows:
         return {}
-    keys = [k for k in STAGES if any(k in r for r in rows)]
-    keys += sorted({k for r in rows for k in r} - set(STAGES) - {"total"})
+    # The env's stages in pipeline order, then any other keys; the env's "total" is left
+    # out (the step time is measured here).
+    from mcff_gym.drive_env import TIMING_STAGES
+
+    keys = [k for k in TIMING_STAGES if any(k in r for r in rows)]
+    keys += sorted({k for r in rows for k in r} - set(TIMING_STAGES) - {"total"})
     return {k: float(np.mean([float(r.get(k, 0.0)) for r in rows])) for k in keys}
 
 
@@ -218,7 +210,7 @@ def time_env(
     )
 
 
-def _highway_fast_maker(config: BenchConfig) -> Callable[[], Any]:
+def _highway_fast_maker(config: EnvBenchConfig) -> Callable[[], Any]:
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers highway-fast-v0)
 
@@ -230,7 +222,7 @@ def _highway_fast_maker(config: BenchConfig) -> Callable[[], Any]:
     return lambda: gym.make("highway-fast-v0", config=overrides, disable_env_checker=True)
 
 
-def _mcff_maker(config: BenchConfig, perception: str) -> Callable[[], Any]:
+def _mcff_maker(config: EnvBenchConfig, perception: str) -> Callable[[], Any]:
     import gymnasium as gym
 
     import mcff_gym  # noqa: F401  (registers MCFFDrive-v0)
@@ -261,7 +253,7 @@ def machine_info(threads: int) -> dict[str, Any]:
     }
 
 
-def run_bench(config: BenchConfig, progress: bool = True) -> BenchResult:
+def run_bench(config: EnvBenchConfig, progress: bool = True) -> BenchResult:
     """Time highway-fast-v0, MCFFDrive-v0 (``config.perception``) and, optionally, oracle."""
     import torch
 

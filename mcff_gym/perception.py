@@ -79,21 +79,6 @@ def cap_bounds(
     return lo, hi
 
 
-def with_bounds(detections: Detections, lower: np.ndarray, upper: np.ndarray) -> Detections:
-    """The same detections with new (K, 8, 3) bounds and their MAU."""
-    k = len(detections)
-    return Detections(
-        boxes=detections.boxes,
-        corners=detections.corners,
-        lower=lower,
-        upper=upper,
-        bbox=detections.bbox,
-        score=detections.score,
-        nmi=detections.nmi,
-        mau=(upper - lower).reshape(k, 24).mean(axis=1),
-    )
-
-
 @dataclass(frozen=True)
 class PerceptionResult:
     """One step's perception.
@@ -151,10 +136,7 @@ class Perception:
                     f"checkpoint calibrators[{ACI_STATE_KEY!r}] is a {stored.kind}, "
                     "expected adaptive_conformal"
                 )
-            aci = self._new_aci()
-            aci.scale_, aci.scores_ = stored.scale_, stored.scores_
-            aci.alpha_t_ = aci.alpha
-            self._aci = aci
+            self._aci = self._new_aci().restart_from(stored)
 
     def _new_aci(self) -> AdaptiveConformal:
         cfg = self.config
@@ -220,7 +202,7 @@ class Perception:
         if self._aci is not None and len(detections):
             lower, upper = self._aci.interval(raw_lower, raw_upper)
             lower, upper = cap_bounds(detections.corners, lower, upper, ACI_MAX_HALF_WIDTH_M)
-            detections = with_bounds(detections, lower, upper)
+            detections = detections.with_bounds(lower, upper)
         if matched.any():
             y = truth_corners[match[matched]]
             if self._aci is not None:

@@ -855,6 +855,19 @@ class AdaptiveConformal:
         new_lower, new_upper = conformal_bounds(batch.lower, batch.upper, self.quantile() * scale)
         return new_lower.reshape(batch.shape), new_upper.reshape(batch.shape)
 
+    def restart_from(self, fitted: AdaptiveConformal) -> AdaptiveConformal:
+        """Take ``fitted``'s calibration scores and scale, and restart the stream here.
+
+        Keeps this object's own ``alpha`` and ``gamma``; the working miscoverage
+        ``alpha_t`` starts again at ``alpha``. Returns ``self``. This is how an
+        episode starts from the checkpoint's stored state.
+        """
+        if not np.isfinite(fitted.alpha_t_):
+            raise _not_fitted("AdaptiveConformal", "fit")
+        self.scale_, self.scores_ = fitted.scale_, fitted.scores_
+        self.alpha_t_ = self.alpha
+        return self
+
     def update(self, covered: bool | np.ndarray) -> float:
         """One step: ``alpha_t += gamma (alpha - err_t)`` with ``err_t`` = uncovered fraction.
 

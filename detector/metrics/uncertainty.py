@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from detector import frames
 from detector.boxes.geometry import boxes_to_corners, corners_to_boxes
 from detector.boxes.iou import iou_3d
 from detector.boxes.matching import match_detections
@@ -70,8 +71,7 @@ def _check_bounds(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.
 
 def box_uncertainty(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """(K, 8, 3) bounds -> (K,) mean interval width ``u`` over the 24 coordinates, metres."""
-    lower, upper = _check_bounds(lower, upper)
-    return (upper - lower).reshape(len(lower), 24).mean(axis=1)
+    return frames.box_uncertainty(*_check_bounds(lower, upper))
 
 
 def mean_absolute_uncertainty(lower: np.ndarray, upper: np.ndarray) -> float:

@@ -129,7 +129,7 @@ RAIN_LIDAR_WET_INTENSITY_LOSS = 0.3
 _UNIT_TRIANGULAR_STD = math.sqrt(2.0 * (256.0**2 - 1.0) / 12.0)
 
 
-class LidarScan(NamedTuple):
+class DegradedScan(NamedTuple):
     """One LiDAR sweep in the LiDAR frame (x forward, y left, z up).
 
     ``points`` (N, 4) float32 ``x, y, z`` metres and intensity in [0, 1];
@@ -143,18 +143,18 @@ class LidarScan(NamedTuple):
     vehicle_id: np.ndarray
     spurious: np.ndarray
 
-    def select(self, index: np.ndarray) -> LidarScan:
+    def select(self, index: np.ndarray) -> DegradedScan:
         """Rows picked by a boolean mask or an integer index (fresh arrays)."""
         rows = np.flatnonzero(index) if index.dtype == bool else index
-        return LidarScan(
+        return DegradedScan(
             np.take(self.points, rows, axis=0),
             np.take(self.beam, rows),
             np.take(self.vehicle_id, rows),
             np.take(self.spurious, rows),
         )
 
-    def copy(self) -> LidarScan:
-        return LidarScan(
+    def copy(self) -> DegradedScan:
+        return DegradedScan(
             self.points.copy(), self.beam.copy(), self.vehicle_id.copy(), self.spurious.copy()
         )
 
@@ -164,8 +164,8 @@ def make_scan(
     beam: np.ndarray,
     vehicle_id: np.ndarray,
     spurious: np.ndarray | None = None,
-) -> LidarScan:
-    """Validate sensor arrays into a :class:`LidarScan` (dtypes as documented there).
+) -> DegradedScan:
+    """Validate sensor arrays into a :class:`DegradedScan` (dtypes as documented there).
 
     Raises ValueError naming the field when a shape, dtype or value is wrong.
     Arrays already in the documented dtypes are not copied.
@@ -197,7 +197,7 @@ def make_scan(
         spurious_arr = np.asarray(spurious, dtype=bool)
         if spurious_arr.shape != (n,):
             raise ValueError(f"spurious must have shape ({n},), got {spurious_arr.shape}")
-    return LidarScan(
+    return DegradedScan(
         points_arr,
         beam_arr.astype(np.int16, copy=False),
         ids.astype(np.int32, copy=False),
@@ -345,7 +345,7 @@ def fog_camera(
     return out.astype(np.uint8)
 
 
-def fog_lidar(scan: LidarScan, severity: float, rng: np.random.Generator) -> LidarScan:
+def fog_lidar(scan: DegradedScan, severity: float, rng: np.random.Generator) -> DegradedScan:
     """Fog on a LiDAR sweep: two-way range loss plus near backscatter.
 
     A return at range ``r`` is kept with probability ``T = exp(-2 beta r)`` and
@@ -377,7 +377,7 @@ def fog_lidar(scan: LidarScan, severity: float, rng: np.random.Generator) -> Lid
     clutter_points = np.empty((m, 4), dtype=np.float32)
     clutter_points[:, :3] = scan.points[clutter, :3] * (near / np.maximum(ray_range, 1e-6))[:, None]
     clutter_points[:, 3] = rng.random(m, dtype=np.float32) * np.float32(FOG_CLUTTER_MAX_INTENSITY)
-    return LidarScan(
+    return DegradedScan(
         np.concatenate([kept.points, clutter_points]),
         np.concatenate([kept.beam, scan.beam[clutter]]),
         np.concatenate([kept.vehicle_id, np.full(m, SPURIOUS_VEHICLE_ID, dtype=np.int32)]),
@@ -427,7 +427,7 @@ def _jitter_range(points: np.ndarray, range_std_m: float, rng: np.random.Generat
     return points
 
 
-def night_lidar(scan: LidarScan, severity: float, rng: np.random.Generator) -> LidarScan:
+def night_lidar(scan: DegradedScan, severity: float, rng: np.random.Generator) -> DegradedScan:
     """Night on a LiDAR sweep (an active sensor, so only a little noise).
 
     Range jitter of ``NIGHT_LIDAR_RANGE_STD_M s`` metres along each ray and
@@ -500,7 +500,7 @@ def rain_camera(rgb: np.ndarray, severity: float, rng: np.random.Generator) -> n
     return noisy_tone_map(img, _rain_table(s), rng)
 
 
-def rain_lidar(scan: LidarScan, severity: float, rng: np.random.Generator) -> LidarScan:
+def rain_lidar(scan: DegradedScan, severity: float, rng: np.random.Generator) -> DegradedScan:
     """Rain on a LiDAR sweep: random dropout, range jitter, wet-surface intensity.
 
     Each return is lost with probability ``RAIN_LIDAR_DROPOUT s``; survivors
@@ -549,7 +549,9 @@ def camera_failure(
     return previous_rgb.copy()
 
 
-def lidar_ring_dropout(scan: LidarScan, severity: float, beam_uniforms: np.ndarray) -> LidarScan:
+def lidar_ring_dropout(
+    scan: DegradedScan, severity: float, beam_uniforms: np.ndarray
+) -> DegradedScan:
     """Lose whole rings: ring ``b`` is gone when ``beam_uniforms[b] < severity``.
 
     ``beam_uniforms`` (B,) per-ring uniforms in [0, 1), drawn once per episode,
@@ -566,7 +568,7 @@ def lidar_ring_dropout(scan: LidarScan, severity: float, beam_uniforms: np.ndarr
     return scan.select(beam_uniforms[scan.beam] >= s)
 
 
-def lidar_sector_dropout(scan: LidarScan, severity: float, centre_rad: float) -> LidarScan:
+def lidar_sector_dropout(scan: DegradedScan, severity: float, centre_rad: float) -> DegradedScan:
     """Lose an azimuth sector of width ``2 pi severity`` centred on ``centre_rad``.
 
     Azimuth is ``atan2(y, x)`` in the LiDAR frame (0 ahead, positive to the

@@ -11,7 +11,7 @@ import pytest
 from mcff.cli import build_parser
 from mcff_gym.env_bench import (
     IDLE,
-    BenchConfig,
+    EnvBenchConfig,
     action_sequence,
     mean_stage_ms,
     time_env,
@@ -76,7 +76,7 @@ def test_time_env_steps_every_action_and_resets_between_episodes() -> None:
 )
 def test_bench_config_names_the_bad_field(field: str, value: Any) -> None:
     with pytest.raises(ValueError, match=field):
-        BenchConfig(**{field: value})
+        EnvBenchConfig(**{field: value})
 
 
 def test_cli_bench_writes_the_figures(tmp_path, capsys) -> None:
