@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agents.evaluate import policy_observation
 from detector.errors import ConfigError, MissingCheckpointError
 from mcff_gym import PERCEPTION_MODES as PERCEPTIONS
 from mcff_gym.sensing.degradation import PRESET_NAMES
@@ -204,7 +205,10 @@ def run_demo(
         done = False
         while not done and (config.steps is None or len(rewards) < config.steps):
             action, state = policy.predict(
-                obs, state=state, episode_start=episode_start, deterministic=True
+                policy_observation(policy, obs),
+                state=state,
+                episode_start=episode_start,
+                deterministic=True,
             )
             episode_start = np.zeros((1,), dtype=bool)
             obs, reward, terminated, truncated, info = env.step(action)

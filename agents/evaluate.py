@@ -215,6 +215,38 @@ def to_env_action(action: Any, discrete: bool) -> Any:
     return array.astype(np.float32).reshape(-1)
 
 
+def policy_observation(policy: Any, observation: Any) -> Any:
+    """``observation`` cut to the keys of the policy's Dict observation space.
+
+    The env's observation may hold keys a policy was not trained on (the
+    shipped policy predates ``"clear_range"`` and ``"sensor_condition"``); SB3
+    refuses a dict with a key its space lacks, so those keys are dropped. The
+    space is the policy's ``observation_space`` or its ``model``'s (a
+    :class:`agents.policies.sampled.SampledPolicy`); a policy without one (the
+    rule, the constants) or a non-Dict space gets ``observation`` unchanged.
+    Raises ``PolicyError`` naming the keys when the policy needs one the
+    observation lacks.
+    """
+    from gymnasium import spaces
+
+    space = getattr(policy, "observation_space", None)
+    if space is None:
+        space = getattr(getattr(policy, "model", None), "observation_space", None)
+    if not isinstance(space, spaces.Dict) or not isinstance(observation, dict):
+        return observation
+    if set(observation) == set(space.spaces):
+        return observation
+    missing = [key for key in space.spaces if key not in observation]
+    if missing:
+        from detector.errors import PolicyError
+
+        raise PolicyError(
+            f"the policy needs the observation keys {missing}, which the environment "
+            f"does not give (it gives {sorted(observation)})"
+        )
+    return {key: observation[key] for key in space.spaces}
+
+
 StepObserver = Callable[[dict[str, Any], dict[str, Any], Any], None]
 """Called as ``(observation, info, env_action)`` before each step: what the policy
 saw (with the ``info`` of the same frame) and the action it chose."""
@@ -253,7 +285,10 @@ def run_episode(
     done = False
     while not done:
         action, state = policy.predict(
-            observation, state=state, episode_start=episode_start, deterministic=deterministic
+            policy_observation(policy, observation),
+            state=state,
+            episode_start=episode_start,
+            deterministic=deterministic,
         )
         episode_start = np.zeros((1,), dtype=bool)
         env_action = to_env_action(action, discrete)

@@ -19,11 +19,13 @@ from gymnasium import spaces
 
 from mcff_gym.drive_config import DriveConfig
 from mcff_gym.observation import (
+    CLEAR_LANE_OFFSETS,
     EgoDetections,
     EgoState,
     boxes_camera_to_ego,
     build_observation,
     detections_in_ego,
+    lane_clear_range_m,
     observation_space,
 )
 from mcff_gym.perception import Perception, PerceptionResult
@@ -112,7 +114,8 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
     ## Observation Space
 
     A ``spaces.Dict`` (``mcff_gym.observation``): ``"ego"`` (6,), ``"objects"``
-    (K, 14) nearest first, ``"mask"`` (K,), ``"scene"`` (3,), optionally
+    (K, 14) nearest first, ``"mask"`` (K,), ``"scene"`` (3,), ``"clear_range"``
+    (5,) per lane, ``"sensor_condition"`` (11,), optionally
     ``"rgb"``, ``"lidar"``, ``"lidar_count"``. All float32 (rgb uint8,
     lidar_count int64), finite and inside the declared boxes.
 
@@ -181,6 +184,9 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         self.last_capture: Capture | None = None
         """The latest step's sensors and ground truth (for rendering)."""
         self.last_perception: PerceptionResult | None = None
+        self._last_ego: EgoState | None = None
+        self._last_clear_range_m: np.ndarray | None = None
+        """The latest observation's clear range per lane, metres (for rendering)."""
         self._window: Any = None
 
     # --- episode ----------------------------------------------------------------
@@ -265,14 +271,24 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
             detections.centre_m[:, :2], float(state.heading_rad[0]), 1.0 / cfg.policy_frequency_hz
         )
         t2 = time.perf_counter()
+        ego = self._ego_state(state)
+        oracle = cfg.perception == "oracle"
+        clear_range_m = lane_clear_range_m(
+            percept.detections, ego, sensors.calib, cfg.rig, oracle=oracle
+        )
         obs = build_observation(
-            self._ego_state(state),
+            ego,
             detections,
             velocities,
             cfg,
             rgb=capture.frame.image,
             points=capture.frame.points,
+            clear_range_m=clear_range_m,
+            # The oracle reads no sensors: its condition is the documented zeros.
+            condition=None if oracle else percept.detections.condition,
         )
+        self._last_ego = ego
+        self._last_clear_range_m = clear_range_m
         t3 = time.perf_counter()
         timings["tracking"] = 1e3 * (t2 - t1)
         timings["observation"] = 1e3 * (t3 - t2)
@@ -381,11 +397,24 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
             self.last_perception.detections,
             boxes_camera_to_ego(capture.truth.labels.boxes, capture.frame.calib, self.config.rig),
             self._ego_from_camera,
+            clear=self._clear_bands(),
         )
         if self.render_mode == "human":
             self._show(image)
             return None
         return image
+
+    def _clear_bands(self) -> np.ndarray | None:
+        """The latest clear range as bird's-eye bands (``mcff_gym.rendering.clear_bands``)."""
+        from mcff_gym.rendering import clear_bands
+
+        ego, ranges = self._last_ego, self._last_clear_range_m
+        if ego is None or ranges is None:
+            return None
+        # Lane centres across the ego (its offset in the lane counted, its small
+        # heading not: the bands run along the ego's x, as the corridors do).
+        centres = np.asarray(CLEAR_LANE_OFFSETS) * ego.lane_width_m - ego.lateral_offset_m
+        return clear_bands(centres, ego.lane_width_m, ranges, self.config.rig.camera_position_m[0])
 
     def _show(self, image: np.ndarray) -> None:
         import matplotlib.pyplot as plt

@@ -12,7 +12,10 @@ Colours follow the paper's Fig. 3 in both panels:
   (bird's eye).
 
 Draw order is bounds, then predictions, then ground truth, so the ground truth
-stays visible where lines overlap.
+stays visible where lines overlap. Under all of them the bird's-eye panel
+fills the certified clear range of each lane (:data:`CLEAR_RGB`, pale green):
+a band one lane wide from the camera forward to the lane's range (see
+:func:`clear_bands`), beneath the distance grid.
 
 Frames: camera-frame inputs are KITTI's rectified camera frame (x right, y
 down, z forward, metres; corners in the devkit's order, see
@@ -39,6 +42,8 @@ BOUND_RGB = (160, 32, 240)
 """Lower and upper uncertainty corner sets (purple)."""
 EGO_RGB = (40, 90, 220)
 """The ego's own footprint in the bird's-eye panel."""
+CLEAR_RGB = (190, 232, 190)
+"""Fill of the certified clear range bands in the bird's-eye panel."""
 BEV_BACKGROUND_RGB = (232, 232, 232)
 BEV_GRID_RGB = (205, 205, 205)
 TEXT_RGB = (20, 20, 20)
@@ -261,6 +266,29 @@ def box_footprints(boxes_ego: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
+def clear_bands(
+    lane_centre_y_m: np.ndarray,
+    lane_width_m: float,
+    clear_range_m: np.ndarray,
+    start_x_m: float = 0.0,
+) -> np.ndarray:
+    """(L,) lane centres (ego-frame y, metres, left positive) and ranges -> (L, 4) bands.
+
+    Each band is the ego-frame rectangle ``x_near, x_far, y_min, y_max``
+    (metres): one lane wide about its centre, from ``start_x_m`` (the camera's
+    forward position: the range is measured from the camera) forward by the
+    lane's clear range, along the ego's x (the corridors run along the
+    camera's optical axis). A range of 0 gives an empty band (``x_far = x_near``).
+    """
+    y = np.asarray(lane_centre_y_m, dtype=np.float64).reshape(-1)
+    r = np.asarray(clear_range_m, dtype=np.float64).reshape(-1)
+    if len(r) != len(y):
+        raise ValueError(f"clear_range_m must have {len(y)} entries like the lanes, got {len(r)}")
+    r = np.clip(np.nan_to_num(r, nan=0.0), 0.0, None)
+    half = 0.5 * float(lane_width_m)
+    return np.stack([np.full_like(y, start_x_m), start_x_m + r, y - half, y + half], axis=1)
+
+
 class BevDetections(NamedTuple):
     """Detections' footprints in the ego frame, for :func:`draw_bev_panel`.
 
@@ -348,6 +376,7 @@ def draw_bev_panel(
     height_px: int = 256,
     view: BevView | None = None,
     line_px: int = 1,
+    clear: np.ndarray | None = None,
 ) -> np.ndarray:
     """Bird's-eye panel: boxes around the ego plus MAU / NMI read-outs.
 
@@ -358,7 +387,10 @@ def draw_bev_panel(
     shown clipped to [0, 1]; ``mau`` (K,) metres. The ego ``(length, width)``
     metres is drawn in blue at the origin. Each detection is numbered on the
     map, nearest first, and listed with its distance, MAU and NMI in the
-    read-out column under the scene means. Returns (height_px, W, 3) uint8 with
+    read-out column under the scene means. ``clear`` (L, 4) ego-frame bands
+    ``x_near, x_far, y_min, y_max`` (:func:`clear_bands`) are filled in
+    :data:`CLEAR_RGB` under everything else, and their lengths
+    ``x_far - x_near`` listed, left lane first. Returns (height_px, W, 3) uint8 with
     ``W = view.map_width_px(height_px) + view.text_width_px``.
     """
     view = BevView() if view is None else view
@@ -380,10 +412,29 @@ def draw_bev_panel(
         if len(array) != k:
             raise ValueError(f"{name} must have {k} rows like det_footprints, got {len(array)}")
 
+    bands = np.zeros((0, 4)) if clear is None else np.asarray(clear, dtype=np.float64)
+    if bands.size == 0:
+        bands = bands.reshape(0, 4)
+    if bands.ndim != 2 or bands.shape[1] != 4:
+        raise ValueError(f"clear must have shape (L, 4), got {bands.shape}")
+
     map_w = view.map_width_px(height_px)
     canvas = Image.new("RGB", (map_w + view.text_width_px, height_px), BEV_BACKGROUND_RGB)
     draw = ImageDraw.Draw(canvas)
     font = _font(max(8, min(14, height_px // 22)))
+
+    for x_near, x_far, y_min, y_max in bands:
+        if not (np.all(np.isfinite([x_near, x_far, y_min, y_max])) and x_far > x_near):
+            continue
+        # (x_far, y_max) is the top-left pixel corner, (x_near, y_min) the bottom-right.
+        corner = ego_to_bev_pixels(np.array([[x_far, y_max], [x_near, y_min]]), view, height_px)
+        if corner[0, 0] >= map_w or corner[1, 0] < 0 or corner[0, 1] >= height_px:
+            continue  # wholly outside the map (the ego sits inside it, so never behind)
+        corner = np.clip(corner, 0.0, [map_w - 1, height_px - 1])
+        draw.rectangle(
+            [float(corner[0, 0]), float(corner[0, 1]), float(corner[1, 0]), float(corner[1, 1])],
+            fill=CLEAR_RGB,
+        )
 
     # Distance grid, so that the eye can read gaps in metres.
     for x_m in np.arange(-view.backward_m, view.forward_m + 1e-9, view.grid_m):
@@ -410,6 +461,9 @@ def draw_bev_panel(
     if view.text_width_px > 0:
         draw.rectangle([map_w, 0, map_w + view.text_width_px - 1, height_px - 1], (250, 250, 250))
         lines = _scene_lines(nmi_k, mau_k)
+        if len(bands):
+            ranges = " ".join(f"{max(0.0, b[1] - b[0]):.0f}" for b in bands)
+            lines.append(f"clear m  {ranges}")
         lines.append("")
         for rank, i in enumerate(order, start=1):
             distance = float(np.linalg.norm(centres[i]))
@@ -469,6 +523,7 @@ def render_scene(
     ego_size_m: tuple[float, float] = (4.5, 1.8),
     view: BevView | None = None,
     layout: Literal["side", "stack"] = "side",
+    clear: np.ndarray | None = None,
 ) -> np.ndarray:
     """One env frame: :func:`draw_camera_overlay` beside :func:`draw_bev_panel`.
 
@@ -476,7 +531,8 @@ def render_scene(
     corners in the camera frame (e.g. ``boxes_to_corners(frame.labels.boxes)``);
     ``detections`` in the camera frame; ``gt_boxes_ego`` (M, 7) ego-frame boxes
     ``x, y, z, l, w, h, yaw`` (``info["gt_boxes"]``); ``ego_from_camera`` (4, 4)
-    (``mcff_gym.sensing.rig.ego_from_camera``). The bird's-eye panel is as tall as the
+    (``mcff_gym.sensing.rig.ego_from_camera``); ``clear`` (L, 4) the clear-range
+    bands (:func:`clear_bands`) or None. The bird's-eye panel is as tall as the
     enlarged camera image (at least 160 px, so its read-outs stay legible).
     Returns (H', W', 3) uint8 with even ``H'`` and ``W'`` (padded white), which
     H.264 video in yuv420p (``RecordVideo``'s MP4) requires.
@@ -501,6 +557,7 @@ def render_scene(
         ego_size_m=ego_size_m,
         height_px=max(160, camera_panel.shape[0]),
         view=view,
+        clear=clear,
     )
     frame = compose_frame(camera_panel, bev_panel, layout=layout)
     pad = ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0))

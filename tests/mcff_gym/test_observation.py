@@ -8,9 +8,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from detector.boxes.geometry import boxes_to_corners
+from detector.condition import CONDITION_FEATURES
 from detector.frames import Detections
 from mcff_gym.drive_config import DriveConfig
 from mcff_gym.observation import (
+    CLEAR_EGO,
+    CLEAR_LANES,
+    CLEAR_RANGE_HORIZON_M,
+    CONDITION_FEATURE_COUNT,
     MAX_HALF_WIDTH_M,
     OBJ_DX,
     OBJ_DY,
@@ -28,7 +33,11 @@ from mcff_gym.observation import (
     EgoState,
     boxes_camera_to_ego,
     build_observation,
+    condition_observation,
     detections_in_ego,
+    lane_centres_camera_x,
+    lane_clear_range_m,
+    lane_corridors,
     observation_space,
     without_uncertainty,
 )
@@ -190,3 +199,142 @@ def test_observations_are_fresh_arrays() -> None:
     b = build_observation(EGO, dets, np.zeros((1, 2)), config)
     for key in a:
         assert not np.shares_memory(a[key], b[key]), key
+
+
+# --- clear range and sensor condition ----------------------------------------------------
+
+EDGES = np.array([-10.0, -6.0, -2.0, 2.0, 6.0, 10.0])
+"""The detector's default corridors: five 4 m bands of camera x, the ego lane central."""
+
+
+def with_clear_range(ranges: np.ndarray, condition: np.ndarray | None = None) -> Detections:
+    return Detections.empty(
+        clear_range_m=np.asarray(ranges, dtype=np.float64),
+        corridor_edges_m=EDGES,
+        condition=np.zeros(0) if condition is None else condition,
+    )
+
+
+def ego_at(lane: int, lanes: int, offset_m: float, heading: float = 0.0) -> EgoState:
+    return EgoState(25.0, heading, lane, lanes, offset_m, 4.0, 1.0)
+
+
+def test_lane_centres_land_in_the_corridors_that_hold_them() -> None:
+    # Centred in the middle of five lanes: lane centres at camera x -8, -4, 0, 4, 8.
+    ego = ego_at(2, 5, 0.0)
+    np.testing.assert_allclose(lane_centres_camera_x(ego, CALIB, RIG), [-8, -4, 0, 4, 8], atol=1e-9)
+    np.testing.assert_array_equal(lane_corridors(ego, EDGES, CALIB, RIG), [0, 1, 2, 3, 4])
+    # 1.9 m left of the lane centre: the ego lane's centre is 1.9 m right of the camera
+    # (still corridor 2), the left lane's 2.1 m left of it (corridor 1).
+    ego = ego_at(2, 5, 1.9)
+    np.testing.assert_allclose(
+        lane_centres_camera_x(ego, CALIB, RIG), [-6.1, -2.1, 1.9, 5.9, 9.9], atol=1e-9
+    )
+    np.testing.assert_array_equal(lane_corridors(ego, EDGES, CALIB, RIG), [0, 1, 2, 3, 4])
+    # 2.1 m left (past the corridor edge) the ego lane's centre falls in corridor 3 and
+    # the right-right lane's (at camera x 10.1) in none.
+    np.testing.assert_array_equal(
+        lane_corridors(ego_at(2, 5, 2.1), EDGES, CALIB, RIG), [1, 2, 3, 4, -1]
+    )
+
+
+def test_the_cameras_mounting_and_the_heading_move_the_lanes_across_corridors() -> None:
+    # A camera mounted 1 m left of the footprint centre sees the ego lane's centre
+    # (1.5 m right of the ego) 2.5 m to its right: corridor 3, not 2.
+    rig = RigConfig(camera_position_m=(0.27, 1.0, 1.65))
+    calib = calibration(CameraConfig(), rig)
+    ego = ego_at(2, 5, 1.5)
+    np.testing.assert_allclose(
+        lane_centres_camera_x(ego, calib, rig), [-5.5, -1.5, 2.5, 6.5, 10.5], atol=1e-9
+    )
+    np.testing.assert_array_equal(lane_corridors(ego, EDGES, calib, rig), [1, 2, 3, 4, -1])
+    # Heading h: the lane point abeam of the ego is (d sin h, d cos h) in the ego frame,
+    # so its camera x is -d cos h (camera on the footprint's centre line).
+    h = 0.3
+    x = lane_centres_camera_x(ego_at(2, 5, 0.0, heading=h), CALIB, RIG)
+    np.testing.assert_allclose(x, -np.array([8.0, 4.0, 0.0, -4.0, -8.0]) * np.cos(h), atol=1e-9)
+
+
+def test_clear_range_per_lane_missing_lanes_and_unknown_ranges() -> None:
+    dets = with_clear_range(np.array([10.0, 20.0, 30.0, 40.0, 50.0]))
+    # Leftmost of three lanes: no lanes to the left, none beyond the right neighbour but one.
+    ego = ego_at(0, 3, 0.0)
+    np.testing.assert_array_equal(lane_corridors(ego, EDGES, CALIB, RIG), [-1, -1, 2, 3, 4])
+    ranges = lane_clear_range_m(dets, ego, CALIB, RIG)
+    np.testing.assert_array_equal(ranges, [0.0, 0.0, 30.0, 40.0, 50.0])
+    obs = build_observation(
+        ego,
+        detections_in_ego(dets, CALIB, RIG),
+        np.zeros((0, 2)),
+        DriveConfig(),
+        clear_range_m=ranges,
+    )
+    np.testing.assert_allclose(obs["clear_range"], ranges / CLEAR_RANGE_HORIZON_M, rtol=1e-6)
+    assert obs["clear_range"][CLEAR_EGO] == pytest.approx(30.0 / 80.0)
+    # The detector without a clear-range calibration: unknown, so nothing certified.
+    np.testing.assert_array_equal(lane_clear_range_m(Detections.empty(), ego, CALIB, RIG), 0.0)
+    # The oracle misses nothing: the horizon in every lane on the road, 0 off it.
+    np.testing.assert_array_equal(
+        lane_clear_range_m(Detections.empty(), ego, CALIB, RIG, oracle=True),
+        [0.0, 0.0, 80.0, 80.0, 80.0],
+    )
+    # Ranges beyond the horizon (a calibrator with a longer one) are clipped to 1.
+    far = build_observation(
+        ego,
+        detections_in_ego(dets, CALIB, RIG),
+        np.zeros((0, 2)),
+        DriveConfig(),
+        clear_range_m=np.full(CLEAR_LANES, 500.0),
+    )
+    np.testing.assert_array_equal(far["clear_range"], 1.0)
+
+
+def test_sensor_condition_is_scaled_per_feature_and_zero_when_unmeasured() -> None:
+    config = DriveConfig()
+    assert len(CONDITION_FEATURES) == CONDITION_FEATURE_COUNT == 11
+    raw = np.array(
+        [np.log1p(config.lidar.rays), 0.0, 0.0, 0.0, 0.5, 0.25, 0.05, 1.0, 0.5, np.log1p(100), 0.0]
+    )
+    out = condition_observation(raw, config)
+    np.testing.assert_allclose(out, [1, 0, 0, 0, 0.5, 0.5, 0.2, 1, 0.5, 1, 0], rtol=1e-6)
+    # Beyond the scales: clipped into [0, 1].
+    np.testing.assert_array_equal(condition_observation(np.full(11, 1e3), config), 1.0)
+    np.testing.assert_array_equal(condition_observation(None, config), 0.0)
+    np.testing.assert_array_equal(condition_observation(np.zeros(0), config), 0.0)
+    with pytest.raises(ValueError, match="11 features"):
+        condition_observation(np.zeros(7), config)
+    dets = with_clear_range(np.full(5, 40.0), condition=raw)
+    obs = build_observation(
+        EGO,
+        detections_in_ego(dets, CALIB, RIG),
+        np.zeros((0, 2)),
+        config,
+        condition=dets.condition,
+    )
+    np.testing.assert_array_equal(obs["sensor_condition"], out)
+
+
+def test_blind_zeroes_the_clear_range_and_the_condition() -> None:
+    dets = with_clear_range(np.full(5, 40.0), condition=np.full(11, 0.5))
+    ranges = lane_clear_range_m(dets, EGO, CALIB, RIG)
+    args = (EGO, detections_in_ego(dets, CALIB, RIG), np.zeros((0, 2)))
+    seen = build_observation(*args, DriveConfig(), clear_range_m=ranges, condition=dets.condition)
+    blind = build_observation(
+        *args, DriveConfig(perception="blind"), clear_range_m=ranges, condition=dets.condition
+    )
+    assert seen["clear_range"][1:4].all() and seen["sensor_condition"].all()  # lanes 0-2 of 3
+    assert not blind["clear_range"].any() and not blind["sensor_condition"].any()
+    stripped = without_uncertainty(seen)
+    for key in blind:
+        np.testing.assert_array_equal(stripped[key], blind[key])
+    # An observation of the older layout (no such keys) is stripped as before.
+    old = {k: v for k, v in seen.items() if k not in ("clear_range", "sensor_condition")}
+    assert set(without_uncertainty(old)) == set(old)
+
+
+def test_the_space_declares_the_new_keys() -> None:
+    space = observation_space(DriveConfig())
+    assert space["clear_range"].shape == (CLEAR_LANES,) == (5,)
+    assert space["sensor_condition"].shape == (11,)
+    for key in ("clear_range", "sensor_condition"):
+        assert float(space[key].low.min()) == 0.0 and float(space[key].high.max()) == 1.0
