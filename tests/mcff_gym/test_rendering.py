@@ -11,12 +11,14 @@ from detector.boxes.geometry import boxes_to_corners
 from detector.frames import Calibration, Detections
 from mcff_gym.rendering import (
     BOUND_RGB,
+    CLEAR_RGB,
     EGO_RGB,
     GT_RGB,
     PRED_RGB,
     BevView,
     bev_detections,
     box_footprints,
+    clear_bands,
     clip_segments_near,
     clip_segments_rect,
     compose_frame,
@@ -238,3 +240,43 @@ def test_compose_frame_layouts() -> None:
     assert np.all(stack[10:, :5] == 9) and np.all(stack[10:, 5:] == 255)
     with pytest.raises(ValueError, match="layout"):
         compose_frame(cam, bev, layout="grid")  # type: ignore[arg-type]
+
+
+def test_clear_bands_closed_form() -> None:
+    bands = clear_bands(np.array([4.0, 0.0, -4.0]), 4.0, np.array([10.0, 0.0, np.nan]), 0.27)
+    np.testing.assert_allclose(
+        bands, [[0.27, 10.27, 2.0, 6.0], [0.27, 0.27, -2.0, 2.0], [0.27, 0.27, -6.0, -2.0]]
+    )
+    with pytest.raises(ValueError, match="3 entries"):
+        clear_bands(np.zeros(3), 4.0, np.zeros(2))
+
+
+def test_bev_fills_each_lane_from_the_ego_to_its_clear_range() -> None:
+    view = BevView(forward_m=80.0, backward_m=10.0, half_width_m=12.0, text_width_px=0)
+    height = 360  # 0.25 m per pixel
+    ranges = np.array([0.0, 20.0, 60.0, 40.0, 0.0])
+    bands = clear_bands(np.array([8.0, 4.0, 0.0, -4.0, -8.0]), 4.0, ranges)
+    panel = draw_bev_panel(
+        None, None, None, None, None, None, height_px=height, view=view, clear=bands
+    )
+    plain = draw_bev_panel(None, None, None, None, None, None, height_px=height, view=view)
+    changed = np.any(panel != plain, axis=2)
+    # The grid and the ego are drawn over the bands: only band pixels change.
+    assert changed.any() and np.all(panel[changed] == CLEAR_RGB)
+
+    def filled(x_m: float, y_m: float) -> bool:
+        col, row = ego_to_bev_pixels(np.array([x_m, y_m]), view, height)
+        return bool(np.all(panel[int(row), int(col)] == CLEAR_RGB))
+
+    # Inside each band (between grid lines, off the ego), and not past its range.
+    assert filled(15.0, 4.0) and not filled(25.0, 4.0)  # left lane: 20 m
+    assert filled(55.0, 0.0) and not filled(65.0, 0.0)  # ego lane: 60 m
+    assert filled(35.0, -4.0) and not filled(45.0, -4.0)  # right lane: 40 m
+    assert not filled(5.0, 8.0) and not filled(5.0, -8.0)  # ranges 0: nothing drawn
+    # Only the bands changed pixels: none behind the ego or beside the lanes.
+    rows, cols = np.nonzero(changed)
+    top_row = ego_to_bev_pixels(np.array([60.0, 0.0]), view, height)[1]
+    assert rows.min() >= int(top_row) - 1
+    left_col = ego_to_bev_pixels(np.array([0.0, 6.0]), view, height)[0]
+    right_col = ego_to_bev_pixels(np.array([0.0, -6.0]), view, height)[0]
+    assert cols.min() >= int(left_col) - 1 and cols.max() <= int(right_col) + 1
