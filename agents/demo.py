@@ -122,11 +122,17 @@ class DemoSummary:
 
 
 def check_checkpoint(path: str) -> Path:
-    """The resolved checkpoint file, or :class:`MissingCheckpointError` saying how to make it."""
-    from detector.io.checkpoint import resolve_checkpoint
+    """The resolved checkpoint file, once it loads.
+
+    Raises :class:`MissingCheckpointError` saying how to make it when it is
+    missing, and :class:`~detector.errors.CheckpointError` naming it when it is
+    corrupt, of another version or holds non-finite weights, before any work.
+    """
+    from detector.io.checkpoint import load_checkpoint, resolve_checkpoint
 
     resolved = resolve_checkpoint(path)
     if resolved.is_file():
+        load_checkpoint(resolved)
         return resolved
     if path == "default":
         how = (
@@ -158,6 +164,7 @@ def run_demo(
     from gymnasium.wrappers import RecordVideo
 
     import mcff_gym  # noqa: F401  (registers MCFFDrive-v0)
+    from agents.evaluate import check_policy_fits
     from mcff_gym.observation import MAX_HALF_WIDTH_M
 
     checkpoint = None
@@ -172,6 +179,11 @@ def run_demo(
     if checkpoint is not None:
         kwargs["detector_checkpoint"] = checkpoint
     env = gym.make("MCFFDrive-v0", render_mode="rgb_array", **kwargs)
+    try:
+        check_policy_fits(policy, env, policy_label)
+    except BaseException:
+        env.close()
+        raise
     limit = env.spec.max_episode_steps if env.spec is not None else None
     total = config.steps if limit is None else min(config.steps or limit, limit)
     env = RecordVideo(

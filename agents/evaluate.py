@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import tempfile
 import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -42,6 +43,8 @@ from statistics import NormalDist
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+
+from detector.errors import ConfigError, PolicyError
 
 if TYPE_CHECKING:
     from agents.policies.rule import CautiousRuleConfig
@@ -94,7 +97,7 @@ class Policy(Protocol):
 
 def _check_confidence(confidence: float) -> None:
     if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+        raise ConfigError(f"confidence must be in (0, 1), got {confidence}")
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -286,7 +289,7 @@ def run_episode(
 def episode_seeds(seed: int, episodes: int) -> list[int]:
     """The reset seeds of ``episodes`` evaluation episodes, the same for every preset and policy."""
     if episodes < 1:
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes}")
+        raise ConfigError(f"episodes must be an integer >= 1, got {episodes}")
     return [int(s) for s in np.random.default_rng(seed).integers(0, 2**31 - 1, size=episodes)]
 
 
@@ -354,22 +357,22 @@ class EvalConfig:
         from mcff_gym.sensing.degradation import PRESET_NAMES
 
         if not self.presets:
-            raise ValueError("presets must name at least one weather preset")
+            raise ConfigError("presets must name at least one weather preset")
         for preset in self.presets:
             if preset not in PRESET_NAMES:
-                raise ValueError(f"presets: {preset!r} is not one of {PRESET_NAMES}")
+                raise ConfigError(f"presets: {preset!r} is not one of {PRESET_NAMES}")
         if self.episodes < 1:
-            raise ValueError(f"episodes must be an integer >= 1, got {self.episodes}")
+            raise ConfigError(f"episodes must be an integer >= 1, got {self.episodes}")
         if self.seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed}")
+            raise ConfigError(f"seed must be an integer >= 0, got {self.seed}")
         if self.perception not in ("mcff", "blind", "oracle"):
-            raise ValueError(
+            raise ConfigError(
                 f"perception must be one of ('mcff', 'blind', 'oracle'), got {self.perception!r}"
             )
         _check_confidence(self.confidence)
         for key in ("weather", "perception"):
             if key in self.env_kwargs:
-                raise ValueError(f"env_kwargs must not set {key!r}: it has its own field")
+                raise ConfigError(f"env_kwargs must not set {key!r}: it has its own field")
 
 
 def evaluate(
@@ -377,10 +380,15 @@ def evaluate(
     config: EvalConfig,
     label: str = "policy",
     progress: Callable[[str, int, int], None] | None = None,
+    on_episode: Callable[[str, int, EpisodeStats], None] | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``policy`` on every preset of ``config``; returns the JSON-ready report.
 
-    ``progress(preset, done, total)`` is called after each episode, if given.
+    ``progress(preset, done, total)`` is called after each episode, if given,
+    and ``on_episode(preset, index, stats)`` with the finished episode (e.g. an
+    :class:`EpisodeJournal`, so that a crash keeps what was done). Raises
+    :class:`PolicyError` before the first episode when the policy does not fit
+    the env's observation space.
     Layout: ``{"policy", "perception", "seed", "episodes", "confidence", "actions", "intervals",
     "env_kwargs", "presets": {preset: {"metrics": {name: Estimate}, "episodes": [...]}}}``.
     """
@@ -396,9 +404,12 @@ def evaluate(
     for preset in config.presets:
         env = gym.make(ENV_ID, perception=config.perception, weather=preset, **config.env_kwargs)
         try:
+            check_policy_fits(policy, env, label)
             stats = []
             for index, seed in enumerate(seeds):
                 stats.append(run_episode(env, policy, seed))
+                if on_episode is not None:
+                    on_episode(preset, index, stats[-1])
                 if progress is not None:
                     progress(preset, index + 1, len(seeds))
         finally:
@@ -449,19 +460,20 @@ def load_policy(
     """A policy from a name in ``BUILTIN_POLICIES`` or a path to an SB3 ``.zip``.
 
     ``rule`` configures ``cautious-rule`` (default: ``CautiousRuleConfig()``) and is
-    refused, with a ValueError, for any other policy.
+    refused, with a PolicyError, for any other policy.
 
     ``algo`` ("auto", "ppo", "dqn", "sac") picks the SB3 class; "auto" reads the
     ``manifest.json`` that ``mcff agent train`` writes beside the run (in the
     zip's folder or up to two above) and falls back on PPO. Raises
     ``FileNotFoundError`` naming the file when the zip (or the shipped default)
-    is missing, ``ValueError`` naming it when it is not an SB3 model.
+    is missing, :class:`PolicyError` (a ``ValueError``) naming it when it is not an
+    SB3 model. Whether it fits an env is :func:`check_policy_fits`'s question.
     """
     from agents.policies.constant import ConstantPolicy
     from agents.policies.rule import CautiousRulePolicy
 
     if rule is not None and spec != "cautious-rule":
-        raise ValueError(f"a rule configuration applies to cautious-rule only, not {spec!r}")
+        raise PolicyError(f"a rule configuration applies to cautious-rule only, not {spec!r}")
     if spec == "cautious-rule":
         return LoadedPolicy(CautiousRulePolicy(rule), spec, None, False)
     if spec in ("idle", "slower"):
@@ -485,16 +497,20 @@ def load_policy(
     if algo == "auto":
         algo = str(manifest.get("algo", "ppo")) if manifest else "ppo"
     if algo not in ALGORITHMS:
-        raise ValueError(f"algo must be 'auto' or one of {tuple(ALGORITHMS)}, got {algo!r}")
+        raise PolicyError(f"algo must be 'auto' or one of {tuple(ALGORITHMS)}, got {algo!r}")
     from gymnasium import spaces
 
     try:
         model = ALGORITHMS[algo].load(str(path), device="cpu")
     except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, TypeError) as exc:
         # TypeError: another algorithm's zip (its policy kwargs do not fit this class).
-        raise ValueError(
+        raise PolicyError(
             f"policy file {path} is not a readable SB3 {algo} model "
-            f"(another algorithm's? pass its algo): {exc}"
+            f"(another algorithm's? pass its algo): {_first_line(exc)}"
+        ) from exc
+    except Exception as exc:  # SB3 asserts on zips it cannot make sense of
+        raise PolicyError(
+            f"policy file {path} is not an SB3 {algo} model: {_first_line(exc)}"
         ) from exc
     return LoadedPolicy(
         policy=model,
@@ -504,21 +520,89 @@ def load_policy(
     )
 
 
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def check_policy_fits(policy: Any, env: Any, label: str) -> None:
+    """PolicyError naming ``label`` when ``policy`` was trained on another observation space.
+
+    SB3 would otherwise fail inside ``predict`` with a bare AssertionError (or
+    silently feed a differently shaped observation). Policies without an
+    ``observation_space`` (the rule, the constants) fit every env.
+    """
+    model = getattr(policy, "model", policy)  # a SampledPolicy wraps its SB3 model
+    space = getattr(model, "observation_space", None)
+    if space is None:
+        return
+    if space != env.observation_space:
+        raise PolicyError(
+            f"policy {label} was trained on another observation space than this env's "
+            f"(policy {_space_summary(space)}; env {_space_summary(env.observation_space)}): "
+            "train it with these env arguments, or evaluate it with the ones it was trained with"
+        )
+
+
+def _space_summary(space: Any) -> str:
+    from gymnasium import spaces
+
+    if isinstance(space, spaces.Dict):
+        return "{" + ", ".join(f"{k}: {v.shape}" for k, v in space.spaces.items()) + "}"
+    return str(getattr(space, "shape", space))
+
+
+def _clean(value: Any) -> Any:
+    """``value`` with NaN and inf (at any depth) as None, tuples as lists: JSON-ready."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def journal_path(path: Path) -> Path:
+    """Where the per-episode journal of the report ``path`` goes: ``OUT.jsonl`` beside it."""
+    return path.with_name(path.name + "l") if path.suffix == ".json" else Path(f"{path}.jsonl")
+
+
+class EpisodeJournal:
+    """Appends each finished episode to a JSONL file, one line per episode, flushed at once.
+
+    A crash or a Ctrl-C in a long evaluation keeps every episode that
+    finished; each line is ``{"preset": ..., "index": ..., **EpisodeStats}``.
+    Opening truncates an older journal of the same report.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "w")
+
+    def __call__(self, preset: str, index: int, stats: EpisodeStats) -> None:
+        record = {"preset": preset, "index": index, **asdict(stats)}
+        self._file.write(json.dumps(_clean(record), sort_keys=True, allow_nan=False) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+
 def write_json(report: dict[str, Any], path: Path) -> None:
-    """Write ``report`` as JSON (NaN-free: NaN and inf become null)."""
-
-    def clean(value: Any) -> Any:
-        if isinstance(value, float) and not math.isfinite(value):
-            return None
-        if isinstance(value, dict):
-            return {k: clean(v) for k, v in value.items()}
-        if isinstance(value, list | tuple):
-            return [clean(v) for v in value]
-        return value
-
-    text = json.dumps(clean(report), indent=1, sort_keys=True, allow_nan=False) + "\n"
+    """Write ``report`` as JSON (NaN-free: NaN and inf become null), atomically."""
+    text = json.dumps(_clean(report), indent=1, sort_keys=True, allow_nan=False) + "\n"
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Through a temporary file beside it: an interrupted write never leaves half a report.
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    # Through a unique temporary file beside it, then a rename: an interrupted
+    # write never leaves half a report, and two writers never share the temp file.
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as handle:
+            handle.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
+
+from detector.errors import DataError
 
 
 def _number(text: str, kind: type, what: str) -> float:
@@ -95,6 +99,37 @@ def folder(text: str) -> Path:
     if path.exists() and not path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a file, not a folder")
     return path
+
+
+def check_writable(path: str | os.PathLike[str], flag: str) -> Path:
+    """``path`` as a Path once its nearest existing folder (itself or above) can be written.
+
+    Raises :class:`~detector.errors.DataError` naming ``flag`` and the folder
+    otherwise, or when a file stands where a folder must be; commands call it
+    before any work, so an unwritable output fails in one line, not at the end.
+    Creates nothing.
+    """
+    out = Path(path)
+    # An existing file is replaced through its folder; else the nearest existing folder.
+    folder = out.absolute().parent if out.is_file() else out.absolute()
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise DataError(f"argument {flag}: {str(out)!r} lies below the file {str(folder)!r}")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise DataError(
+            f"argument {flag}: {str(out)!r}: the folder {str(folder)!r} is not writable"
+        )
+    try:
+        # os.access says yes to root on a read-only file system: try for real.
+        fd, probe = tempfile.mkstemp(prefix=".mcff-write-test-", dir=folder)
+    except OSError as exc:
+        raise DataError(
+            f"argument {flag}: {str(out)!r}: cannot write in {str(folder)!r}: {exc}"
+        ) from None
+    os.close(fd)
+    os.unlink(probe)
+    return out
 
 
 def usage_error(command: str, message: str | BaseException, status: int = 2) -> int:

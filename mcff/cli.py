@@ -10,20 +10,43 @@ failed, 2 bad arguments (argparse's convention).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import mcff.detector_commands
 import mcff.env_commands
-from detector.errors import MCFFError
-from mcff.arguments import folder, key_value, non_negative_int, positive_int, usage_error
+from detector.errors import ConfigError, MCFFError
+from mcff.arguments import (
+    check_writable,
+    folder,
+    key_value,
+    non_negative_int,
+    positive_int,
+    usage_error,
+)
 
 
 def _env_kwargs(pairs: list[tuple[str, Any]] | None) -> dict[str, Any]:
-    return dict(pairs or [])
+    """The ``--env-arg`` pairs as ``gym.make`` keywords, checked by building a DriveConfig.
+
+    A bad key or value (``severity=2``) is then a ConfigError naming it at
+    argument time, not an error when the first env is built (in a subprocess
+    of a vectorised training run, or after a long policy load).
+    """
+    from mcff_gym.drive_config import DriveConfig
+
+    kwargs = dict(pairs or [])
+    try:
+        DriveConfig.from_kwargs(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"argument --env-arg: {exc}") from None
+    return kwargs
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -231,7 +254,14 @@ def run_eval(args: argparse.Namespace) -> int:
     """``mcff agent eval``: load the policy, run the episodes, print and write the report."""
     import torch
 
-    from agents.evaluate import EvalConfig, evaluate, load_policy, write_json
+    from agents.evaluate import (
+        EpisodeJournal,
+        EvalConfig,
+        evaluate,
+        journal_path,
+        load_policy,
+        write_json,
+    )
     from agents.policies.rule import CautiousRulePolicy, rule_config
     from agents.policies.sampled import sampled
 
@@ -239,6 +269,9 @@ def run_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     if args.json is not None and args.json.is_dir():
         return usage_error("agent eval", f"argument --json: {str(args.json)!r} is a folder")
+    if args.json is not None:
+        check_writable(args.json, "--json")
+    env_kwargs = _env_kwargs(args.env_arg)  # checked before the policy loads
     rule = None
     if args.rule_arg:
         try:
@@ -259,7 +292,6 @@ def run_eval(args: argparse.Namespace) -> int:
             policy = sampled(policy)
         except ValueError as exc:
             return usage_error("agent eval", f"argument --stochastic: {exc}")
-    env_kwargs = _env_kwargs(args.env_arg)
     if loaded.continuous:
         env_kwargs.setdefault("action_type", "continuous")
     try:
@@ -285,14 +317,18 @@ def run_eval(args: argparse.Namespace) -> int:
             bar.set_description(preset)
             bar.update(1)
 
+    # Each finished episode goes to OUT.jsonl at once: a crash keeps what was done.
+    journal = None if args.json is None else EpisodeJournal(journal_path(args.json))
     try:
         label = args.label or loaded.label
         if args.label is None and args.rule_arg:
             label += "".join(f" {key}={value}" for key, value in args.rule_arg)
-        report = evaluate(policy, config, label=label, progress=progress)
+        report = evaluate(policy, config, label=label, progress=progress, on_episode=journal)
     finally:
         if bar is not None:
             bar.close()
+        if journal is not None:
+            journal.close()
     for preset, entry in report["presets"].items():
         m = entry["metrics"]
         print(
@@ -439,11 +475,12 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
 
 def run_demo(args: argparse.Namespace) -> int:
     """``mcff demo``: one recorded episode with the shipped (or a named) policy."""
-    from agents.demo import DemoConfig, MissingCheckpointError
+    from agents.demo import DemoConfig, MissingCheckpointError, check_checkpoint
     from agents.demo import run_demo as drive
     from agents.evaluate import load_policy
 
     command = "demo"
+    check_writable(args.out, "--out")
     try:
         loaded = load_policy(args.policy)
     except FileNotFoundError as exc:
@@ -466,6 +503,12 @@ def run_demo(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         return usage_error(command, str(exc))
+    if config.perception != "oracle":
+        try:
+            check_checkpoint(config.detector_checkpoint)  # loads it: a corrupt file fails here
+        except MissingCheckpointError as exc:
+            print(f"mcff {command}: {exc}", file=sys.stderr)
+            return 1
 
     try:
         summary = drive(
@@ -507,20 +550,49 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; any :class:`~detector.errors.MCFFError` becomes one line and exit 2.
 
     ``--debug`` (before the command) lets the traceback through instead.
-    Ctrl-C ends with one line and exit 130, as a shell reports SIGINT.
+    Ctrl-C ends with one line and exit 130, and SIGTERM with one line and
+    exit 143, as a shell reports them; both unwind the command first, so that
+    it removes what it had half written (e.g. the sandbox's partial folder).
     """
     args = build_parser().parse_args(argv)
+    with _sigterm_raises():
+        try:
+            return int(args.handler(args))
+        except MCFFError as exc:
+            if args.debug:
+                raise
+            return usage_error(args.command, exc)
+        except KeyboardInterrupt:
+            if args.debug:
+                raise
+            print(f"mcff {args.command}: interrupted", file=sys.stderr)
+            return 130
+        except TerminatedError:
+            if args.debug:
+                raise
+            print(f"mcff {args.command}: terminated (SIGTERM)", file=sys.stderr)
+            return 143
+
+
+class TerminatedError(BaseException):
+    """SIGTERM arrived during a command (a BaseException, like KeyboardInterrupt)."""
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """Raise :class:`TerminatedError` on SIGTERM while a command runs (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        raise TerminatedError()
+
+    previous = signal.signal(signal.SIGTERM, handler)
     try:
-        return int(args.handler(args))
-    except MCFFError as exc:
-        if args.debug:
-            raise
-        return usage_error(args.command, exc)
-    except KeyboardInterrupt:
-        if args.debug:
-            raise
-        print(f"mcff {args.command}: interrupted", file=sys.stderr)
-        return 130
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

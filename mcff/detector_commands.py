@@ -40,6 +40,7 @@ from typing import Any
 
 from detector.errors import DataError
 from mcff.arguments import (
+    check_writable,
     float_list,
     key_value,
     non_negative_int,
@@ -309,6 +310,9 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         "(e.g. model.camera.crop_size_px=32, proposal_net.widths=[8,16,24,32]); repeatable",
     )
     tr.add_argument("--resume", action="store_true", help="continue CKPT")
+    tr.add_argument(
+        "--overwrite", action="store_true", help="replace an existing CKPT (without --resume)"
+    )
     _add_progress(tr)
     _add_json(tr)
     tr.set_defaults(handler=run_train)
@@ -486,6 +490,14 @@ def run_train(args: argparse.Namespace) -> int:
     try:
         check_data_dir(args.data)
         check_out_path(args.out)
+        check_writable(args.out, "--out")
+        if args.json is not None:
+            check_writable(args.json, "--json")
+        if args.out.exists() and not args.resume and not args.overwrite:
+            raise InputError(
+                f"--out {args.out} already holds a checkpoint: pass --resume to continue it "
+                "or --overwrite to replace it"
+            )
         config = TrainConfig()
         if args.resume and args.out.is_file():
             saved = load_checkpoint(args.out)
@@ -517,7 +529,12 @@ def run_train(args: argparse.Namespace) -> int:
     # --- train ------------------------------------------------------------------
     try:
         summary = train(
-            args.data, args.out, config, resume=args.resume, progress=not args.no_progress
+            args.data,
+            args.out,
+            config,
+            resume=args.resume,
+            progress=not args.no_progress,
+            overwrite=args.overwrite,
         )
     except ValueError as exc:  # e.g. a resumed run whose configuration differs
         return usage_error("detector train", exc)
@@ -550,6 +567,11 @@ def run_calibrate(args: argparse.Namespace) -> int:
     # --- check the input ------------------------------------------------------
     try:
         _check_split(args.data, args.split, need_labels=True)
+        # The calibrators go into --out, or into the checkpoint itself.
+        if args.out is not None or args.checkpoint != "default":
+            check_writable(args.out if args.out is not None else args.checkpoint, "--out")
+        if args.json is not None:
+            check_writable(args.json, "--json")
         lidar_overrides = _lidar_overrides(args.lidar_set)
         # Loading the networks, not only the file, so that weights that do not fit
         # their configs are bad input too.
@@ -624,6 +646,9 @@ def run_predict(args: argparse.Namespace) -> int:
             raise InputError(f"--out {args.out} is a file")
         if args.out.is_dir() and any(args.out.iterdir()) and not args.overwrite:
             raise InputError(f"--out {args.out} is not empty: pass --overwrite to write into it")
+        check_writable(args.out, "--out")
+        if args.json is not None:
+            check_writable(args.json, "--json")
         lidar_overrides = _lidar_overrides(args.lidar_set)
         detector = MCFFDetector.from_checkpoint(
             args.checkpoint,

@@ -15,7 +15,14 @@ import json
 import sys
 from pathlib import Path
 
-from mcff.arguments import float_list, folder, non_negative_int, positive_int, usage_error
+from mcff.arguments import (
+    check_writable,
+    float_list,
+    folder,
+    non_negative_int,
+    positive_int,
+    usage_error,
+)
 from mcff_gym import PERCEPTION_MODES as PERCEPTIONS
 from mcff_gym.sensing.degradation import PRESET_NAMES
 from mcff_gym.sensing.raycast import CASTERS
@@ -154,8 +161,12 @@ def run_generate(args: argparse.Namespace) -> int:
         check_out_dir(args.out, args.overwrite)
     except ValueError as exc:
         return usage_error(command, f"argument --out: {exc}")
+    if args.json is not None:
+        check_writable(args.json, "--json")
 
     summary = generate(args.out, config, overwrite=args.overwrite, progress=not args.no_progress)
+    if summary.replaced:
+        print(f"replaced the sandbox dataset that was in {summary.out_dir}")
     print(
         f"wrote {summary.frames} frames ({summary.episodes} episodes, {summary.objects} objects) "
         f"to {summary.out_dir} in {summary.elapsed_s:.1f} s ({summary.frames_per_s:.2f} frames/s)"
@@ -182,6 +193,8 @@ def run_env_bench(args: argparse.Namespace) -> int:
     command = "env bench"
     if args.json is not None and args.json.is_dir():
         return usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
+    if args.json is not None:
+        check_writable(args.json, "--json")
     try:
         config = EnvBenchConfig(
             steps=args.steps,

@@ -9,6 +9,8 @@ One step (docs/design.md §6)::
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from collections.abc import Iterator, Mapping
 from typing import Any
@@ -17,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from detector.errors import ConfigError
 from mcff_gym.drive_config import DriveConfig
 from mcff_gym.observation import (
     EgoDetections,
@@ -81,6 +84,13 @@ class StepTimings(Mapping[str, float]):
 
     def __repr__(self) -> str:
         return f"StepTimings({self._values!r})"
+
+
+def _has_display() -> bool:
+    """Whether a window can be opened: any platform but Linux, or a Linux X11/Wayland session."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
@@ -148,9 +158,15 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
             )
         self.config = config if config is not None else DriveConfig.from_kwargs(**kwargs)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
+            raise ConfigError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
                 f"got {render_mode!r}"
+            )
+        if render_mode == "human" and not _has_display():
+            # matplotlib would fall back on a non-interactive backend and show nothing.
+            raise ConfigError(
+                "render_mode='human' needs a display, and this machine has none (no DISPLAY "
+                "or WAYLAND_DISPLAY): use render_mode='rgb_array' and save the frames"
             )
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": self.config.policy_frequency_hz}

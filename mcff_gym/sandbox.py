@@ -15,19 +15,28 @@ severity drawn per episode) and writes, per frame (docs/sandbox.md)::
 Randomness: ``np.random.SeedSequence(seed)`` spawns one child per episode,
 and each child spawns the traffic's, the policy's, the severity's and the
 degradation's generators, so the same seed writes the same bytes in every
-file. The whole dataset is written into a temporary folder beside
-``out_dir`` and moved into place at the end, so an interrupted run never
-leaves a half-written dataset, nor one mixed with an older one.
+file. The whole dataset is written into a hidden ``.OUT.partial-*`` folder
+beside ``out_dir`` and moved into place at the end, so an interrupted run
+never leaves a half-written dataset, nor one mixed with an older one; the
+partial folder is removed on failure, Ctrl-C and SIGTERM. A run holds an
+exclusive lock (``.OUT.lock`` beside ``out_dir``) from its checks to the move,
+so two runs aimed at one folder cannot replace each other: the second is
+refused; and the move never replaces a folder that someone else filled after
+the start.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import shutil
+import signal
 import tempfile
+import threading
 import time
 from collections import Counter
-from collections.abc import Generator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +44,7 @@ import numpy as np
 from gymnasium import spaces
 from tqdm import tqdm
 
-from detector.errors import ConfigError
+from detector.errors import ConfigError, DataError
 from detector.frames import KITTI_IMAGE_HEIGHT_PX, Frame
 from detector.io.kitti import SPLITS, format_frame_id, write_frame, write_split
 from mcff_gym.sensing.camera import CameraConfig, CameraImage
@@ -163,6 +172,8 @@ class SandboxSummary:
     difficulty_counts: dict[str, int]
     weather_frames: dict[str, int]
     elapsed_s: float
+    replaced: bool = False
+    """Whether it replaced a dataset that ``out_dir`` held before."""
 
     @property
     def frames_per_s(self) -> float:
@@ -195,7 +206,7 @@ def split_episodes(n_episodes: int, fractions: tuple[float, float, float]) -> np
     and a test split.
     """
     if n_episodes < 0:
-        raise ValueError(f"n_episodes must be >= 0, got {n_episodes}")
+        raise ConfigError(f"n_episodes must be >= 0, got {n_episodes}")
     f = np.asarray(fractions, dtype=np.float64)
     raw = f * n_episodes
     counts = np.floor(raw).astype(np.int64)
@@ -222,7 +233,7 @@ def policy_action(
     space has no IDLE action.
     """
     if policy not in POLICIES:
-        raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
+        raise ConfigError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
     if isinstance(action_space, spaces.Discrete):
         n, start = int(action_space.n), int(action_space.start)
         index = {name: i for i, name in (action_labels or {}).items()}
@@ -242,7 +253,7 @@ def policy_action(
         action = np.zeros(action_space.shape, dtype=action_space.dtype)
         action.reshape(-1)[0] = 0.2 * rng.uniform(low.reshape(-1)[0], high.reshape(-1)[0])
         return action
-    raise ValueError(f"unsupported action space {action_space}")
+    raise ConfigError(f"unsupported action space {action_space}")
 
 
 # --- the frame pipeline --------------------------------------------------------------
@@ -294,7 +305,7 @@ def iter_frames(config: SandboxConfig) -> Generator[CapturedFrame, None, None]:
     duration. The simulation is released when the iterator is exhausted or closed.
     """
     if not isinstance(config, SandboxConfig):
-        raise ValueError(f"config must be a SandboxConfig, got {type(config).__name__}")
+        raise ConfigError(f"config must be a SandboxConfig, got {type(config).__name__}")
     root_seed = np.random.SeedSequence(config.seed)
     traffic = Traffic(config.traffic)
     try:
@@ -338,33 +349,172 @@ def iter_frames(config: SandboxConfig) -> Generator[CapturedFrame, None, None]:
 
 # --- the output folder -----------------------------------------------------------------
 
+DATASET_ENTRIES = {
+    "training": {"image_2", "velodyne", "calib", "label_2"},
+    "meta": None,
+    "ImageSets": {f"{name}.txt" for name in SPLITS},
+}
+"""What a dataset written by ``generate`` holds at its top level (and one level below,
+where a set is given): ``--overwrite`` replaces only a folder made of these."""
+
+
+def _foreign_entries(out: Path) -> list[str]:
+    """Entries of the folder ``out`` that a dataset written by ``generate`` never holds."""
+    foreign = []
+    for entry in sorted(out.iterdir()):
+        if entry.name not in DATASET_ENTRIES or not entry.is_dir():
+            foreign.append(entry.name)
+            continue
+        allowed = DATASET_ENTRIES[entry.name]
+        if allowed is not None:
+            foreign += [
+                f"{entry.name}/{e.name}" for e in sorted(entry.iterdir()) if e.name not in allowed
+            ]
+    return foreign
+
+
+def _check_writable(out: Path) -> None:
+    """DataError unless the nearest existing folder at or above ``out`` can be written."""
+    for folder in (out.absolute(), *out.absolute().parents):
+        if folder.exists():
+            if not folder.is_dir():
+                raise DataError(f"out_dir {str(out)!r}: {str(folder)!r} is a file")
+            break
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise DataError(f"out_dir {str(out)!r}: the folder {str(folder)!r} is not writable")
+    try:
+        # os.access says yes to root on a read-only file system: try for real.
+        fd, probe = tempfile.mkstemp(prefix=".mcff-write-test-", dir=folder)
+    except OSError as exc:
+        raise DataError(f"out_dir {str(out)!r}: cannot write in {str(folder)!r}: {exc}") from None
+    os.close(fd)
+    os.unlink(probe)
+
 
 def check_out_dir(out_dir: str | Path, overwrite: bool) -> Path:
-    """``out_dir`` as a Path, or ValueError (naming ``out_dir``) if it cannot be written.
+    """``out_dir`` as a Path, or DataError (naming ``out_dir``) if it cannot be written.
 
-    Refused: a path that is a file, and a non-empty folder unless ``overwrite``.
+    Refused: a path that is a file or lies below one, a folder that cannot be
+    written (nor the nearest existing one above it), a non-empty folder
+    unless ``overwrite``, and, even with ``overwrite``, a folder holding
+    anything that is not part of a dataset this module writes
+    (``DATASET_ENTRIES``), so that ``--overwrite`` never deletes unrelated files.
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"out_dir {str(out)!r} is a file, not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise ValueError(
-            f"out_dir {str(out)!r} is not empty; pass overwrite=True (--overwrite) to replace it"
-        )
-    for parent in out.absolute().parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ValueError(f"out_dir {str(out)!r}: {str(parent)!r} is a file")
-            break
+        raise DataError(f"out_dir {str(out)!r} is a file, not a folder")
+    _check_writable(out)
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise DataError(
+                f"out_dir {str(out)!r} is not empty; "
+                "pass overwrite=True (--overwrite) to replace it"
+            )
+        foreign = _foreign_entries(out)
+        if foreign:
+            raise DataError(
+                f"out_dir {str(out)!r} holds {', '.join(foreign[:5])}"
+                f"{' ...' if len(foreign) > 5 else ''}, which is not part of a sandbox dataset: "
+                "refusing to overwrite it (move it away, or choose another folder)"
+            )
     return out
 
 
-def _swap_into_place(staging: Path, out: Path) -> None:
-    """Move the finished ``staging`` folder to ``out``, replacing what was there."""
+def lock_path(out: Path) -> Path:
+    """The lock file of ``out``: hidden, beside it (``.NAME.lock``)."""
+    return out.absolute().parent / f".{out.name}.lock"
+
+
+@contextlib.contextmanager
+def _out_lock(out: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock_path(out)``; DataError if another run holds it.
+
+    The lock file is removed while still locked at the end; a run that opened
+    the old file meanwhile finds, once it has its lock, that the path no longer
+    names that file, and tries again with the new one.
+    """
+    path = lock_path(out)
+    for _ in range(3):
+        handle = open(path, "a")
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            raise DataError(
+                f"out_dir {str(out)!r}: another run is writing it (it holds {str(path)!r})"
+            ) from None
+        try:
+            current = os.stat(path).st_ino
+        except FileNotFoundError:
+            current = None
+        if current == os.fstat(handle.fileno()).st_ino:
+            break
+        handle.close()  # the lock of a file its holder had already removed
+    else:
+        raise DataError(f"out_dir {str(out)!r}: could not take the lock {str(path)!r}")
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+        handle.close()  # releases the lock
+
+
+class _TerminatedError(SystemExit):
+    """SIGTERM during ``generate`` outside the ``mcff`` CLI: exit 143 after the cleanup."""
+
+
+@contextlib.contextmanager
+def _exit_on_sigterm() -> Iterator[None]:
+    """Turn SIGTERM into an exception (so the cleanup runs) when nobody else handles it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is not signal.SIG_DFL:
+        yield  # the caller (e.g. the mcff CLI) has its own handler
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        raise _TerminatedError(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _remove_quietly(path: Path) -> None:
+    """``rmtree(path)`` that a second Ctrl-C or SIGTERM does not cut short."""
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        saved = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        shutil.rmtree(path, ignore_errors=True)
+    finally:
+        if in_main:
+            for s, h in saved.items():
+                signal.signal(s, h)
+
+
+def _swap_into_place(staging: Path, out: Path, replace: bool) -> bool:
+    """Move the finished ``staging`` folder to ``out``; True when it replaced a dataset.
+
+    ``replace`` says whether ``out`` held a dataset at the start that may be
+    replaced; a non-empty ``out`` that appeared after the start (another writer
+    without the lock) is refused with DataError, never replaced.
+    """
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()
     if not out.exists():
         os.replace(staging, out)
-        return
-    trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        return False
+    if not replace or not out.is_dir() or _foreign_entries(out):
+        raise DataError(
+            f"out_dir {str(out)!r} was written by someone else while this run worked: "
+            "left it as it is, and this run's frames are discarded"
+        )
+    trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.absolute().parent))
     os.replace(out, trash / "old")
     try:
         os.replace(staging, out)
@@ -373,6 +523,7 @@ def _swap_into_place(staging: Path, out: Path) -> None:
         shutil.rmtree(trash, ignore_errors=True)
         raise
     shutil.rmtree(trash, ignore_errors=True)
+    return True
 
 
 def generate(
@@ -383,28 +534,37 @@ def generate(
 ) -> SandboxSummary:
     """Write a KITTI-layout sandbox dataset of ``config.frames`` frames to ``out_dir``.
 
-    Raises ValueError before any work if ``out_dir`` is a file, or a
-    non-empty folder and ``overwrite`` is False. See the module docstring
-    for the layout and the determinism contract.
+    Raises DataError before any work if ``check_out_dir`` refuses ``out_dir``
+    or another run holds its lock (``lock_path``). The frames are written into
+    a hidden ``.NAME.partial-*`` folder beside ``out_dir``, removed on any
+    failure, Ctrl-C or SIGTERM (then exit status 143 outside the CLI); at the
+    end it replaces ``out_dir`` only if ``out_dir`` held a dataset at the
+    start. See the module docstring for the layout and the determinism contract.
     """
     if not isinstance(config, SandboxConfig):
-        raise ValueError(f"config must be a SandboxConfig, got {type(config).__name__}")
+        raise ConfigError(f"config must be a SandboxConfig, got {type(config).__name__}")
     out = check_out_dir(out_dir, overwrite)
     out.absolute().parent.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.absolute().parent))
-    try:
-        episode_of_frame, truths, weather = _write_frames(staging, config, progress)
-        splits = split_episodes(int(episode_of_frame[-1]) + 1, config.split_fractions)
-        for k, name in enumerate(SPLITS):
-            ids = [format_frame_id(int(i)) for i in np.flatnonzero(splits[episode_of_frame] == k)]
-            write_split(staging, name, ids)
-        # mkdtemp makes the folder private; a dataset is as readable as any other output.
-        staging.chmod(0o755)
-        _swap_into_place(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+    with _out_lock(out), _exit_on_sigterm():
+        # Checked again under the lock: a run that finished meanwhile has filled it.
+        check_out_dir(out, overwrite)
+        replace = out.is_dir() and any(out.iterdir())
+        start = time.perf_counter()
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.absolute().parent))
+        try:
+            episode_of_frame, truths, weather = _write_frames(staging, config, progress)
+            splits = split_episodes(int(episode_of_frame[-1]) + 1, config.split_fractions)
+            for k, name in enumerate(SPLITS):
+                ids = [
+                    format_frame_id(int(i)) for i in np.flatnonzero(splits[episode_of_frame] == k)
+                ]
+                write_split(staging, name, ids)
+            # mkdtemp makes the folder private; a dataset is as readable as any other output.
+            staging.chmod(0o755)
+            replaced = _swap_into_place(staging, out, replace)
+        except BaseException:
+            _remove_quietly(staging)
+            raise
     elapsed = time.perf_counter() - start
 
     difficulty = Counter(int(d) for t in truths for d in t.difficulty)
@@ -421,6 +581,7 @@ def generate(
         difficulty_counts={names[k]: difficulty.get(k, 0) for k in (0, 1, 2, -1)},
         weather_frames=dict(sorted(Counter(weather).items())),
         elapsed_s=elapsed,
+        replaced=replaced,
     )
 
 

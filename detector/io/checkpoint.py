@@ -34,7 +34,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
-from detector.errors import CheckpointError, MissingCheckpointError
+from detector.errors import CheckpointError, ConfigError, MissingCheckpointError
 from detector.io.kitti import file_mode
 
 FORMAT = "mcff-detector"
@@ -107,9 +107,9 @@ def config_with(config: T, overrides: Mapping[str, Any]) -> T:
     {"crop_size_px": 32}}`` is the same). Lists become tuples where the field
     is a tuple, ints become floats where it is a float; a value of another type
     is refused. Each touched dataclass is rebuilt once with all its changes, so
-    its ``__post_init__`` checks them together. Raises ``ValueError`` naming the
+    its ``__post_init__`` checks them together. Raises ``ConfigError`` naming the
     field for an unknown name, a path through a non-config, a wrong type, or a
-    value the config rejects.
+    value the config rejects (:class:`ConfigError`, a ``ValueError``).
     """
     tree: dict[str, Any] = {}
     for path, value in _flatten(overrides).items():
@@ -118,9 +118,9 @@ def config_with(config: T, overrides: Mapping[str, Any]) -> T:
         for name in parents:
             node = node.setdefault(name, {})
             if not isinstance(node, dict):
-                raise ValueError(f"{path}: a value was also given for a field above it")
+                raise ConfigError(f"{path}: a value was also given for a field above it")
         if isinstance(node.get(leaf), dict):
-            raise ValueError(f"{path}: a value was also given for a field below it")
+            raise ConfigError(f"{path}: a value was also given for a field below it")
         node[leaf] = value
     return _with_changes(config, tree, type(config).__name__)
 
@@ -136,7 +136,7 @@ def _flatten(overrides: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         )
         for path, leaf in items.items():
             if path in flat:
-                raise ValueError(f"{path}: given twice")
+                raise ConfigError(f"{path}: given twice")
             flat[path] = leaf
     return flat
 
@@ -148,31 +148,31 @@ def _with_changes(config: Any, changes: dict[str, Any], where: str) -> Any:
     for name, value in changes.items():
         field = f"{where}.{name}"
         if name not in names:
-            raise ValueError(f"{where} has no field {name!r} (fields: {', '.join(sorted(names))})")
+            raise ConfigError(f"{where} has no field {name!r} (fields: {', '.join(sorted(names))})")
         current = getattr(config, name)
         if isinstance(value, dict):
             if not dataclasses.is_dataclass(current):
-                raise ValueError(f"{field} is not a config (it holds {current!r})")
+                raise ConfigError(f"{field} is not a config (it holds {current!r})")
             kwargs[name] = _with_changes(current, value, field)
         elif dataclasses.is_dataclass(current):
-            raise ValueError(f"{field} is a config: set its fields, got {value!r}")
+            raise ConfigError(f"{field} is a config: set its fields, got {value!r}")
         else:
             kwargs[name] = _coerce(value, _unwrap_optional(hints[name]), field)
     try:
         return dataclasses.replace(config, **kwargs)
     except (TypeError, ValueError) as exc:
-        raise ValueError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
 
 
 def _coerce(value: Any, hint: Any, field: str) -> Any:
     """``value`` as the type ``hint`` of ``field`` asks, or ``ValueError``."""
     if typing.get_origin(hint) is typing.Literal:
         if value not in typing.get_args(hint):
-            raise ValueError(f"{field} must be one of {typing.get_args(hint)}, got {value!r}")
+            raise ConfigError(f"{field} must be one of {typing.get_args(hint)}, got {value!r}")
         return value
     if typing.get_origin(hint) is tuple:
         if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{field} must be a list, got {value!r}")
+            raise ConfigError(f"{field} must be a list, got {value!r}")
         return _to_tuple(value)
     is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
     checks = {
@@ -183,7 +183,7 @@ def _coerce(value: Any, hint: Any, field: str) -> Any:
     }
     if hint in checks:
         if not checks[hint]:
-            raise ValueError(f"{field} must be of type {hint.__name__}, got {value!r}")
+            raise ConfigError(f"{field} must be of type {hint.__name__}, got {value!r}")
         return float(value) if hint is float else value
     return value
 
@@ -262,8 +262,10 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         payload = torch.load(resolved, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a bad file
+        # torch's messages run over several lines: the first says what went wrong.
+        first = next((line for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
         raise CheckpointError(
-            f"checkpoint {resolved} is corrupt or not a checkpoint: {exc}"
+            f"checkpoint {resolved} is corrupt or not a checkpoint: {first.strip()}"
         ) from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{resolved} is not an MCFF detector checkpoint")
@@ -273,6 +275,30 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
             f"checkpoint {resolved} has format version {version}; this package reads "
             f"version {FORMAT_VERSION}: retrain it with `mcff detector train`"
         )
+    _check_finite_weights(payload.get("models", {}), resolved)
     payload["calibrators"] = _tensors_to_arrays(payload.get("calibrators", {}))
     payload["path"] = str(resolved)
     return payload
+
+
+def _check_finite_weights(models: Any, path: Path) -> None:
+    """CheckpointError naming ``path`` and the first tensor with a NaN or an infinity.
+
+    A diverged run saves such weights; caught here, they fail at load time in
+    one line instead of as a linear-algebra error deep in the fusion.
+    """
+    if not isinstance(models, dict):
+        raise CheckpointError(f"checkpoint {path}: 'models' is not a dict of state dicts")
+    for model, state in models.items():
+        if not isinstance(state, Mapping):
+            raise CheckpointError(f"checkpoint {path}: models[{model!r}] is not a state dict")
+        for name, tensor in state.items():
+            if (
+                isinstance(tensor, torch.Tensor)
+                and tensor.is_floating_point()
+                and not bool(torch.isfinite(tensor).all())
+            ):
+                raise CheckpointError(
+                    f"checkpoint {path}: {model}.{name} holds non-finite weights (NaN or inf; "
+                    "a diverged training run?)"
+                )

@@ -31,6 +31,7 @@ from typing import IO
 import numpy as np
 from PIL import Image
 
+from detector.errors import DataError
 from detector.frames import LABEL_FIELDS, Calibration, Detections, Frame, FrameMeta, ObjectLabels
 
 FRAME_ID_DIGITS = 6
@@ -170,20 +171,45 @@ def write_calib(path: str | Path, calib: Calibration) -> None:
 
 
 def parse_labels(text: str, source: str = "<string>") -> ObjectLabels:
-    """Parse KITTI label lines (15 fields) or result lines (16: plus a score)."""
-    rows = [line.split() for line in text.splitlines() if line.strip()]
+    """Parse KITTI label lines (15 fields) or result lines (16: plus a score).
+
+    Raises :class:`DataError` naming ``source`` and the line for a wrong field
+    count, a non-numeric, NaN or infinite field, a negative 3D size or an
+    inverted 2D box (right < left or bottom < top), so that a bad result file
+    fails here instead of in the geometry, or by silently changing the AP.
+    ``DontCare`` rows keep KITTI's placeholders (sizes -1) and skip the size test.
+    """
+    numbered = [(n, line.split()) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
+    rows = [row for _, row in numbered]
     if not rows:
         return ObjectLabels.empty()
     counts = {len(row) for row in rows}
     if not counts <= {LABEL_FIELDS, LABEL_FIELDS + 1} or len(counts) != 1:
-        raise ValueError(
+        raise DataError(
             f"{source}: label lines must all have {LABEL_FIELDS} or {LABEL_FIELDS + 1} fields, "
             f"got {sorted(counts)}"
         )
-    try:
-        numbers = np.array([[float(v) for v in row[1:]] for row in rows])
-    except ValueError as exc:
-        raise ValueError(f"{source}: non-numeric label field: {exc}") from exc
+    numbers = np.empty((len(rows), len(rows[0]) - 1))
+    for k, (line_no, row) in enumerate(numbered):
+        try:
+            numbers[k] = [float(v) for v in row[1:]]
+        except ValueError as exc:
+            raise DataError(f"{source}, line {line_no}: non-numeric label field: {exc}") from None
+    for k, (line_no, row) in enumerate(numbered):
+        values = numbers[k]
+        if not np.all(np.isfinite(values)):
+            raise DataError(f"{source}, line {line_no}: a field is NaN or infinite")
+        left, top, right, bottom = values[3:7]
+        if right < left or bottom < top:
+            raise DataError(
+                f"{source}, line {line_no}: inverted 2D box (left {left:g}, top {top:g}, "
+                f"right {right:g}, bottom {bottom:g})"
+            )
+        if row[0] != "DontCare" and np.any(values[7:10] < 0):
+            raise DataError(
+                f"{source}, line {line_no}: negative 3D size (h, w, l) = "
+                f"({values[7]:g}, {values[8]:g}, {values[9]:g})"
+            )
     return ObjectLabels(
         type=np.array([row[0] for row in rows]),
         truncated=numbers[:, 0],

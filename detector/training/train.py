@@ -196,14 +196,14 @@ def check_out_path(out_path: str | os.PathLike[str]) -> Path:
     """Refuse a checkpoint path that is a folder or whose folder cannot be made or written."""
     path = Path(out_path)
     if path.is_dir():
-        raise ValueError(f"out_path {path} is a folder; give a checkpoint file name")
+        raise DataError(f"out_path {path} is a folder; give a checkpoint file name")
     parent = path.absolute().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise ValueError(f"out_path {path}: cannot create its folder {parent}: {exc}") from exc
+        raise DataError(f"out_path {path}: cannot create its folder {parent}: {exc}") from exc
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"out_path {path}: its folder {parent} is not writable")
+        raise DataError(f"out_path {path}: its folder {parent} is not writable")
     return path
 
 
@@ -374,9 +374,21 @@ def _check_resume_config(saved: dict[str, Any], config: TrainConfig, path: Path)
             for f in dataclasses.fields(TrainConfig)
             if f.name != "epochs" and getattr(previous, f.name) != getattr(config, f.name)
         ]
-        raise ValueError(
+        raise ConfigError(
             f"cannot resume {path}: its TrainConfig differs in {differing} "
             "(only epochs may change on resume)"
+        )
+
+
+def _check_resume_data(meta: dict[str, Any], root: Path, path: Path) -> None:
+    """ConfigError naming both folders when ``path`` was trained on another data folder."""
+    saved = meta.get("data_dir")
+    if saved is None:
+        return  # written before the data folder was recorded
+    if Path(str(saved)).resolve() != root.resolve():
+        raise ConfigError(
+            f"cannot resume {path}: it was trained on the data folder {saved}, "
+            f"not on {root.absolute()} (--data)"
         )
 
 
@@ -386,28 +398,37 @@ def train(
     config: TrainConfig | None = None,
     resume: bool = False,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> TrainSummary:
     """Train the proposal net and MCFFNet on ``data_dir``'s train split; write ``out_path``.
 
     See the module docstring for the stages and the determinism contract.
-    Without ``resume`` an existing checkpoint at ``out_path`` (and its log) is
-    replaced. With ``resume`` the run continues from ``out_path``'s last
-    completed epoch (skipping the proposal stage), or starts afresh when the
-    file does not exist; its TrainConfig must equal ``config`` except for
-    ``epochs``. Raises :class:`DataFolderError` or ValueError before any work
-    for a bad data folder or an unwritable ``out_path``.
+    Without ``resume`` an existing checkpoint at ``out_path`` is refused
+    (:class:`DataError`) unless ``overwrite``, which replaces it and its log.
+    With ``resume`` the run continues from ``out_path``'s last completed epoch
+    (skipping the proposal stage), or starts afresh when the file does not
+    exist; its TrainConfig must equal ``config`` except for ``epochs``, and it
+    must have been trained on the same ``data_dir``. Raises
+    :class:`DataFolderError`, :class:`DataError` or :class:`ConfigError` before
+    any work for a bad data folder, an unwritable ``out_path`` or a bad resume.
     """
     config = TrainConfig() if config is None else config
     if not isinstance(config, TrainConfig):
-        raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+        raise ConfigError(f"config must be a TrainConfig, got {type(config).__name__}")
     began = time.perf_counter()
     root = Path(data_dir)
     ids = check_data_dir(root)
     out = check_out_path(out_path)
+    if not resume and not overwrite and out.exists():
+        raise DataError(
+            f"out_path {out} already exists; pass resume=True (--resume) to continue it "
+            "or overwrite=True (--overwrite) to replace it"
+        )
     log_csv, tb_dir = log_paths(out)
     state = load_checkpoint(out) if resume and out.is_file() else None
     if state is not None:
         _check_resume_config(state["configs"]["train"], config, out)
+        _check_resume_data(state.get("meta", {}), root, out)
 
     with _torch_settings(config.num_threads):
         # ---- stage 1: the 2D proposal network

@@ -59,6 +59,10 @@ _GL_FROM_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
 """OpenGL's eye frame (x right, y up, looking down -z) from the KITTI camera frame."""
 
 
+MAX_IMAGE_PX = 4096
+"""Largest camera width or height a CameraConfig takes, in pixels (4K)."""
+
+
 @dataclass(frozen=True)
 class CameraConfig:
     """Pinhole camera with square pixels and a centred principal point.
@@ -68,9 +72,9 @@ class CameraConfig:
     """
 
     width_px: int = 416
-    """Image width in pixels (>= 1)."""
+    """Image width in pixels, in [1, MAX_IMAGE_PX = 4096]."""
     height_px: int = 128
-    """Image height in pixels (>= 1)."""
+    """Image height in pixels, in [1, MAX_IMAGE_PX = 4096]."""
     horizontal_fov_deg: float = KITTI_HORIZONTAL_FOV_DEG
     """Horizontal field of view between the outer pixel edges, in (0, 180) degrees."""
     near_m: float = 0.3
@@ -91,8 +95,15 @@ class CameraConfig:
     def __post_init__(self) -> None:
         for name in ("width_px", "height_px"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ConfigError(f"CameraConfig.{name} must be an integer >= 1, got {value!r}")
+            # The renderer allocates several (H, W) buffers: bound them before any work.
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | np.integer)
+                or not 1 <= value <= MAX_IMAGE_PX
+            ):
+                raise ConfigError(
+                    f"CameraConfig.{name} must be an integer in [1, {MAX_IMAGE_PX}], got {value!r}"
+                )
             object.__setattr__(self, name, int(value))
         if not 0.0 < self.horizontal_fov_deg < 180.0:
             raise ConfigError(

@@ -53,18 +53,24 @@ _FRACTION = itemgetter(2)
 _NORMAL = itemgetter(4)
 
 
+MAX_BEAMS = 256
+"""Most rings a LidarConfig takes (the largest real scanners have 128)."""
+MAX_AZIMUTH_STEPS = 8192
+"""Most rays per ring a LidarConfig takes."""
+
+
 @dataclass(frozen=True)
 class LidarConfig:
     """Ray pattern, range and intensity model of the LiDAR."""
 
     beams: int = 64
-    """Number of rings (elevations), >= 1."""
+    """Number of rings (elevations), in [1, MAX_BEAMS = 256] (real scanners have up to 128)."""
     elevation_max_deg: float = 2.0
     """Elevation of ring 0, in [-90, 90] degrees."""
     elevation_min_deg: float = -24.8
     """Elevation of the last ring, in [-90, elevation_max_deg]."""
     azimuth_steps: int = 250
-    """Rays per ring, >= 1."""
+    """Rays per ring, in [1, MAX_AZIMUTH_STEPS = 8192] (a 0.044 degree step over 360)."""
     horizontal_fov_deg: float = 90.0
     """Horizontal coverage, in (0, 360] degrees, centred on ``azimuth_center_deg``."""
     azimuth_center_deg: float = 0.0
@@ -83,10 +89,22 @@ class LidarConfig:
     """Exponential intensity fall-off with range, >= 0 per metre."""
 
     def __post_init__(self) -> None:
-        for name, low in (("beams", 1), ("azimuth_steps", 1), ("num_threads", 0)):
+        # Upper bounds: the ray arrays grow with beams x azimuth_steps, and a typo
+        # (beams=10**6) would allocate gigabytes before failing with MemoryError.
+        for name, low, high in (
+            ("beams", 1, MAX_BEAMS),
+            ("azimuth_steps", 1, MAX_AZIMUTH_STEPS),
+            ("num_threads", 0, 1024),
+        ):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
-                raise ConfigError(f"LidarConfig.{name} must be an integer >= {low}, got {value!r}")
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | np.integer)
+                or not low <= value <= high
+            ):
+                raise ConfigError(
+                    f"LidarConfig.{name} must be an integer in [{low}, {high}], got {value!r}"
+                )
             object.__setattr__(self, name, int(value))
         if not -90.0 <= self.elevation_max_deg <= 90.0:
             raise ConfigError(

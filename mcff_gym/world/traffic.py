@@ -66,6 +66,12 @@ def _check_range(name: str, value: tuple[float, float], upper: float) -> tuple[f
     return low, high
 
 
+MAX_LANES = 10
+"""Most lanes a TrafficConfig takes."""
+MAX_VEHICLES = 200
+"""Most other vehicles a TrafficConfig takes (each is simulated and drawn every step)."""
+
+
 @dataclass(frozen=True)
 class TrafficConfig:
     """Traffic on a straight highway.
@@ -78,9 +84,9 @@ class TrafficConfig:
     """
 
     lanes_count: int = 3
-    """Number of lanes, >= 1."""
+    """Number of lanes, in [1, MAX_LANES = 10]."""
     vehicles_count: int = 20
-    """Number of other vehicles, >= 0."""
+    """Number of other vehicles, in [0, MAX_VEHICLES = 200]."""
     vehicles_density: float = 1.0
     """highway-env's density factor (> 0): spacing between vehicles scales with 1 / density."""
     duration_s: float = 30.0
@@ -112,11 +118,19 @@ class TrafficConfig:
     """Uniform jitter in [0, 0.5] added to each channel of a vehicle's base paint."""
 
     def __post_init__(self) -> None:
-        for name, low in (("lanes_count", 1), ("vehicles_count", 0), ("policy_frequency_hz", 1)):
+        for name, low, high in (
+            ("lanes_count", 1, MAX_LANES),
+            ("vehicles_count", 0, MAX_VEHICLES),
+            ("policy_frequency_hz", 1, 100),
+        ):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | np.integer)
+                or not low <= value <= high
+            ):
                 raise ConfigError(
-                    f"TrafficConfig.{name} must be an integer >= {low}, got {value!r}"
+                    f"TrafficConfig.{name} must be an integer in [{low}, {high}], got {value!r}"
                 )
         sim = self.simulation_frequency_hz
         if (

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from hypothesis import strategies as st
 import mcff.env_commands as cli
 import mcff_gym.sandbox as sandbox
 from detector.boxes.geometry import boxes_to_corners, points_in_boxes, project_corners
+from detector.errors import DataError
 from detector.io.kitti import KittiDataset, frame_paths, read_calib, read_labels, read_split
 from mcff_gym.sandbox import SandboxConfig, generate, iter_frames, split_episodes
 from mcff_gym.sensing.camera import CameraConfig
@@ -278,11 +280,12 @@ def test_output_path_checks_come_before_any_work(tmp_path, monkeypatch):
 
 def test_overwrite_replaces_the_folder_and_a_failed_run_keeps_the_old_one(tmp_path, monkeypatch):
     out = tmp_path / "data"
-    out.mkdir()
-    (out / "old.txt").write_text("old")
-    generate(out, small(frames=1), overwrite=True, progress=False)
-    assert not (out / "old.txt").exists()
+    first = generate(out, small(frames=2), progress=False)
+    assert not first.replaced
+    summary = generate(out, small(frames=1), overwrite=True, progress=False)
+    assert summary.replaced
     assert (out / "training" / "image_2" / "000000.png").is_file()
+    assert not (out / "training" / "image_2" / "000001.png").is_file()
     before = folder_hashes(out)
 
     calls = []
@@ -415,3 +418,136 @@ def test_cli_road_renderer_changes_no_label_and_hardly_a_pixel(tmp_path):
         assert ((a.image != b.image).any(axis=-1)).sum() <= 10
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.labels.location, b.labels.location)
+
+
+# --- concurrent runs, unrelated files, interruptions ----------------------------------
+
+
+def test_overwrite_refuses_a_folder_holding_files_it_did_not_write(tmp_path, monkeypatch):
+    monkeypatch.setattr(sandbox, "Traffic", None)  # no work may start
+    out = tmp_path / "data"
+    (out / "training").mkdir(parents=True)
+    (out / "notes.txt").write_text("mine")
+    (out / "training" / "results").mkdir()
+    with pytest.raises(DataError, match="notes.txt, training/results") as exc:
+        generate(out, small(frames=1), overwrite=True, progress=False)
+    assert "refusing to overwrite" in str(exc.value)
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_a_second_run_on_a_locked_folder_is_refused_before_any_work(tmp_path, monkeypatch):
+    import fcntl
+
+    monkeypatch.setattr(sandbox, "Traffic", None)
+    out = tmp_path / "data"
+    # Another run holds the lock (flock conflicts between open files, even in one process).
+    with open(sandbox.lock_path(out), "a") as other:
+        fcntl.flock(other.fileno(), fcntl.LOCK_EX)
+        with pytest.raises(DataError, match="another run is writing"):
+            generate(out, small(frames=1), progress=False)
+    assert not out.exists()
+    assert not list(tmp_path.glob(".data.partial-*"))
+
+
+def test_a_folder_that_appears_during_the_run_is_never_replaced(tmp_path, monkeypatch):
+    out = tmp_path / "data"
+    real = sandbox._write_frames
+
+    def racing(root, config, progress):
+        result = real(root, config, progress)
+        # A writer that ignores the lock finishes first (a dataset, even: still not replaced).
+        (out / "training").mkdir(parents=True)
+        (out / "training" / "theirs.txt").write_text("theirs")
+        return result
+
+    monkeypatch.setattr(sandbox, "_write_frames", racing)
+    for overwrite in (False, True):
+        with pytest.raises(DataError, match="written by someone else"):
+            generate(out, small(frames=1), overwrite=overwrite, progress=False)
+        assert (out / "training" / "theirs.txt").read_text() == "theirs"
+        assert sorted(p.name for p in out.rglob("*")) == ["theirs.txt", "training"]
+        assert not list(tmp_path.glob(".data.partial-*"))
+        shutil.rmtree(out)
+
+
+SIGNAL_RUN = """
+import sys
+import mcff_gym.sandbox as sandbox
+from mcff.cli import main
+
+real = sandbox.write_frame
+
+def announcing(root, frame):
+    real(root, frame)
+    print("wrote", flush=True)  # the partial folder exists now
+
+sandbox.write_frame = announcing
+raise SystemExit(main(["sandbox", "generate", "--out", sys.argv[1], "--frames", "500",
+                       "--no-progress"]))
+"""
+
+
+def test_sigterm_removes_the_partial_folder_and_ends_with_one_line(tmp_path):
+    signum, status, line = 15, 143, "terminated (SIGTERM)"
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "data"
+    process = subprocess.Popen(
+        [sys.executable, "-c", SIGNAL_RUN, str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    try:
+        assert process.stdout is not None
+        assert process.stdout.readline().strip() == "wrote"
+        assert list(tmp_path.glob(".data.partial-*"))
+        process.send_signal(signal.Signals(signum))
+        _, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == status
+    # pybullet's C library prints its build time on import: not ours.
+    lines = [x for x in err.strip().splitlines() if not x.startswith("pybullet build time")]
+    assert lines == [f"mcff sandbox: {line}"]
+    assert not list(tmp_path.glob(".data.partial-*")) and not out.exists()
+
+
+def test_cli_unwritable_out_is_one_line_before_any_work(tmp_path, capsys, monkeypatch):
+    import os
+
+    from mcff.cli import main
+
+    monkeypatch.setattr(sandbox, "Traffic", None)
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real_access = os.access
+    # Root may write anywhere: a refused access check stands in for a read-only folder.
+    monkeypatch.setattr(
+        os, "access", lambda path, mode: False if Path(path) == locked else real_access(path, mode)
+    )
+    code = main(["sandbox", "generate", "--out", str(locked / "data"), "--frames", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "not writable" in err and str(locked) in err and "Traceback" not in err
+
+
+def test_ctrl_c_removes_the_partial_folder_and_ends_with_one_line(tmp_path, capsys, monkeypatch):
+    from mcff.cli import main
+
+    out = tmp_path / "data"
+    real = sandbox._write_frames
+
+    def interrupted(root, config, progress):
+        real(root, config, progress)
+        assert list(tmp_path.glob(".data.partial-*"))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sandbox, "_write_frames", interrupted)
+    code = main(["sandbox", "generate", "--out", str(out), "--frames", "1", "--no-progress"])
+    assert code == 130 and capsys.readouterr().err.strip() == "mcff sandbox: interrupted"
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from detector.errors import DataError
 from detector.frames import Frame, FrameMeta, ObjectLabels
 from detector.io import kitti as kitti_io
 
@@ -21,12 +22,15 @@ KITTI_000000_LABEL = (
 
 
 def _labels(n: int, rng: np.random.Generator, with_score: bool = False) -> ObjectLabels:
+    corners = rng.uniform(0, 400, (n, 2, 2))
+    # A valid 2D box: left <= right, top <= bottom (parse_labels refuses inverted ones).
+    bbox = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)
     return ObjectLabels(
         type=np.array(["Car"] * n),
         truncated=rng.uniform(0, 1, n),
         occluded=rng.integers(0, 4, n),
         alpha=rng.uniform(-np.pi, np.pi, n),
-        bbox=rng.uniform(0, 400, (n, 4)),
+        bbox=bbox,
         dimensions=rng.uniform(1, 5, (n, 3)),
         location=rng.normal(0, 20, (n, 3)),
         rotation_y=rng.uniform(-np.pi, np.pi, n),
@@ -207,3 +211,35 @@ def test_frame_ids_are_six_digits():
     assert kitti_io.format_frame_id(12) == "000012"
     with pytest.raises(ValueError):
         kitti_io.format_frame_id(-1)
+
+
+RESULT_LINE = "Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59"
+
+
+@pytest.mark.parametrize(
+    ("fields", "reason"),
+    [
+        ({15: "nan"}, "NaN or infinite"),
+        ({15: "inf"}, "NaN or infinite"),
+        ({4: "nan"}, "NaN or infinite"),
+        ({8: "-1.65"}, "negative 3D size"),
+        ({10: "-3.64"}, "negative 3D size"),
+        ({4: "700", 6: "600"}, "inverted 2D box"),
+        ({5: "300"}, "inverted 2D box"),
+    ],
+)
+def test_bad_result_values_are_refused_naming_file_and_line(tmp_path, fields, reason):
+    row = (RESULT_LINE + " 0.9").split()
+    for index, value in fields.items():
+        row[index] = value
+    path = tmp_path / "000007.txt"
+    path.write_text(RESULT_LINE + " 0.5\n\n" + " ".join(row) + "\n")
+    with pytest.raises(DataError, match=reason) as exc:
+        kitti_io.read_labels(path)
+    assert f"{path}, line 3" in str(exc.value)
+
+
+def test_dont_care_keeps_kittis_placeholder_sizes():
+    line = "DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10"
+    labels = kitti_io.parse_labels(line)
+    assert len(labels) == 1 and labels.dimensions[0, 0] == -1
