@@ -157,19 +157,27 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
                 f"give either config or keyword options, not both (got {sorted(kwargs)})"
             )
         self.config = config if config is not None else DriveConfig.from_kwargs(**kwargs)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ConfigError(
-                f"render_mode must be None or one of {self.metadata['render_modes']}, "
-                f"got {render_mode!r}"
-            )
         if render_mode == "human" and not _has_display():
             # matplotlib would fall back on a non-interactive backend and show nothing.
             raise ConfigError(
                 "render_mode='human' needs a display, and this machine has none (no DISPLAY "
                 "or WAYLAND_DISPLAY): use render_mode='rgb_array' and save the frames"
             )
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": self.config.policy_frequency_hz}
+        # The class lists "human" (so that gym.make passes it here, to be refused
+        # headless, instead of wrapping the env in its own HumanRendering); an
+        # instance lists it only where a window can open, for the env checkers.
+        modes = [m for m in self.metadata["render_modes"] if m != "human" or _has_display()]
+        self.metadata = {
+            **self.metadata,
+            "render_modes": modes,
+            "render_fps": self.config.policy_frequency_hz,
+        }
         cfg = self.config
         self._closed = False
         self.traffic: Traffic | None = None
