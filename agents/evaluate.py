@@ -560,8 +560,27 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+def _space_fits(policy_space: Any, env_space: Any) -> bool:
+    """Whether the env's observations, trimmed by :func:`policy_observation`, fit the policy.
+
+    A Dict policy space fits when every key it has is in the env's space with
+    the same subspace; keys the env adds later (e.g. ``clear_range``) are dropped.
+    """
+    from gymnasium import spaces
+
+    if isinstance(policy_space, spaces.Dict) and isinstance(env_space, spaces.Dict):
+        return all(
+            key in env_space.spaces and env_space.spaces[key] == sub
+            for key, sub in policy_space.spaces.items()
+        )
+    return bool(policy_space == env_space)
+
+
 def check_policy_fits(policy: Any, env: Any, label: str) -> None:
     """PolicyError naming ``label`` when ``policy`` was trained on another observation space.
+
+    The env may hold keys the policy's Dict space lacks (they are dropped
+    before ``predict``); a missing key or a differently shaped one does not fit.
 
     SB3 would otherwise fail inside ``predict`` with a bare AssertionError (or
     silently feed a differently shaped observation). Policies without an
@@ -571,7 +590,7 @@ def check_policy_fits(policy: Any, env: Any, label: str) -> None:
     space = getattr(model, "observation_space", None)
     if space is None:
         return
-    if space != env.observation_space:
+    if not _space_fits(space, env.observation_space):
         raise PolicyError(
             f"policy {label} was trained on another observation space than this env's "
             f"(policy {_space_summary(space)}; env {_space_summary(env.observation_space)}): "

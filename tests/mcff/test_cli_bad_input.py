@@ -112,6 +112,15 @@ def test_a_policy_of_another_observation_space_is_refused_naming_it():
     Env.observation_space = Policy.observation_space
     check_policy_fits(Policy(), Env(), "runs/a.zip")
     check_policy_fits(object(), Env(), "idle")  # no space: the rules fit every env
+    # Keys the env added since the policy was trained are dropped before predict: they fit;
+    # a key the policy needs and the env lacks does not.
+    Env.observation_space = spaces.Dict(
+        {"objects": spaces.Box(-1, 1, (5, 7)), "clear_range": spaces.Box(0, 1, (5,))}
+    )
+    check_policy_fits(Policy(), Env(), "runs/a.zip")
+    Env.observation_space = spaces.Dict({"clear_range": spaces.Box(0, 1, (5,))})
+    with pytest.raises(PolicyError, match="another observation space"):
+        check_policy_fits(Policy(), Env(), "runs/a.zip")
 
 
 # --- arguments --------------------------------------------------------------------------
