@@ -56,6 +56,7 @@ from detector.conformal.calibrators import (
     BoxwiseCQR,
     CoordinateCQR,
     MondrianCQR,
+    NormalizedCQR,
     load_calibrator,
 )
 from detector.errors import ConfigError
@@ -70,11 +71,22 @@ from detector.proposals.proposal_set import Proposals, merge_proposals, oracle_p
 
 ProposalSource = Literal["merged", "rgb", "lidar", "oracle"]
 PROPOSAL_SOURCES: tuple[str, ...] = ("merged", "rgb", "lidar", "oracle")
-CalibrationKind = Literal["coordinate", "boxwise", "mondrian", "none"]
-CALIBRATION_KINDS: tuple[str, ...] = ("coordinate", "boxwise", "mondrian", "none")
-CALIBRATOR_CLASSES: dict[str, type[CoordinateCQR | BoxwiseCQR | MondrianCQR]] = {
+CalibrationKind = Literal[
+    "coordinate", "boxwise", "normalized", "normalized_coordinate", "mondrian", "none"
+]
+CALIBRATION_KINDS: tuple[str, ...] = (
+    "coordinate",
+    "boxwise",
+    "normalized",
+    "normalized_coordinate",
+    "mondrian",
+    "none",
+)
+CALIBRATOR_CLASSES: dict[str, type[CoordinateCQR | BoxwiseCQR | NormalizedCQR | MondrianCQR]] = {
     "coordinate": CoordinateCQR,
     "boxwise": BoxwiseCQR,
+    "normalized": NormalizedCQR,
+    "normalized_coordinate": NormalizedCQR,
     "mondrian": MondrianCQR,
 }
 """Checkpoint key in ``calibrators`` -> calibrator class."""
@@ -102,6 +114,8 @@ class DetectorConfig:
     """Exponent ``w`` of the proposal score in the detection score, in [0, 1]."""
     calibration: CalibrationKind = "coordinate"
     """Stored calibrator giving the bounds: ``"coordinate"``, ``"boxwise"``,
+    ``"normalized"`` / ``"normalized_coordinate"`` (normalised CQR, box-wise or
+    per coordinate: the correction scales with each box's own raw width),
     ``"mondrian"``, or ``"none"`` (the raw quantile corners)."""
     max_half_width_m: float = 100.0
     """Cap on ``|bound - mean corner|``, metres, > 0 (only reached by infinite offsets)."""
@@ -278,7 +292,9 @@ class MCFFDetector:
         self.__dict__.update(state)
         self._set_networks()
 
-    def _pick_calibrator(self, kind: str) -> CoordinateCQR | BoxwiseCQR | MondrianCQR | None:
+    def _pick_calibrator(
+        self, kind: str
+    ) -> CoordinateCQR | BoxwiseCQR | NormalizedCQR | MondrianCQR | None:
         if kind == "none":
             return None
         if kind not in self.calibrators:

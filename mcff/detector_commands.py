@@ -9,8 +9,9 @@ group alone, for tests.
 ``mcff detector train --data DIR --out CKPT [--epochs E] [--seed S] [--modalities M]
 [--fixed-nmi X] [--batch-size B] [--proposal-epochs P] [--proposal-stride 4|8] [--resume]``,
 ``mcff detector calibrate --data DIR --checkpoint CKPT [--split calib] [--alpha 0.1]
-[--out CKPT2] [--lidar-set FIELD=VALUE]``, ``mcff detector predict --data DIR --split test
---checkpoint CKPT|default [--calibration coordinate|boxwise|mondrian|none]
+[--match centre|iou] [--out CKPT2] [--lidar-set FIELD=VALUE]``,
+``mcff detector predict --data DIR --split test --checkpoint CKPT|default
+[--calibration coordinate|boxwise|normalized|...|none]
 [--proposals merged|rgb|lidar|oracle] --out PRED [--overwrite] [--lidar-set FIELD=VALUE]``,
 ``mcff detector bench --checkpoint CKPT|default [--data DIR]``
 and ``mcff detector plot --log CSV --out PNG``: each checks its input (folders, split
@@ -19,13 +20,19 @@ each takes ``--json OUT``. The logic lives in ``detector.training.train``,
 ``detector.conformal.calibrate``, ``detector.detect``, ``detector.bench`` and
 ``detector.training.training_log``.
 
-``mcff detector eval --data DIR --split test --pred PRED [--json OUT] [--iou 0.7]``
-needs only ``DIR/training/label_2`` and ``DIR/ImageSets/<split>.txt`` (and
-reads ``DIR/meta/<id>.json`` for the image scale where present). ``PRED``
-holds KITTI result files ``<id>.txt``; a listed frame without one counts as
-no detections (with one warning). Where ``PRED`` has ``<id>.npz`` bounds
+``mcff detector eval --data DIR --split test --pred PRED [--json OUT] [--iou 0.7]
+[--weather PRESET] [--alpha 0.1]`` needs only ``DIR/training/label_2`` and
+``DIR/ImageSets/<split>.txt`` (and reads ``DIR/meta/<id>.json`` for the image
+scale where present). ``PRED`` holds KITTI result files ``<id>.txt``; a listed
+frame without one counts as no detections (with one warning). Where ``PRED`` has ``<id>.npz`` bounds
 files, MAU, coverage, interval widths and the uncertainty-aware AP3D
-(``Car_3d_unc/...``, beside standard AP3D) are reported too.
+(``Car_3d_unc/...``, beside standard AP3D) are reported too. The headline
+coverage (``coverage_coordinate``, ``coverage_box``) is over every detection
+matched to a car by the honest centre rule (bird's-eye centre distance < 2 m,
+greedy by score); the coverage over the detections matched at 3D IoU >=
+``--iou`` is reported beside it as ``*_iou_conditional`` (conditional on a
+good box), with the coverage by IoU bucket, the mean interval score at
+``--alpha`` and the detected share of the visible (moderate) cars.
 """
 
 from __future__ import annotations
@@ -82,7 +89,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--split", default="test", help="split list DIR/ImageSets/<split>.txt")
     ev.add_argument("--pred", required=True, type=Path, help="folder of <id>.txt [+ <id>.npz]")
     ev.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
-    ev.add_argument("--iou", type=_iou, default=0.7, help="IoU threshold (default 0.7)")
+    ev.add_argument(
+        "--iou",
+        type=_iou,
+        default=0.7,
+        help="IoU threshold of AP and of the conditional coverage (default 0.7)",
+    )
+    ev.add_argument(
+        "--alpha",
+        type=_iou,
+        default=0.1,
+        help="nominal miscoverage of the interval score (default 0.1)",
+    )
     ev.add_argument(
         "--weather",
         default=None,
@@ -191,7 +209,14 @@ def run_eval(args: argparse.Namespace) -> int:
     figures: dict[str, object] = {}
     if with_bounds:
         result, unc = evaluate_with_uncertainty(
-            loaded.gt, loaded.dt, lower, upper, image_scale=loaded.image_scale, config=config
+            loaded.gt,
+            loaded.dt,
+            lower,
+            upper,
+            image_scale=loaded.image_scale,
+            config=config,
+            match="centre",
+            alpha=args.alpha,
         )
     else:
         result = evaluate(loaded.gt, loaded.dt, image_scale=loaded.image_scale, config=config)
@@ -266,7 +291,14 @@ def _add_progress(parser: argparse.ArgumentParser) -> None:
 # Spelled out rather than imported, so that building the parser does not load
 # torch (`mcff --help` stays fast); a test checks them against detector.detect/model.
 PROPOSAL_SOURCES = ("merged", "rgb", "lidar", "oracle")
-CALIBRATION_KINDS = ("coordinate", "boxwise", "mondrian", "none")
+CALIBRATION_KINDS = (
+    "coordinate",
+    "boxwise",
+    "normalized",
+    "normalized_coordinate",
+    "mondrian",
+    "none",
+)
 MODALITIES = ("fusion", "camera", "lidar")
 
 
@@ -317,8 +349,10 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         "calibrate",
         help="fit the conformal calibrators on held-out frames and store them in the checkpoint",
         description="Runs the detector uncalibrated on DIR/ImageSets/<split>.txt, matches its "
-        "detections to ground-truth cars at 3D IoU >= --match-iou and fits the coordinate, "
-        "boxwise and mondrian calibrators; writes CKPT in place unless --out is given.",
+        "detections to ground-truth cars (--match centre: nearest car with bird's-eye centre "
+        "distance < 2 m, greedy by score; --match iou: 3D IoU >= --match-iou) and fits the "
+        "coordinate, boxwise, normalized, normalized_coordinate and mondrian calibrators; "
+        "writes CKPT in place unless --out is given.",
     )
     ca.add_argument("--data", required=True, type=Path, help="KITTI-layout folder")
     ca.add_argument("--checkpoint", required=True, help="CKPT or 'default'")
@@ -326,10 +360,17 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     ca.add_argument("--alpha", type=probability, default=0.1, help="miscoverage (default 0.1)")
     ca.add_argument("--out", type=Path, default=None, metavar="CKPT2", help="write here instead")
     ca.add_argument(
+        "--match",
+        choices=("centre", "iou"),
+        default="centre",
+        help="matching rule of the calibration objects: centre (default; never looks at how "
+        "well the box fits) or iou (the former rule, at --match-iou: only good boxes)",
+    )
+    ca.add_argument(
         "--match-iou",
         type=unit_interval,
         default=0.7,
-        help="3D IoU a detection needs to count (default 0.7, the evaluation's)",
+        help="with --match iou: the 3D IoU a detection needs to count (default 0.7)",
     )
     ca.add_argument(
         "--proposals",
@@ -589,19 +630,26 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 nmi_bins=args.nmi_bins,
                 nmi_bins_split=args.nmi_bins_split,
                 lidar_overrides=lidar_overrides,
+                match=args.match,
             )
         except ValueError as exc:
             return usage_error("detector calibrate", exc, status=1)
     for w in caught:
         print(f"mcff detector calibrate: warning: {w.message}", file=sys.stderr)
+    rule = (
+        f"by centre distance < {summary.max_distance_m} m"
+        if summary.match == "centre"
+        else f"at 3D IoU >= {summary.match_iou}"
+    )
     print(
         f"{summary.num_frames} frames of split {summary.split!r}: {summary.num_detections} "
-        f"detections, {summary.num_gt} cars, n = {summary.n['coordinate']} matched at 3D IoU >= "
-        f"{summary.match_iou} (at least {summary.n['min_needed']} needed for alpha "
+        f"detections, {summary.num_gt} cars, n = {summary.n['coordinate']} matched {rule} "
+        f"(at least {summary.n['min_needed']} needed for alpha "
         f"{summary.alpha}); mondrian bins {list(summary.mondrian_bins)} at NMI edges "
         f"{list(summary.nmi_edges)}; raw quantile coverage {summary.raw_coverage:.3f}"
     )
-    print(f"wrote calibrators coordinate, boxwise, mondrian into {summary.checkpoint}")
+    names = ", ".join(k for k in summary.n if k != "min_needed")
+    print(f"wrote calibrators {names} into {summary.checkpoint}")
     _write_json(args.json, summary.to_dict())
     return 0
 

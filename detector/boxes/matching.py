@@ -1,11 +1,17 @@
 """Greedy one-to-one matching of scored detections to ground truth.
 
 Detections in descending score (stable on ties) each take the free ground
-truth of highest affinity, if that affinity reaches the threshold. With 3D
-IoU as the affinity this is the matching of coverage and calibration
-(``match_detections``); ``box_errors`` uses the negated
-bird's-eye centre distance, so that a box too far off for IoU 0.7 still
-finds its car.
+truth of highest affinity, if that affinity reaches the threshold.
+
+- ``match_by_centre``: the honest rule of calibration and coverage
+  (docs/design.md §5): each detection takes the nearest free car whose
+  bird's-eye centre (camera ``x``, ``z``) lies strictly within 2 m. It never
+  looks at how well the box fits, so a badly sized or rotated box still
+  finds its car and the guarantee speaks about it too.
+- ``match_detections``: greedy at 3D IoU ``>= threshold``. Matching at IoU
+  0.7 keeps only boxes that are already good, so a coverage measured on it
+  is conditional on a good box; it is kept for that side figure and for the
+  old calibration (``match="iou"``).
 """
 
 from __future__ import annotations
@@ -38,6 +44,41 @@ def greedy_match(affinity: np.ndarray, scores: np.ndarray, threshold: float) -> 
             match[k] = best
             free[best] = False
     return match
+
+
+def bev_centre_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K, 7), (G, 7) camera boxes -> (K, G) distance of their centres in camera ``x, z``, metres.
+
+    A camera box is ``h, w, l, x, y, z, ry`` with ``(x, y, z)`` its bottom-face
+    centre, whose ``x`` and ``z`` are those of the box's centre.
+    """
+    a_xz = np.asarray(a, dtype=np.float64).reshape(-1, 7)[:, [3, 5]]
+    b_xz = np.asarray(b, dtype=np.float64).reshape(-1, 7)[:, [3, 5]]
+    return np.linalg.norm(a_xz[:, None, :] - b_xz[None, :, :], axis=-1)
+
+
+def match_by_centre(
+    det_boxes: np.ndarray,
+    det_scores: np.ndarray,
+    gt_boxes: np.ndarray,
+    max_distance_m: float = 2.0,
+) -> np.ndarray:
+    """(K,) gt row of each detection, -1 if none: the honest centre-distance rule.
+
+    Detections in descending score (stable on ties) each take the nearest
+    unmatched car (the lower row on a tie of distances) whose bird's-eye
+    centre distance is strictly below ``max_distance_m`` (metres, finite and
+    > 0). ``det_boxes`` (K, 7), ``gt_boxes`` (G, 7) camera boxes.
+    """
+    if not (np.isfinite(max_distance_m) and max_distance_m > 0):
+        raise ValueError(f"max_distance_m must be finite and > 0 (metres), got {max_distance_m}")
+    det_scores = np.asarray(det_scores, dtype=np.float64).reshape(-1)
+    if len(det_scores) == 0 or len(gt_boxes) == 0:
+        return np.full(len(det_scores), -1, dtype=np.int64)
+    # greedy_match accepts affinity >= threshold; the next float above
+    # -max_distance_m turns that into the strict distance < max_distance_m.
+    threshold = float(np.nextafter(-float(max_distance_m), 0.0))
+    return greedy_match(-bev_centre_distance(det_boxes, gt_boxes), det_scores, threshold)
 
 
 def match_detections(

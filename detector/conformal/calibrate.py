@@ -2,32 +2,41 @@
 
 ``calibrate`` runs the detector *uncalibrated* (raw quantile corners) on the
 frames of a calibration split, exactly as it runs at test time (same
-proposals, score threshold and NMS), matches its detections to the ground-truth
-cars greedily by score at 3D IoU ``>= match_iou``
-(:func:`detector.boxes.matching.match_detections`), and fits on the matched
-pairs ``(Q_l, Q_h, y = gt corners, nmi)``:
+proposals, score threshold and NMS), matches its detections to the
+ground-truth cars and fits on the matched pairs ``(Q_l, Q_h, y = gt corners,
+nmi)``:
 
 - ``"coordinate"``: :class:`~detector.conformal.calibrators.CoordinateCQR` (each of the 24
   coordinates at level ``1 - alpha``, the paper's per-dimension bounds);
 - ``"boxwise"``: :class:`~detector.conformal.calibrators.BoxwiseCQR` (all 24 at once);
+- ``"normalized"`` / ``"normalized_coordinate"``:
+  :class:`~detector.conformal.calibrators.NormalizedCQR` in boxwise / coordinate
+  mode (the score divided by each box's own raw width, so that the
+  correction grows where the model is unsure);
 - ``"mondrian"``: :class:`~detector.conformal.calibrators.MondrianCQR` in coordinate mode
   with the fixed NMI bin edges ``nmi_edges`` (default (0.25, 0.5, 0.75)):
   fixed edges do not depend on the calibration set, which the per-bin
   guarantee needs.
 
-Which population the guarantee is about: coverage is evaluated (``mcff
-detector eval``) over detections matched at the evaluation IoU, 0.7 by
-default. Calibrating on the detections matched at the same IoU makes the
-calibration and test objects exchangeable, so the coverage there is in
-``[1 - alpha, 1 - alpha + 1/(n + 1)]``; a lower ``match_iou`` adds worse
-localised objects, which widens the bounds (conservative at IoU 0.7). Hence
-the default ``match_iou = 0.7``. Unmatched detections (false positives) get
-bounds too, but no guarantee speaks about them.
+Which population the guarantee is about (``match``): by default
+(``"centre"``) every detection that the honest rule
+(:func:`detector.boxes.matching.match_by_centre`: greedy by score, nearest
+unmatched car with bird's-eye centre distance < ``max_distance_m``) gives a
+car, however badly it fits; ``mcff detector eval`` measures its headline
+coverage over the same population, so calibration and test objects are
+exchangeable and the coverage there is in ``[1 - alpha, 1 - alpha + 1/(n +
+1)]``. ``"iou"`` is the former rule, greedy at 3D IoU ``>= match_iou``
+(:func:`detector.boxes.matching.match_detections`): it keeps only boxes that
+already fit, so its guarantee is conditional on a good box and says nothing
+about the wrong ones. Unmatched detections (false positives) get bounds
+too, but no guarantee speaks about them.
 
 The calibrators' ``state_dict()``s go into the checkpoint's ``calibrators``
-under those three names, and the settings and counts into
-``meta["calibration"]``; every other entry is kept. The file is written
-atomically, in place unless ``out_path`` is given.
+under those names, and the settings and counts into
+``meta["calibration"]`` (with ``"match"``; a checkpoint calibrated before the
+field existed was matched by IoU, which :func:`calibration_match` reads back);
+every other entry is kept. The file is written atomically, in place unless
+``out_path`` is given.
 """
 
 from __future__ import annotations
@@ -37,16 +46,17 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from detector.boxes.geometry import boxes_to_corners
-from detector.boxes.matching import match_detections
+from detector.boxes.matching import match_by_centre, match_detections
 from detector.conformal.calibrators import (
     BoxwiseCQR,
     CoordinateCQR,
     MondrianCQR,
+    NormalizedCQR,
     SmallCalibrationSetWarning,
     min_calibration_size,
 )
@@ -61,6 +71,46 @@ from detector.io.checkpoint import (
 
 DEFAULT_NMI_EDGES = (0.25, 0.5, 0.75)
 """Interior NMI bin edges of the Mondrian calibrator."""
+
+MatchRule = Literal["centre", "iou"]
+MATCH_RULES: tuple[str, ...] = ("centre", "iou")
+"""How detections are matched to cars: the honest centre rule (default) or 3D IoU."""
+DEFAULT_MAX_DISTANCE_M = 2.0
+"""Bird's-eye centre distance (metres) below which the centre rule matches."""
+
+
+def _check_match(match: str, match_iou: float, max_distance_m: float) -> None:
+    if match not in MATCH_RULES:
+        raise ValueError(f"match must be one of {MATCH_RULES}, got {match!r}")
+    if not 0.0 <= match_iou <= 1.0:
+        raise ValueError(f"match_iou must lie in [0, 1], got {match_iou}")
+    if not (np.isfinite(max_distance_m) and max_distance_m > 0):
+        raise ValueError(f"max_distance_m must be finite and > 0 (metres), got {max_distance_m}")
+
+
+def match_to_cars(
+    det_boxes: np.ndarray,
+    det_scores: np.ndarray,
+    car_boxes: np.ndarray,
+    match: str = "centre",
+    match_iou: float = 0.7,
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
+) -> np.ndarray:
+    """(K,) car row of each detection (-1: none) under rule ``match`` (module docstring)."""
+    _check_match(match, match_iou, max_distance_m)
+    if match == "centre":
+        return match_by_centre(det_boxes, det_scores, car_boxes, max_distance_m)
+    return match_detections(det_boxes, det_scores, car_boxes, match_iou)
+
+
+def calibration_match(meta: Mapping[str, Any]) -> str:
+    """The matching rule a checkpoint's ``meta`` says its calibrators were fitted on.
+
+    Checkpoints calibrated before ``meta["calibration"]["match"]`` existed were
+    all matched at 3D IoU, so a missing field reads ``"iou"``.
+    """
+    settings = meta.get("calibration", {}) or {}
+    return str(settings.get("match", "iou"))
 
 
 @dataclass(frozen=True)
@@ -98,6 +148,9 @@ class CalibrationSummary:
     nmi_edges: tuple[float, ...]
     raw_coverage: float
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    match: str = "centre"
+    """``"centre"`` or ``"iou"``: the matching rule (``match_iou`` only counts for iou)."""
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M
 
     def to_dict(self) -> dict[str, Any]:
         out = dict(vars(self))
@@ -110,12 +163,17 @@ class CalibrationSummary:
 
 
 def collect_calibration_set(
-    detector: MCFFDetector, frames: Sequence[Frame] | Any, match_iou: float
+    detector: MCFFDetector,
+    frames: Sequence[Frame] | Any,
+    match_iou: float = 0.7,
+    match: str = "centre",
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
 ) -> CalibrationSet:
     """Run ``detector`` (its calibration switched off) on labelled frames and keep
-    the detections matched to a ground-truth car at 3D IoU ``>= match_iou``."""
-    if not 0.0 <= match_iou <= 1.0:
-        raise ValueError(f"match_iou must lie in [0, 1], got {match_iou}")
+    the detections matched to a ground-truth car: by centre distance <
+    ``max_distance_m`` (``match="centre"``) or at 3D IoU ``>= match_iou``
+    (``match="iou"``)."""
+    _check_match(match, match_iou, max_distance_m)
     raw = detector.with_config(replace(detector.config, calibration="none"))
     q_lo, q_hi, y, nmi = [], [], [], []
     n_det = n_gt = 0
@@ -126,11 +184,11 @@ def collect_calibration_set(
         det = raw.detect(frame)
         n_det += len(det)
         n_gt += len(cars)
-        match = match_detections(det.boxes, det.score, cars.boxes, match_iou)
-        hit = match >= 0
+        rows = match_to_cars(det.boxes, det.score, cars.boxes, match, match_iou, max_distance_m)
+        hit = rows >= 0
         q_lo.append(det.lower[hit])
         q_hi.append(det.upper[hit])
-        y.append(boxes_to_corners(cars.boxes[match[hit]]).reshape(-1, 8, 3))
+        y.append(boxes_to_corners(cars.boxes[rows[hit]]).reshape(-1, 8, 3))
         nmi.append(det.nmi[hit])
 
     def stack(parts: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
@@ -147,7 +205,12 @@ def collect_calibration_set(
 
 
 def nmi_quantile_edges(
-    detector: MCFFDetector, frames: Sequence[Frame] | Any, match_iou: float, bins: int
+    detector: MCFFDetector,
+    frames: Sequence[Frame] | Any,
+    match_iou: float,
+    bins: int,
+    match: str = "centre",
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
 ) -> tuple[float, ...]:
     """``bins - 1`` interior edges splitting the clipped NMI of the matched detections
     of ``frames`` into ``bins`` equal-count bins.
@@ -159,11 +222,15 @@ def nmi_quantile_edges(
     """
     if not (isinstance(bins, int) and bins >= 2):
         raise ValueError(f"bins must be an integer >= 2, got {bins!r}")
-    nmi = np.clip(collect_calibration_set(detector, frames, match_iou).nmi, 0.0, 1.0)
+    data = collect_calibration_set(detector, frames, match_iou, match, max_distance_m)
+    nmi = np.clip(data.nmi, 0.0, 1.0)
     if len(nmi) < bins:
-        raise ValueError(
-            f"{len(nmi)} matched detections cannot give {bins} NMI bins (at 3D IoU >= {match_iou})"
+        rule = (
+            f"centre distance < {max_distance_m} m"
+            if match == "centre"
+            else f"3D IoU >= {match_iou}"
         )
+        raise ValueError(f"{len(nmi)} matched detections cannot give {bins} NMI bins ({rule})")
     edges = np.quantile(nmi, np.arange(1, bins) / bins)
     if np.any(np.diff(edges) <= 0):
         raise ValueError(f"NMI quantile edges {edges.tolist()} are not increasing: NMI is constant")
@@ -173,19 +240,23 @@ def nmi_quantile_edges(
 def fit_calibrators(
     data: CalibrationSet, alpha: float, nmi_edges: Sequence[float] = DEFAULT_NMI_EDGES
 ) -> tuple[dict[str, dict[str, Any]], tuple[str, ...]]:
-    """Fit the three calibrators on ``data`` -> (their state dicts, warning messages).
+    """Fit the calibrators on ``data`` -> (their state dicts by name, warning messages).
 
     Raises ValueError when ``data`` is empty (nothing to calibrate on).
     """
     if len(data) == 0:
         raise ValueError(
-            "no detection matched a ground-truth car: nothing to calibrate on (a lower "
-            "match_iou, more calibration frames or a better-trained checkpoint helps)"
+            "no detection matched a ground-truth car: nothing to calibrate on (more "
+            "calibration frames, centre matching or a better-trained checkpoint helps)"
         )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", SmallCalibrationSetWarning)
         coordinate = CoordinateCQR(alpha=alpha).fit(data.q_lo, data.q_hi, data.y)
         boxwise = BoxwiseCQR(alpha=alpha).fit(data.q_lo, data.q_hi, data.y)
+        normalized = NormalizedCQR(alpha=alpha, mode="boxwise").fit(data.q_lo, data.q_hi, data.y)
+        normalized_coordinate = NormalizedCQR(alpha=alpha, mode="coordinate").fit(
+            data.q_lo, data.q_hi, data.y
+        )
         mondrian = MondrianCQR(alpha=alpha, bin_edges=tuple(nmi_edges)).fit(
             data.q_lo, data.q_hi, data.y, data.nmi
         )
@@ -195,6 +266,8 @@ def fit_calibrators(
     states = {
         "coordinate": coordinate.state_dict(),
         "boxwise": boxwise.state_dict(),
+        "normalized": normalized.state_dict(),
+        "normalized_coordinate": normalized_coordinate.state_dict(),
         "mondrian": mondrian.state_dict(),
     }
     return states, messages
@@ -213,6 +286,8 @@ def calibrate(
     nmi_bins: int | None = None,
     nmi_bins_split: str = "train",
     lidar_overrides: Mapping[str, Any] | None = None,
+    match: str = "centre",
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
 ) -> CalibrationSummary:
     """Fit and store the conformal calibrators of a checkpoint (module docstring).
 
@@ -224,6 +299,9 @@ def calibrate(
     detections of split ``nmi_bins_split`` (``nmi_quantile_edges``; not ``split``).
     ``lidar_overrides`` (as in :meth:`MCFFDetector.from_checkpoint`) changes the
     LiDAR stage the calibration runs, and the written checkpoint stores it.
+    ``match``: ``"centre"`` (default; centre distance < ``max_distance_m``) or
+    ``"iou"`` (3D IoU ``>= match_iou``, the former rule), for the calibration
+    objects and the NMI edges alike.
     """
     from tqdm.auto import tqdm
 
@@ -231,6 +309,7 @@ def calibrate(
 
     if not 0.0 < alpha < 1.0:
         raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
+    _check_match(match, match_iou, max_distance_m)
     source = resolve_checkpoint(checkpoint_path)
     if str(checkpoint_path) == "default" and out_path is None:
         raise ValueError(
@@ -252,11 +331,13 @@ def calibrate(
                 "from the calibration objects break the per-bin guarantee"
             )
         bin_frames = (dataset.frame(i) for i in dataset.ids(nmi_bins_split))
-        nmi_edges = nmi_quantile_edges(detector, bin_frames, match_iou, nmi_bins)
+        nmi_edges = nmi_quantile_edges(
+            detector, bin_frames, match_iou, nmi_bins, match, max_distance_m
+        )
         edges_source = f"{nmi_bins} equal-count bins of split {nmi_bins_split!r}"
     frames = (dataset.frame(i) for i in ids)
     iterator = tqdm(frames, total=len(ids), desc="calibrate", disable=not progress)
-    data = collect_calibration_set(detector, iterator, match_iou)
+    data = collect_calibration_set(detector, iterator, match_iou, match, max_distance_m)
     states, messages = fit_calibrators(data, alpha, nmi_edges)
     for message in messages:
         warnings.warn(message, SmallCalibrationSetWarning, stacklevel=2)
@@ -271,18 +352,25 @@ def calibrate(
         num_frames=len(ids),
         num_detections=data.num_detections,
         num_gt=data.num_gt,
-        n={"coordinate": n, "boxwise": n, "mondrian": n, "min_needed": min_calibration_size(alpha)},
+        n={
+            **{name: n for name in states},
+            "min_needed": min_calibration_size(alpha),
+        },
         mondrian_bins=tuple(int(c) for c in counts),
         nmi_edges=tuple(float(e) for e in nmi_edges),
         raw_coverage=float(raw_inside.mean()),
         warnings=messages,
+        match=match,
+        max_distance_m=float(max_distance_m),
     )
     meta = dict(payload.get("meta", {}))
     meta["calibration"] = {
         "data": str(data_dir),
         "split": split,
         "alpha": float(alpha),
+        "match": match,
         "match_iou": float(match_iou),
+        "max_distance_m": float(max_distance_m),
         "nmi_edges": [float(e) for e in nmi_edges],
         "nmi_edges_source": edges_source,
         "n": n,

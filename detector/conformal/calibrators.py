@@ -50,6 +50,7 @@ __all__ = [
     "Calibrator",
     "CoordinateCQR",
     "MondrianCQR",
+    "NormalizedCQR",
     "NotFittedError",
     "SmallCalibrationSetWarning",
     "aci_error_bound",
@@ -554,6 +555,131 @@ class BoxwiseCQR:
 
 
 @dataclass(eq=False)
+class NormalizedCQR:
+    """Normalised CQR: the score scaled by each object's own raw width.
+
+    The locally adaptive (normalised) conformal score of Papadopoulos et al.
+    ("Normalized nonconformity measures for regression conformal prediction",
+    2008) and Lei et al. ("Distribution-free predictive inference for
+    regression", JASA 2018, Sec. 5.2), on the CQR scores of Romano et al.
+    (2019). With ``w_i,d = max(hi_i,d - lo_i,d, scale_floor)`` the object's
+    own raw interval width::
+
+        boxwise:     s_i  = max_d  max(lo_i,d - y_i,d, y_i,d - hi_i,d) / w_i,d
+                     q    = the ceil((n + 1)(1 - alpha))-th smallest of s_1 .. s_n
+                     C(x) = [lo - q w(x), hi + q w(x)]   (every coordinate)
+        coordinate:  s_i,d = max(lo_i,d - y_i,d, y_i,d - hi_i,d) / w_i,d
+                     q_d  = the same rank of s_1,d .. s_n,d
+                     C(x)_d = [lo_d - q_d w_d(x), hi_d + q_d w_d(x)]
+
+    (``+inf`` when the rank exceeds ``n``). ``w`` depends only on the
+    prediction, never on ``y``, and ``w > 0``, so ``s_i <= q`` iff object ``i``
+    lies in ``C`` (all coordinates, or coordinate ``d``): on exchangeable data
+    the coverage is at least ``1 - alpha`` and, without ties, at most
+    ``1 - alpha + 1/(n + 1)``, as for ``BoxwiseCQR`` / ``CoordinateCQR``. Unlike
+    theirs, the correction grows with the object's raw width: a box the model
+    itself is unsure of gets wide bounds, a confident one stays narrow. The
+    floor keeps the score finite and gives a confidently wrong box (raw width
+    near 0) at least ``q * scale_floor`` of correction.
+
+    Fitted attributes: ``q_`` ((1,) boxwise, (D,) coordinate),
+    ``n_coordinates_`` (D), ``n_calibration_``.
+    """
+
+    alpha: float = 0.1
+    """Miscoverage of the whole box (boxwise) or of each coordinate, in (0, 1)."""
+    mode: Literal["coordinate", "boxwise"] = "boxwise"
+    """"boxwise" (all coordinates at once, one quantile) or "coordinate"."""
+    scale_floor: float = 0.05
+    """Lower bound on the per-object width ``w``, in target units (metres), > 0."""
+
+    q_: np.ndarray | None = field(default=None, init=False, repr=False)
+    n_coordinates_: int = field(default=0, init=False, repr=False)
+    n_calibration_: int = field(default=0, init=False, repr=False)
+
+    kind = "normalized_cqr"
+
+    def __post_init__(self) -> None:
+        self.alpha = _check_alpha(self.alpha)
+        self.scale_floor = _check_positive("scale_floor", self.scale_floor)
+        if self.mode not in ("coordinate", "boxwise"):
+            raise ValueError(f"mode must be 'coordinate' or 'boxwise', got {self.mode!r}")
+
+    def width(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """(n, D) raw bounds -> (n, D) per-object scale ``max(upper - lower, scale_floor)``."""
+        return np.maximum(upper - lower, self.scale_floor)
+
+    def scores(self, lower: np.ndarray, upper: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Normalised scores of (n, ...) arrays: (n,) boxwise, (n, D) coordinate."""
+        batch = _batch(lower, upper, y)
+        assert batch.y is not None
+        scaled = cqr_scores(batch.lower, batch.upper, batch.y) / self.width(
+            batch.lower, batch.upper
+        )
+        return np.max(scaled, axis=1) if self.mode == "boxwise" else scaled
+
+    def fit(self, lower: np.ndarray, upper: np.ndarray, y: np.ndarray) -> NormalizedCQR:
+        """Fit ``q_`` on (n, D) or (n, 8, 3) calibration quantiles and targets."""
+        batch = _calibration_batch(lower, upper, y)
+        n = batch.shape[0]
+        q = conformal_quantile(self.scores(lower, upper, y), self.alpha)
+        self.q_ = np.asarray(q, dtype=np.float64).reshape(-1)
+        self.n_coordinates_ = batch.lower.shape[1]
+        self.n_calibration_ = n
+        if int(conformal_rank(n, self.alpha)) > n:
+            _warn_small("NormalizedCQR", n, self.alpha, "all bounds are")
+        return self
+
+    def apply(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated ``(lower - q w, upper + q w)`` with each object's own ``w``, shape given."""
+        if self.q_ is None:
+            raise _not_fitted("NormalizedCQR", "fit(lower, upper, y)")
+        batch = _batch(lower, upper)
+        _check_width(batch, self.n_coordinates_, "NormalizedCQR")
+        w = self.width(batch.lower, batch.upper)
+        q = self.q_[0] if self.mode == "boxwise" else self.q_
+        # inf * w stays inf (w > 0): a too-small calibration set gives infinite bounds.
+        new_lower, new_upper = conformal_bounds(batch.lower, batch.upper, q * w)
+        return new_lower.reshape(batch.shape), new_upper.reshape(batch.shape)
+
+    def state_dict(self) -> dict[str, Any]:
+        if self.q_ is None:
+            raise _not_fitted("NormalizedCQR", "fit(lower, upper, y)")
+        return {
+            "kind": self.kind,
+            "alpha": self.alpha,
+            "mode": self.mode,
+            "scale_floor": self.scale_floor,
+            "q": self.q_.copy(),
+            "n_coordinates": self.n_coordinates_,
+            "n_calibration": self.n_calibration_,
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Any]) -> NormalizedCQR:
+        _check_kind(state, cls.kind)
+        mode = str(_state_value(state, "mode", cls.kind))
+        if mode not in ("coordinate", "boxwise"):
+            raise ValueError(f"mode must be 'coordinate' or 'boxwise', got {mode!r}")
+        out = cls(
+            alpha=float(_state_value(state, "alpha", cls.kind)),
+            mode="boxwise" if mode == "boxwise" else "coordinate",
+            scale_floor=float(_state_value(state, "scale_floor", cls.kind)),
+        )
+        q = _state_array(state, "q", cls.kind).reshape(-1)
+        d = int(_state_value(state, "n_coordinates", cls.kind))
+        if q.size != (1 if mode == "boxwise" else d):
+            raise ValueError(
+                f"NormalizedCQR state has {q.size} quantiles, inconsistent with {d} "
+                f"coordinates in {mode} mode"
+            )
+        out.q_ = q
+        out.n_coordinates_ = d
+        out.n_calibration_ = int(_state_value(state, "n_calibration", cls.kind))
+        return out
+
+
+@dataclass(eq=False)
 class MondrianCQR:
     """NMI-conditional (Mondrian) CQR: the calibration of ``mode`` fitted per NMI bin.
 
@@ -938,11 +1064,12 @@ class AdaptiveConformal:
         return out
 
 
-Calibrator = CoordinateCQR | BoxwiseCQR | MondrianCQR | AdaptiveConformal
+Calibrator = CoordinateCQR | BoxwiseCQR | NormalizedCQR | MondrianCQR | AdaptiveConformal
 
-_KINDS: dict[str, type[CoordinateCQR | BoxwiseCQR | MondrianCQR | AdaptiveConformal]] = {
+_KINDS: dict[str, type[Calibrator]] = {
     CoordinateCQR.kind: CoordinateCQR,
     BoxwiseCQR.kind: BoxwiseCQR,
+    NormalizedCQR.kind: NormalizedCQR,
     MondrianCQR.kind: MondrianCQR,
     AdaptiveConformal.kind: AdaptiveConformal,
 }

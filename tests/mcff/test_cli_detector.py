@@ -48,13 +48,13 @@ def test_calibrate_predict_eval_round_trip(tmp_path, data, checkpoint, capsys):
     status = main(
         [
             "detector", "calibrate", "--data", str(data), "--checkpoint", str(checkpoint),
-            "--out", str(calibrated), "--split", "calib", "--match-iou", "0",
+            "--out", str(calibrated), "--split", "calib", "--match", "iou", "--match-iou", "0",
             "--proposals", "oracle", "--no-progress", "--json", str(cal_json),
         ]
     )  # fmt: skip
     assert status == 0
     cal = json.loads(cal_json.read_text())
-    assert cal["n"]["coordinate"] > 0 and cal["match_iou"] == 0.0
+    assert cal["n"]["coordinate"] > 0 and cal["match_iou"] == 0.0 and cal["match"] == "iou"
 
     pred = tmp_path / "pred"
     args = ["detector", "predict", "--data", str(data), "--split", "test"]

@@ -82,6 +82,44 @@ def test_eval_writes_json_with_ap_and_uncertainty(tmp_path, capsys):
     assert figures["num_frames"] == N_FRAMES
     printed = capsys.readouterr().out
     assert "moderate" in printed and "MAU" in printed
+    assert "centre distance" in printed and "conditional" in printed
+
+
+def test_eval_headline_coverage_counts_the_badly_fitting_boxes(tmp_path, capsys):
+    # Frames 0-9: the box is turned across its car (same centre, IoU < 0.3), so its
+    # +-0.1 m bounds miss the car's x and z corners; frames 10-49 are perfect.
+    data, pred = tmp_path / "data", tmp_path / "pred"
+    ids = write_dataset(data, pred, with_bounds=True)
+    for frame_id in ids[:10]:
+        dt = kitti_io.read_labels(pred / f"{frame_id}.txt")
+        dt.rotation_y[:] = np.pi / 2
+        kitti_io.write_labels(pred / f"{frame_id}.txt", dt)
+        corners = boxes_to_corners(dt.boxes)
+        kitti_io.write_bounds(
+            pred / f"{frame_id}.npz",
+            kitti_io.PredictionBounds(
+                corners=corners,
+                lower=corners - 0.1,
+                upper=corners + 0.1,
+                nmi=np.array([0.5]),
+                mau=np.array([0.2]),
+            ),
+        )
+    out = tmp_path / "eval.json"
+    assert run(tmp_path, "--json", str(out), "--alpha", "0.2") == 0
+    f = json.loads(out.read_text())
+    assert f["num_matched"] == N_FRAMES and f["coverage_match_centre"] == 1.0
+    assert f["coverage_box"] == pytest.approx(40 / 50)
+    assert f["num_matched_iou_conditional"] == 40 and f["coverage_box_iou_conditional"] == 1.0
+    assert (f["num_matched_iou_ge_0.7"], f["num_matched_iou_lt_0.3"]) == (40, 10)
+    assert f["coverage_box_iou_lt_0.3"] == 0.0 and f["coverage_box_iou_ge_0.7"] == 1.0
+    # Null where a bucket is empty (JSON has no NaN).
+    assert f["coverage_box_iou_0.5_0.7"] is None
+    assert f["detected_share_moderate"] == 1.0 and f["num_visible_moderate"] == N_FRAMES
+    assert f["interval_score_alpha"] == 0.2 and f["interval_score"] > 0.2
+    with pytest.raises(SystemExit):
+        run(tmp_path, "--alpha", "1.5")
+    assert "--alpha" in capsys.readouterr().err
 
 
 def test_eval_without_bounds_and_missing_predictions(tmp_path, capsys):

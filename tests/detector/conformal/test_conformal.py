@@ -24,6 +24,7 @@ from detector.conformal.calibrators import (
     BoxwiseCQR,
     CoordinateCQR,
     MondrianCQR,
+    NormalizedCQR,
     NotFittedError,
     SmallCalibrationSetWarning,
     aci_error_bound,
@@ -231,6 +232,86 @@ def test_boxwise_cqr_covers_whole_boxes_simultaneously() -> None:
     assert coordinatewise_simultaneous.mean() < 0.5
 
 
+def _interval_score(lo: np.ndarray, hi: np.ndarray, y: np.ndarray, alpha: float) -> np.ndarray:
+    """Gneiting & Raftery's interval score, elementwise (lower is better)."""
+    return (hi - lo) + (2.0 / alpha) * (np.maximum(lo - y, 0.0) + np.maximum(y - hi, 0.0))
+
+
+def _width_predicts_error(
+    rng: np.random.Generator, shape: tuple[int, ...]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per object a spread sigma ~ U(0.05, 1.5) shared by its coordinates; y = sigma eps.
+
+    The raw intervals are +-0.5 sigma: too narrow by a common factor, but their
+    width ranks the errors, which is what normalised CQR uses.
+    """
+    sigma = rng.uniform(0.05, 1.5, size=shape[:-1] + (1,))
+    y = sigma * rng.standard_normal(shape)
+    half = np.broadcast_to(0.5 * sigma, shape)
+    return -half, half.copy(), y
+
+
+def test_normalized_quantile_closed_form() -> None:
+    # Widths 2, 4, 1 (floor 0.5 does not bite); errors 1 above, 2 below, 0.5 above.
+    lower = np.array([[-1.0], [-2.0], [-0.5]])
+    upper = -lower
+    y = np.array([[2.0], [-4.0], [0.5]])
+    box = NormalizedCQR(alpha=0.25, scale_floor=0.5).fit(lower, upper, y)
+    # Scores 1/2, 2/4, 0/1; rank ceil(4 * 0.75) = 3 of 3 -> q = 0.5.
+    np.testing.assert_allclose(box.scores(lower, upper, y), [0.5, 0.5, 0.0])
+    assert box.q_ is not None and box.q_.tolist() == [0.5]
+    lo, hi = box.apply(np.array([[-1.0], [-0.1]]), np.array([[1.0], [0.1]]))
+    # Width 2 -> +-1 more; width 0.2 floored to 0.5 -> +-0.25 more.
+    np.testing.assert_allclose(lo[:, 0], [-2.0, -0.35])
+    np.testing.assert_allclose(hi[:, 0], [2.0, 0.35])
+
+
+@pytest.mark.parametrize("mode", ["boxwise", "coordinate"])
+def test_normalized_cqr_coverage_lies_in_the_finite_sample_band(mode: str) -> None:
+    rng = np.random.default_rng(31)
+    reps, n, n_test = 600, 150, 20
+    lower, upper, y = _width_predicts_error(rng, (reps, n + n_test, 24))
+    covered = np.empty(reps)
+    for r in range(reps):
+        cal = NormalizedCQR(ALPHA, mode=mode).fit(lower[r, :n], upper[r, :n], y[r, :n])
+        lo, hi = cal.apply(lower[r, n:], upper[r, n:])
+        inside = (y[r, n:] >= lo) & (y[r, n:] <= hi)
+        covered[r] = inside.all(axis=1).mean() if mode == "boxwise" else inside.mean()
+    raw = ((y >= lower) & (y <= upper)).mean()
+    assert raw < 0.5  # the raw intervals are far too narrow
+    tol = float(_mc_tolerance(covered))
+    assert tol < 0.012
+    assert covered.mean() >= 1 - ALPHA - tol
+    assert covered.mean() <= 1 - ALPHA + 1 / (n + 1) + tol
+
+
+def test_normalized_cqr_is_narrower_than_fixed_scale_boxwise_at_equal_coverage() -> None:
+    rng = np.random.default_rng(32)
+    reps, n, n_test = 200, 200, 50
+    lower, upper, y = _width_predicts_error(rng, (reps, n + n_test, 24))
+    figures = {"normalized": [], "boxwise": []}
+    for r in range(reps):
+        for name, cal in (("normalized", NormalizedCQR(ALPHA)), ("boxwise", BoxwiseCQR(ALPHA))):
+            cal.fit(lower[r, :n], upper[r, :n], y[r, :n])
+            lo, hi = cal.apply(lower[r, n:], upper[r, n:])
+            yt = y[r, n:]
+            figures[name].append(
+                [
+                    ((yt >= lo) & (yt <= hi)).all(axis=1).mean(),
+                    (hi - lo).mean(),
+                    _interval_score(lo, hi, yt, ALPHA).mean(),
+                ]
+            )
+    norm, fixed = np.asarray(figures["normalized"]), np.asarray(figures["boxwise"])
+    # Both cover whole boxes at the level (equal coverage within Monte-Carlo error) ...
+    for per_rep in (norm[:, 0], fixed[:, 0]):
+        tol = float(_mc_tolerance(per_rep))
+        assert 1 - ALPHA - tol <= per_rep.mean() <= 1 - ALPHA + 1 / (n + 1) + tol
+    # ... but the fixed scale pays the worst objects' correction on every object.
+    assert norm[:, 1].mean() < 0.8 * fixed[:, 1].mean()
+    assert norm[:, 2].mean() < 0.8 * fixed[:, 2].mean()
+
+
 @pytest.mark.parametrize("mode", ["coordinate", "boxwise"])
 def test_mondrian_coverage_holds_in_every_nmi_bin(mode: str) -> None:
     rng = np.random.default_rng(11)
@@ -417,6 +498,8 @@ def _fitted_calibrators(rng: np.random.Generator) -> tuple[list, np.ndarray, np.
     calibrators = [
         CoordinateCQR().fit(lower, upper, y),
         BoxwiseCQR().fit(lower, upper, y),
+        NormalizedCQR().fit(lower, upper, y),
+        NormalizedCQR(mode="coordinate", scale_floor=0.2).fit(lower, upper, y),
         MondrianCQR(bin_edges=(0.5,)).fit(lower, upper, y, nmi),
         MondrianCQR(bin_edges=(0.5,), mode="boxwise").fit(lower, upper, y, nmi),
         aci,
@@ -429,7 +512,7 @@ def _outputs(cal: object, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndar
         return cal.apply(lower, upper, np.linspace(0.0, 1.0, lower.shape[0]))
     if isinstance(cal, AdaptiveConformal):
         return cal.interval(lower, upper)
-    assert isinstance(cal, CoordinateCQR | BoxwiseCQR)
+    assert isinstance(cal, CoordinateCQR | BoxwiseCQR | NormalizedCQR)
     return cal.apply(lower, upper)
 
 
@@ -538,11 +621,11 @@ def _fit(cal: object, lower: np.ndarray, upper: np.ndarray, y: np.ndarray) -> No
             warnings.simplefilter("ignore", SmallCalibrationSetWarning)  # one bin populated
             cal.fit(lower, upper, y, np.zeros(np.shape(lower)[0]))
     else:
-        assert isinstance(cal, CoordinateCQR | BoxwiseCQR | AdaptiveConformal)
+        assert isinstance(cal, CoordinateCQR | BoxwiseCQR | NormalizedCQR | AdaptiveConformal)
         cal.fit(lower, upper, y)
 
 
-CALIBRATORS = [CoordinateCQR, BoxwiseCQR, MondrianCQR, AdaptiveConformal]
+CALIBRATORS = [CoordinateCQR, BoxwiseCQR, NormalizedCQR, MondrianCQR, AdaptiveConformal]
 
 
 @pytest.mark.parametrize("make", CALIBRATORS)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from detector.boxes.geometry import boxes_to_corners
+from detector.boxes.iou import iou_3d
 from detector.frames import ObjectLabels
 from detector.metrics.kitti_eval import EvalConfig, evaluate
 from detector.metrics.uncertainty import (
@@ -15,6 +16,7 @@ from detector.metrics.uncertainty import (
     coverage,
     evaluate_uncertainty,
     evaluate_with_uncertainty,
+    interval_score,
     matched_objects,
     mean_absolute_uncertainty,
     uncertainty_aware_ap,
@@ -254,3 +256,71 @@ def test_frame_count_and_rows_must_agree():
         evaluate_uncertainty(gt, dt, [np.zeros((2, 8, 3))] * 3, [np.zeros((2, 8, 3))] * 3)
     with pytest.raises(ValueError, match="iou_threshold"):
         evaluate_uncertainty(gt, dt, corners, corners, config=EvalConfig(iou_threshold=0.0))
+
+
+def test_interval_score_closed_form():
+    lower, upper = np.zeros((1, 8, 3)), np.full((1, 8, 3), 0.2)
+    y = np.full((1, 8, 3), 0.1)
+    np.testing.assert_allclose(interval_score(y, lower, upper, 0.1), [0.2])
+    # One coordinate 0.3 above its interval: 0.2 + (2 / 0.1) 0.3 = 6.2 there.
+    y[0, 3, 1] = 0.5
+    np.testing.assert_allclose(interval_score(y, lower, upper, 0.1), [(23 * 0.2 + 6.2) / 24])
+    with pytest.raises(ValueError, match="alpha"):
+        interval_score(y, lower, upper, 1.0)
+
+
+def honest_frame() -> tuple[
+    list[ObjectLabels], list[ObjectLabels], list[np.ndarray], list[np.ndarray]
+]:
+    """One frame: cars at x = 0, 10, -10 (visible, 80 px) and -20 (10 px high).
+
+    Det A (0.9) fits the car at 0; det B (0.8) sits 0.5 m from the car at 10,
+    turned across it (3D IoU 0.258): IoU 0.7 rejects it, the centre rule
+    keeps it. Both have bounds +-0.1 m around their own corners, so A covers
+    its car and B only the 8 y coordinates (same height and ground).
+    """
+    g = cars([0.0, 10.0, -10.0, -20.0])
+    g.bbox[3] = [100.0, 100.0, 120.0, 110.0]
+    d = cars([0.0, 10.5], score=[0.9, 0.8])
+    d.rotation_y[1] = np.pi / 2
+    corners = boxes_to_corners(d.boxes)
+    return [g], [d], [corners - 0.1], [corners + 0.1]
+
+
+def test_headline_coverage_is_over_every_centre_matched_box():
+    gt, dt, lower, upper = honest_frame()
+    assert float(iou_3d(dt[0].boxes[1:], gt[0].boxes[1:2])[0, 0]) == pytest.approx(2.56 / 9.92)
+    result = evaluate_uncertainty(gt, dt, lower, upper)
+    assert result.match == "centre" and result.num_matched == 2
+    assert result.coverage_coordinate == pytest.approx((24 + 8) / 48)
+    assert result.coverage_box == pytest.approx(1 / 2)
+    # Conditional on a good box (IoU >= 0.7) only A counts, and it is covered.
+    assert result.num_matched_iou_conditional == 1
+    assert result.coverage_coordinate_iou_conditional == 1.0
+    assert result.coverage_box_iou_conditional == 1.0
+    assert result.by_iou is not None
+    good, bad = result.by_iou["iou_ge_0.7"], result.by_iou["iou_lt_0.3"]
+    assert (good.num_matched, good.coverage_box, good.mau) == (1, 1.0, pytest.approx(0.2))
+    assert (bad.num_matched, bad.coverage_box) == (1, 0.0)
+    assert bad.coverage_coordinate == pytest.approx(8 / 24)
+    assert result.by_iou["iou_0.5_0.7"].num_matched == 0
+    assert np.isnan(result.by_iou["iou_0.3_0.5"].coverage_coordinate)
+    # A scores its width, B its width plus 20 x its misses: far more.
+    scores = matched_objects(gt, dt, lower, upper).interval_score
+    assert scores is not None and scores[0] == pytest.approx(0.2) and scores[1] > 5.0
+    assert result.interval_score == pytest.approx(scores.mean())
+    # Three of the cars are visible (moderate), two of them detected.
+    assert (result.num_visible, result.detected_share) == (3, pytest.approx(2 / 3))
+    figures = result.to_dict()
+    assert figures["coverage_box_iou_conditional"] == 1.0
+    assert figures["num_matched_iou_lt_0.3"] == 1.0
+    assert figures["detected_share_moderate"] == pytest.approx(2 / 3)
+    assert "centre distance < 2 m" in result.table() and "conditional" in result.table()
+    # The former rule, on request, reports only the good box.
+    old = evaluate_uncertainty(gt, dt, lower, upper, match="iou")
+    assert (old.num_matched, old.coverage_box, old.by_iou) == (1, 1.0, None)
+    # At 4x KITTI's image height, 80 px is below the scaled 25 px: nothing is visible.
+    tall = evaluate_uncertainty(gt, dt, lower, upper, image_scale=4.0)
+    assert tall.num_visible == 0 and np.isnan(tall.detected_share)
+    with pytest.raises(ValueError, match="match must be one of"):
+        evaluate_uncertainty(gt, dt, lower, upper, match="nearest")
