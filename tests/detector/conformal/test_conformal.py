@@ -291,7 +291,8 @@ def test_normalized_cqr_is_narrower_than_fixed_scale_boxwise_at_equal_coverage()
     lower, upper, y = _width_predicts_error(rng, (reps, n + n_test, 24))
     figures = {"normalized": [], "boxwise": []}
     for r in range(reps):
-        for name, cal in (("normalized", NormalizedCQR(ALPHA)), ("boxwise", BoxwiseCQR(ALPHA))):
+        normalized = NormalizedCQR(ALPHA, scale_floor=0.01)
+        for name, cal in (("normalized", normalized), ("boxwise", BoxwiseCQR(ALPHA))):
             cal.fit(lower[r, :n], upper[r, :n], y[r, :n])
             lo, hi = cal.apply(lower[r, n:], upper[r, n:])
             yt = y[r, n:]
