@@ -16,7 +16,30 @@ Pipeline of :meth:`MCFFDetector.detect_timed` (each stage timed, see
    ``torch.inference_mode`` (``z = mu_joint``, Monte-Carlo free);
 5. ``nms``: score, score threshold and greedy BEV NMS between the 3D boxes;
 6. ``calibration``: the stored conformal calibrator of the configured kind
-   widens (or narrows) the quantile corners into calibrated bounds.
+   widens (or narrows) the quantile corners into calibrated bounds;
+7. ``condition``: the sensor-condition features of the frame
+   (:func:`detector.condition.condition_features` on its points, image and the
+   RGB and LiDAR proposals before merging; empty proposal sets where the
+   proposal source is ``"oracle"`` or given, and no LiDAR set for ``"rgb"``)
+   and, where the checkpoint holds a clear range that applies, the certified
+   clear range of each corridor from them (docs/design.md §4.5).
+
+Clear range and score threshold: a checkpoint calibrated with the clear range
+(``calibrators["clear_range"]``, a
+:class:`~detector.conformal.clear_range.ClearRangeEntry`) records the bounds
+kind, proposal source and score threshold its guarantee was fitted with. It
+applies when the detector runs with the same bounds kind and proposal source
+and a ``score_threshold`` not above the fitted one; the detector then reports
+only the detections scoring at least the fitted threshold ``max(config
+threshold at fit time, lambda)`` (raising its own ``score_threshold`` to it:
+that is the population the guarantee was fitted for) and fills
+``Detections.clear_range_m`` / ``corridor_edges_m``. The shipped defaults
+(``DetectorConfig()``, what ``mcff detector predict`` and the environment use
+without flags) are those ``mcff detector calibrate`` fits with by default
+(coordinate bounds, merged proposals, threshold 0.05), so they report at the
+fitted threshold. Otherwise (an old checkpoint, another bounds kind or
+proposal source, a higher threshold) the clear-range fields are empty and the
+configured threshold stands. ``Detections.condition`` is filled on every frame.
 
 Score: ``score = sigmoid(score_logit) ** (1 - w) * proposal_score ** w`` with
 ``w = proposal_score_weight`` (default 0.5, the geometric mean). The RoI head
@@ -45,19 +68,22 @@ import os
 import time
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
 
 from detector.boxes.nms import nms_bev
+from detector.condition import CONDITION_FEATURES, condition_features
 from detector.conformal.calibrators import (
     BoxwiseCQR,
     CoordinateCQR,
     MondrianCQR,
     load_calibrator,
 )
+from detector.conformal.clear_range import CHECKPOINT_KEY as CLEAR_RANGE_KEY
+from detector.conformal.clear_range import ClearRangeEntry
 from detector.errors import ConfigError
 from detector.frames import Detections, Frame, box_uncertainty
 from detector.io.checkpoint import CheckpointError, config_from_dict, config_with, load_checkpoint
@@ -168,6 +194,7 @@ class DetectorTimings:
     network_ms: float = 0.0
     nms_ms: float = 0.0
     calibration_ms: float = 0.0
+    condition_ms: float = 0.0
     total_ms: float = 0.0
     num_proposals: int = 0
     dropped_nonfinite: int = 0
@@ -183,6 +210,7 @@ STAGES: tuple[str, ...] = (
     "network",
     "nms",
     "calibration",
+    "condition",
     "total",
 )
 """Stage names; ``DetectorTimings.<stage>_ms`` holds each."""
@@ -252,6 +280,7 @@ class MCFFDetector:
         self.lidar_config = lidar_config
         self.calibrators = dict(calibrators or {})
         self.calibrator = self._pick_calibrator(self.config.calibration)
+        self.clear_range = self._load_clear_range()
         self._set_networks()
         self.last_timings = DetectorTimings()
 
@@ -300,6 +329,46 @@ class MCFFDetector:
                 f"expected {expected.kind}"
             )
         return calibrator
+
+    def _load_clear_range(self) -> ClearRangeEntry | None:
+        """The stored clear range (``calibrators["clear_range"]``), None when there is none."""
+        state = self.calibrators.get(CLEAR_RANGE_KEY)
+        if state is None:
+            return None
+        try:
+            entry = ClearRangeEntry.from_dict(state)
+        except ValueError as exc:
+            raise CheckpointError(f"checkpoint {self.source}: bad clear range: {exc}") from exc
+        names = entry.calibrator.feature_names_
+        if names != CONDITION_FEATURES:
+            raise CheckpointError(
+                f"checkpoint {self.source}: the clear range was fitted on the condition "
+                f"features {list(names)}, this detector measures {list(CONDITION_FEATURES)}; "
+                "recalibrate it with `mcff detector calibrate`"
+            )
+        return entry
+
+    def active_clear_range(self) -> ClearRangeEntry | None:
+        """The stored clear range when it applies to this configuration (module docstring)."""
+        entry, cfg = self.clear_range, self.config
+        if entry is None or not entry.applies(cfg.calibration, cfg.proposals, cfg.score_threshold):
+            return None
+        return entry
+
+    def with_calibrators(
+        self, calibrators: Mapping[str, Any], config: DetectorConfig | None = None
+    ) -> MCFFDetector:
+        """The same networks with other stored calibrators (and optionally another config)."""
+        out = object.__new__(MCFFDetector)
+        out.__dict__.update(self.__dict__)
+        out.config = self.config if config is None else config
+        if out.config.frozen_graphs != self.config.frozen_graphs:
+            out._set_networks()
+        out.calibrators = dict(calibrators)
+        out.calibrator = out._pick_calibrator(out.config.calibration)
+        out.clear_range = out._load_clear_range()
+        out.last_timings = DetectorTimings()
+        return out
 
     # --- construction ---------------------------------------------------------
 
@@ -475,6 +544,8 @@ class MCFFDetector:
         cfg = self.config
         start = _timer()
         t_rgb = t_lidar = 0.0
+        rgb: Proposals | None = None
+        lidar: Proposals | None = None
         # One road-plane fit and one ground removal per frame, shared by the LiDAR
         # proposals and the frustums (clustering only ever looks above the plane).
         ground = estimate_ground(frame.points, self.lidar_config)
@@ -502,13 +573,19 @@ class MCFFDetector:
             # The merge is booked to the LiDAR stage: it exists only because of it.
             t_rgb, t_lidar = t1 - t0, _timer() - t1
 
+        clear_range = self.active_clear_range()
         t3 = _timer()
         if len(proposals) == 0:
+            per_frame = self._per_frame(frame, rgb, lidar, clear_range)
+            end = _timer()
             timings = DetectorTimings(
-                proposals_ms=t_rgb, lidar_proposals_ms=t_lidar, total_ms=_timer() - start
+                proposals_ms=t_rgb,
+                lidar_proposals_ms=t_lidar,
+                condition_ms=end - t3,
+                total_ms=end - start,
             )
             self.last_timings = timings
-            return TimedDetections(Detections.empty(), timings)
+            return TimedDetections(Detections.empty(**per_frame), timings)
         batch = build_roi_batch(
             frame.image,
             non_ground,
@@ -533,7 +610,11 @@ class MCFFDetector:
         )
         w = cfg.proposal_score_weight
         score = raw.network_score ** (1.0 - w) * proposals.scores**w
-        candidates = np.flatnonzero(finite & (score >= cfg.score_threshold))
+        threshold = cfg.score_threshold
+        if clear_range is not None:
+            # Report what the clear range's guarantee was fitted for (module docstring).
+            threshold = max(threshold, clear_range.fitted_threshold)
+        candidates = np.flatnonzero(finite & (score >= threshold))
         keep = candidates[nms_bev(raw.boxes[candidates], score[candidates], cfg.nms_iou_bev)]
         t6 = _timer()
         lower, upper = self.calibrate_bounds(
@@ -549,6 +630,9 @@ class MCFFDetector:
             nmi=raw.nmi[keep],
             mau=box_uncertainty(lower, upper),
         )
+        t7 = _timer()
+        per_frame = self._per_frame(frame, rgb, lidar, clear_range)
+        detections = replace(detections, **per_frame)
         end = _timer()
         timings = DetectorTimings(
             proposals_ms=t_rgb,
@@ -556,13 +640,37 @@ class MCFFDetector:
             roi_ms=t4 - t3,
             network_ms=t5 - t4,
             nms_ms=t6 - t5,
-            calibration_ms=end - t6,
+            calibration_ms=t7 - t6,
+            condition_ms=end - t7,
             total_ms=end - start,
             num_proposals=len(proposals),
             dropped_nonfinite=int((~finite).sum()),
         )
         self.last_timings = timings
         return TimedDetections(detections, timings)
+
+    @staticmethod
+    def _per_frame(
+        frame: Frame,
+        rgb: Proposals | None,
+        lidar: Proposals | None,
+        clear_range: ClearRangeEntry | None,
+    ) -> dict[str, np.ndarray]:
+        """The per-frame fields of :class:`Detections`: ``condition`` always, the clear
+        range and its corridor edges when ``clear_range`` applies."""
+        none = np.zeros((0, 4))
+        phi = condition_features(
+            frame.points,
+            frame.image,
+            none if rgb is None else rgb.boxes,
+            none if lidar is None else lidar.boxes,
+        ).vector
+        out = {"condition": phi}
+        if clear_range is not None:
+            calibrator = clear_range.calibrator
+            out["clear_range_m"] = calibrator.predict(phi)
+            out["corridor_edges_m"] = np.asarray(calibrator.edges, dtype=np.float64)
+        return out
 
 
 def detect(frame: Frame, detector: MCFFDetector) -> Detections:

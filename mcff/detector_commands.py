@@ -25,7 +25,12 @@ reads ``DIR/meta/<id>.json`` for the image scale where present). ``PRED``
 holds KITTI result files ``<id>.txt``; a listed frame without one counts as
 no detections (with one warning). Where ``PRED`` has ``<id>.npz`` bounds
 files, MAU, coverage, interval widths and the uncertainty-aware AP3D
-(``Car_3d_unc/...``, beside standard AP3D) are reported too.
+(``Car_3d_unc/...``, beside standard AP3D) are reported too; where they hold
+a clear range (``clear_range_m``, ``corridor_edges_m``), so is the
+object-level table (docs/design.md §5): of the visible (moderate) cars, the
+share accounted for (held by a centre-matched detection with all 8 corners
+inside its bounds, or beyond its corridor's clear range), detected, held, and
+the median clear range of the ego's corridor (``object_level`` in the JSON).
 """
 
 from __future__ import annotations
@@ -187,6 +192,12 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"mcff detector eval: error: {exc}", file=sys.stderr)
         return 2
 
+    try:
+        object_level = _read_object_level(args.pred, loaded)
+    except DataError as exc:
+        print(f"mcff detector eval: error: {exc}", file=sys.stderr)
+        return 2
+
     # --- evaluate -----------------------------------------------------------------
     figures: dict[str, object] = {}
     if with_bounds:
@@ -202,6 +213,9 @@ def run_eval(args: argparse.Namespace) -> int:
     if with_bounds:
         print(unc.table())
         figures.update(_finite_or_none(unc.to_dict()))
+    if object_level is not None:
+        print(_object_level_table(object_level))
+        figures["object_level"] = _finite_or_none(object_level.to_dict())
 
     # --- save ---------------------------------------------------------------------
     if args.json is not None:
@@ -217,6 +231,70 @@ def run_eval(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(payload, indent=1, sort_keys=True) + "\n")
         print(f"wrote {args.json}")
     return 0
+
+
+def _read_object_level(pred: Path, loaded: Any) -> Any:
+    """The object-level summary (``AccountedSummary``) of a prediction folder, or None
+    when none of its ``.npz`` files holds a clear range.
+
+    A listed frame without any prediction file counts with a clear range of 0
+    (nothing certified) and no detections. Raises DataError naming the file
+    for a bad or missing field, a file without a clear range among files with
+    one, corridor edges that differ between files, or rows that do not match
+    the result file.
+    """
+    import numpy as np
+
+    from detector.conformal.clear_range import evaluate_accounted, frame_cars
+    from detector.io import kitti as kitti_io
+
+    paths = [pred / f"{i}.npz" for i in loaded.frame_ids]
+    fields = [kitti_io.read_clear_range(p) if p.is_file() else None for p in paths]
+    with_range = [f for f in fields if f is not None]
+    if not with_range:
+        return None
+    first = next(p for p, f in zip(paths, fields, strict=True) if f is not None)
+    edges = with_range[0].corridor_edges_m
+    frames, ranges = [], []
+    for path, field_, gt, dt, scale in zip(
+        paths, fields, loaded.gt, loaded.dt, loaded.image_scale, strict=True
+    ):
+        if field_ is None and path.is_file():
+            raise DataError(f"{path}: no clear range, but other files of {pred} have one")
+        if field_ is not None and not np.array_equal(field_.corridor_edges_m, edges):
+            raise DataError(
+                f"{path}: corridor_edges_m {field_.corridor_edges_m.tolist()} differ from "
+                f"{edges.tolist()} of {first}"
+            )
+        if path.is_file():
+            try:
+                bounds = kitti_io.read_bounds(path)
+            except (OSError, ValueError) as exc:
+                raise DataError(f"{path}: cannot read the bounds: {exc}") from None
+        else:
+            bounds = kitti_io.PredictionBounds(
+                *(np.zeros((0, 8, 3)),) * 3, np.zeros(0), np.zeros(0)
+            )
+        if len(bounds) != len(dt):
+            raise DataError(f"{path}: {len(bounds)} bounds rows but {len(dt)} result rows")
+        score = dt.score if dt.score is not None else np.zeros(len(dt))
+        frames.append(
+            frame_cars(gt, float(scale), bounds.corners, bounds.lower, bounds.upper, score)
+        )
+        ranges.append(np.zeros(len(edges) - 1) if field_ is None else field_.clear_range_m)
+    return evaluate_accounted(frames, np.stack(ranges), tuple(edges)).summary
+
+
+def _object_level_table(summary: Any) -> str:
+    """The object-level figures in a few lines."""
+    return (
+        f"object level: {summary.n_cars} visible (moderate) cars in {summary.n_frames} frames\n"
+        f"  accounted {summary.accounted_share:.3f}  (held {summary.held_share:.3f} + beyond "
+        f"their corridor's clear range {summary.beyond_share:.3f})\n"
+        f"  detected {summary.detected_share:.3f}\n"
+        f"  median clear range of the ego corridor ({summary.ego_corridor}) "
+        f"{summary.median_ego_range_m:.1f} m"
+    )
 
 
 # --------------------------------------------------------------------------- #
@@ -356,6 +434,13 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         "--nmi-bins-split",
         default="train",
         help="split whose detections place the --nmi-bins edges (default train)",
+    )
+    ca.add_argument(
+        "--clear-range",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also fit the certified clear range per corridor, with the score threshold it "
+        "needs, at level --alpha on coordinate bounds (default on)",
     )
     _add_lidar_set(ca)
     _add_progress(ca)
@@ -589,6 +674,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 nmi_bins=args.nmi_bins,
                 nmi_bins_split=args.nmi_bins_split,
                 lidar_overrides=lidar_overrides,
+                clear_range=args.clear_range,
             )
         except ValueError as exc:
             return usage_error("detector calibrate", exc, status=1)
@@ -601,9 +687,27 @@ def run_calibrate(args: argparse.Namespace) -> int:
         f"{summary.alpha}); mondrian bins {list(summary.mondrian_bins)} at NMI edges "
         f"{list(summary.nmi_edges)}; raw quantile coverage {summary.raw_coverage:.3f}"
     )
-    print(f"wrote calibrators coordinate, boxwise, mondrian into {summary.checkpoint}")
+    written = "coordinate, boxwise, mondrian"
+    if summary.clear_range is not None:
+        print(_clear_range_line(summary.clear_range))
+        written += ", clear_range"
+    print(f"wrote calibrators {written} into {summary.checkpoint}")
     _write_json(args.json, summary.to_dict())
     return 0
+
+
+def _clear_range_line(fit: dict[str, Any]) -> str:
+    """The clear range's fit summary in one line."""
+    ranges = ", ".join(f"{r:.1f}" for r in fit["median_range_m"])
+    detected = fit["detected_share"]
+    return (
+        f"clear range at alpha {fit['alpha']} on {fit['bounds']} bounds: score threshold "
+        f"{fit['score_threshold']:.4f} (detected share {detected:.3f} on the calibration "
+        f"frames), median range per corridor {ranges} m (edges {fit['edges']}), "
+        f"frames per part {fit['part_sizes']}"
+        if detected is not None
+        else f"clear range: no visible car in the calibration frames; parts {fit['part_sizes']}"
+    )
 
 
 def run_predict(args: argparse.Namespace) -> int:
@@ -649,6 +753,11 @@ def run_predict(args: argparse.Namespace) -> int:
         f"wrote {len(ids)} frames ({sum(counts)} detections, calibration "
         f"{args.calibration!r}, proposals {args.proposals!r}) to {args.out} in {seconds:.1f} s"
     )
+    clear_range = detector.active_clear_range()
+    threshold = detector.config.score_threshold
+    if clear_range is not None:
+        threshold = max(threshold, clear_range.fitted_threshold)
+        print(f"with the clear range per corridor, at its fitted score threshold {threshold:.4f}")
     _write_json(
         args.json,
         {
@@ -660,6 +769,8 @@ def run_predict(args: argparse.Namespace) -> int:
             "checkpoint": detector.source,
             "lidar_overrides": lidar_overrides,
             "median_frame_ms": float(np.median(total_ms)),
+            "clear_range": clear_range is not None,
+            "score_threshold": threshold,
             "seconds": seconds,
         },
     )

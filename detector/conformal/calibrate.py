@@ -24,6 +24,17 @@ localised objects, which widens the bounds (conservative at IoU 0.7). Hence
 the default ``match_iou = 0.7``. Unmatched detections (false positives) get
 bounds too, but no guarantee speaks about them.
 
+Then (``clear_range=True``, the default) the certified clear range
+(docs/design.md §4.5, :mod:`detector.conformal.clear_range`) is fitted on the
+same frames by :func:`fit_clear_range`: the detector runs again, now with the
+bounds just fitted (``clear_range_bounds``, coordinate by default), exactly as
+at test time; per frame its visible (moderate) cars, the honest centre match
+of each reported detection, containment of all 8 corners in the calibrated
+bounds and the frame's condition features feed
+:class:`~detector.conformal.clear_range.ClearRangeCalibrator` (score threshold,
+then range). It is stored as ``calibrators["clear_range"]`` with its fit
+summary in ``meta["clear_range"]``.
+
 The calibrators' ``state_dict()``s go into the checkpoint's ``calibrators``
 under those three names, and the settings and counts into
 ``meta["calibration"]``; every other entry is kept. The file is written
@@ -43,12 +54,22 @@ import numpy as np
 
 from detector.boxes.geometry import boxes_to_corners
 from detector.boxes.matching import match_detections
+from detector.condition import CONDITION_FEATURES
 from detector.conformal.calibrators import (
     BoxwiseCQR,
     CoordinateCQR,
     MondrianCQR,
     SmallCalibrationSetWarning,
     min_calibration_size,
+)
+from detector.conformal.clear_range import (
+    CHECKPOINT_KEY,
+    ClearRangeCalibrator,
+    ClearRangeConfig,
+    ClearRangeEntry,
+    FrameCars,
+    frame_cars,
+    stack_frames,
 )
 from detector.detect import DetectorConfig, MCFFDetector
 from detector.frames import Frame
@@ -98,6 +119,8 @@ class CalibrationSummary:
     nmi_edges: tuple[float, ...]
     raw_coverage: float
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    clear_range: dict[str, Any] | None = None
+    """The clear range's fit summary (:func:`fit_clear_range`); None when not fitted."""
 
     def to_dict(self) -> dict[str, Any]:
         out = dict(vars(self))
@@ -200,6 +223,91 @@ def fit_calibrators(
     return states, messages
 
 
+def fit_clear_range(
+    detector: MCFFDetector,
+    frames: Sequence[Frame] | Any,
+    bounds_states: Mapping[str, Mapping[str, Any]],
+    config: ClearRangeConfig | None = None,
+    bounds: str = "coordinate",
+    seed: int = 0,
+) -> tuple[ClearRangeEntry, dict[str, Any], tuple[str, ...]]:
+    """Fit the certified clear range on labelled calibration frames (module docstring).
+
+    ``detector`` runs with ``bounds_states`` (the freshly fitted bounds
+    calibrators) as its calibrators and ``bounds`` as its calibration kind,
+    with no clear range, so that each frame's reported detections, bounds and
+    condition features are those of test time. A frame's image scale for the
+    visibility rule is ``meta.image_scale`` (1.0 without meta, as
+    ``mcff detector eval`` reads it). ``seed`` draws the split of the frames
+    into the calibrator's parts. Returns (the checkpoint entry, its summary
+    (JSON types), the messages of the warnings the fit raised, which are also
+    re-raised in their own categories).
+    """
+    config = ClearRangeConfig() if config is None else config
+    run = detector.with_calibrators(
+        {k: v for k, v in bounds_states.items() if k != CHECKPOINT_KEY},
+        replace(detector.config, calibration=bounds),  # type: ignore[arg-type]
+    )
+    per_frame: list[FrameCars] = []
+    phi: list[np.ndarray] = []
+    for frame in frames:
+        if frame.labels is None:
+            raise ValueError(f"frame {frame.frame_id} has no labels to calibrate on")
+        det = run.detect(frame)
+        scale = frame.meta.image_scale if frame.meta is not None else 1.0
+        per_frame.append(
+            frame_cars(frame.labels, scale, det.corners, det.lower, det.upper, det.score)
+        )
+        phi.append(det.condition)
+    if not per_frame:
+        raise ValueError("no calibration frames to fit the clear range on")
+    cars = stack_frames(per_frame)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        calibrator = ClearRangeCalibrator(config).fit(
+            cars,
+            np.stack(phi),
+            np.random.default_rng(seed),
+            feature_names=CONDITION_FEATURES,
+        )
+    for w in caught:  # seen by the caller, in their own category
+        warnings.warn(w.message, w.category, stacklevel=2)
+    messages = tuple(str(w.message) for w in caught)
+    entry = ClearRangeEntry(
+        calibrator=calibrator,
+        bounds=bounds,
+        proposals=run.config.proposals,
+        config_score_threshold=float(run.config.score_threshold),
+    )
+    threshold = entry.fitted_threshold
+    ranges = calibrator.predict(np.stack(phi))  # (n, C) on the calibration frames themselves
+    n_cars = len(cars)
+    summary: dict[str, Any] = {
+        "bounds": bounds,
+        "proposals": entry.proposals,
+        "alpha": config.alpha,
+        "target_detected_share": config.target_detected_share,
+        "threshold_rule": config.threshold_rule,
+        "edges": list(config.edges),
+        "horizon_m": config.horizon_m,
+        "seed": int(seed),
+        "num_frames": cars.n_frames,
+        "num_visible_cars": n_cars,
+        "part_sizes": list(calibrator.part_sizes_),
+        "lambda": None if calibrator.score_threshold_ == -np.inf else calibrator.score_threshold_,
+        "score_threshold": threshold,
+        "detected_share_threshold_part": None
+        if np.isnan(calibrator.detected_share_)
+        else calibrator.detected_share_,
+        "detected_share": float(cars.detected(threshold).mean()) if n_cars else None,
+        "held_share": float(cars.held(threshold).mean()) if n_cars else None,
+        "t": calibrator.t_.tolist() if calibrator.t_ is not None else None,
+        "median_range_m": [float(v) for v in np.median(ranges, axis=0)],
+        "warnings": list(messages),
+    }
+    return entry, summary, messages
+
+
 def calibrate(
     checkpoint_path: str | os.PathLike[str],
     data_dir: str | os.PathLike[str],
@@ -213,6 +321,10 @@ def calibrate(
     nmi_bins: int | None = None,
     nmi_bins_split: str = "train",
     lidar_overrides: Mapping[str, Any] | None = None,
+    clear_range: bool = True,
+    clear_range_config: ClearRangeConfig | None = None,
+    clear_range_bounds: str = "coordinate",
+    clear_range_seed: int = 0,
 ) -> CalibrationSummary:
     """Fit and store the conformal calibrators of a checkpoint (module docstring).
 
@@ -224,6 +336,10 @@ def calibrate(
     detections of split ``nmi_bins_split`` (``nmi_quantile_edges``; not ``split``).
     ``lidar_overrides`` (as in :meth:`MCFFDetector.from_checkpoint`) changes the
     LiDAR stage the calibration runs, and the written checkpoint stores it.
+    ``clear_range``: also fit the clear range (:func:`fit_clear_range` with
+    ``clear_range_config`` (default: ``ClearRangeConfig(alpha=alpha)``),
+    ``clear_range_bounds``, ``clear_range_seed``); without it an older clear
+    range in the checkpoint is dropped, since it was fitted for other bounds.
     """
     from tqdm.auto import tqdm
 
@@ -295,6 +411,22 @@ def calibrate(
         configs["lidar"] = config_to_dict(detector.lidar_config)
     calibrators = dict(payload.get("calibrators", {}))
     calibrators.update(states)
+    # An older clear range was fitted for the bounds replaced here: never kept.
+    calibrators.pop(CHECKPOINT_KEY, None)
+    meta.pop(CHECKPOINT_KEY, None)
+    if clear_range:
+        cr_frames = (dataset.frame(i) for i in ids)
+        entry, cr_summary, _ = fit_clear_range(
+            detector,
+            tqdm(cr_frames, total=len(ids), desc="clear range", disable=not progress),
+            states,
+            clear_range_config or ClearRangeConfig(alpha=alpha),
+            clear_range_bounds,
+            clear_range_seed,
+        )
+        calibrators[CHECKPOINT_KEY] = entry.to_dict()
+        meta[CHECKPOINT_KEY] = cr_summary
+        summary = replace(summary, clear_range=cr_summary)
     save_checkpoint(
         summary.checkpoint,
         configs=configs,

@@ -118,16 +118,23 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
+from detector.boxes.geometry import boxes_to_corners
+from detector.boxes.matching import greedy_match
 from detector.conformal.calibrators import NotFittedError, SmallCalibrationSetWarning
 from detector.errors import ConfigError
+from detector.frames import ObjectLabels
+from detector.metrics.kitti_eval import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT_PX
 
 __all__ = [
     "DEFAULT_EDGES",
     "AccountedShare",
     "AccountedSummary",
+    "CHECKPOINT_KEY",
     "CarMatch",
     "ClearRangeCalibrator",
     "ClearRangeConfig",
+    "ClearRangeEntry",
+    "FrameCars",
     "ClearRangeNotFittedError",
     "ScoreThreshold",
     "VisibleCars",
@@ -138,8 +145,12 @@ __all__ = [
     "clear_events",
     "corridor_index",
     "ego_corridor",
+    "evaluate_accounted",
+    "frame_cars",
     "lower_rank",
     "match_cars",
+    "stack_frames",
+    "visible_cars",
 ]
 
 DEFAULT_EDGES: tuple[float, ...] = (-10.0, -6.0, -2.0, 2.0, 6.0, 10.0)
@@ -357,13 +368,12 @@ def match_cars(
         det_xz = corners.mean(axis=1)[:, [0, 2]]
         car_xz = cars.mean(axis=1)[:, [0, 2]]
         distance = np.linalg.norm(det_xz[:, None] - car_xz[None], axis=-1)  # (K, G)
-        free = np.ones(g, dtype=bool)
-        for d in np.argsort(-score, kind="stable"):
-            row = np.where(free, distance[d], np.inf)
-            best = int(np.argmin(row))
-            if row[best] < max_centre_distance_m:
-                detection[best] = d
-                free[best] = False
+        # greedy_match keeps affinity >= threshold; the largest float below the limit
+        # turns that into the strict distance < limit of the rule.
+        limit = -float(np.nextafter(max_centre_distance_m, 0.0))
+        det_to_car = greedy_match(-distance, score, limit)
+        hit = det_to_car >= 0
+        detection[det_to_car[hit]] = np.flatnonzero(hit)
     matched = detection >= 0
     out_score = np.full(g, -np.inf)
     out_score[matched] = score[detection[matched]]
@@ -1137,3 +1147,159 @@ def accounted_share(
 
 def _share(flags: np.ndarray) -> float:
     return float(flags.mean()) if len(flags) else float("nan")
+
+
+# --------------------------------------------------------------------------- #
+# Frames of a split: visibility, per-frame matches, the checkpoint entry
+# --------------------------------------------------------------------------- #
+
+MODERATE = 1
+"""Index of KITTI's moderate difficulty in ``detector.metrics.kitti_eval``'s threshold tuples."""
+
+
+def visible_cars(labels: ObjectLabels, image_scale: float) -> np.ndarray:
+    """(N,) bools: the label rows that are visible cars under KITTI's moderate rule.
+
+    Type ``Car`` (any case; ``Van`` is not a car here), ``occluded <= 1``,
+    ``truncated <= 0.30`` and 2D box height ``>= 25 px * image_scale``
+    (the pixel threshold scaled with the image height, ``image_scale`` =
+    height / 375, as the sandbox records it in ``meta/<id>.json``): the rows
+    :mod:`detector.metrics.kitti_eval` counts at moderate difficulty.
+    """
+    if not (math.isfinite(image_scale) and image_scale > 0):
+        raise ValueError(f"image_scale must be finite and > 0, got {image_scale!r}")
+    height = labels.bbox[:, 3] - labels.bbox[:, 1]
+    return (
+        labels.of_class("Car")
+        & (labels.occluded <= MAX_OCCLUSION[MODERATE])
+        & (labels.truncated <= MAX_TRUNCATION[MODERATE])
+        & (height >= MIN_HEIGHT_PX[MODERATE] * image_scale)
+    )
+
+
+class FrameCars(NamedTuple):
+    """The visible cars of one frame (m,): their point ``x``, ``z`` (camera frame, metres,
+    the label's bottom-face centre) and their honest match (:class:`CarMatch` fields)."""
+
+    x: np.ndarray
+    z: np.ndarray
+    match_score: np.ndarray
+    contained: np.ndarray
+
+
+def frame_cars(
+    labels: ObjectLabels,
+    image_scale: float,
+    det_corners: np.ndarray,
+    det_lower: np.ndarray,
+    det_upper: np.ndarray,
+    det_score: np.ndarray,
+    max_centre_distance_m: float = 2.0,
+) -> FrameCars:
+    """One frame's visible cars (:func:`visible_cars`) matched to its (K,) reported
+    detections by :func:`match_cars` (corners and bounds (K, 8, 3), camera frame, metres)."""
+    cars = labels.select(visible_cars(labels, image_scale))
+    car_corners = boxes_to_corners(cars.boxes) if len(cars) else np.zeros((0, 8, 3))
+    match = match_cars(
+        det_corners, det_lower, det_upper, det_score, car_corners, max_centre_distance_m
+    )
+    return FrameCars(
+        x=cars.location[:, 0].copy(),
+        z=cars.location[:, 2].copy(),
+        match_score=match.score,
+        contained=match.contained,
+    )
+
+
+def stack_frames(frames: Sequence[FrameCars]) -> VisibleCars:
+    """Per-frame :class:`FrameCars` -> one :class:`VisibleCars` table."""
+    return VisibleCars.from_frames(
+        [f.x for f in frames],
+        [f.z for f in frames],
+        [f.match_score for f in frames],
+        [f.contained for f in frames],
+    )
+
+
+CHECKPOINT_KEY = "clear_range"
+"""Key of the fitted clear range in a checkpoint's ``calibrators``."""
+
+
+@dataclass(frozen=True)
+class ClearRangeEntry:
+    """A fitted :class:`ClearRangeCalibrator` with what its guarantee was fitted under.
+
+    ``bounds`` the bounds calibrator kind whose boxes decided containment
+    (``"coordinate"``, ``"boxwise"``, ``"mondrian"``); ``proposals`` the
+    proposal source; ``config_score_threshold`` the detector's own score
+    threshold at fit time. The reported detections the guarantee speaks of
+    are those scoring ``>= fitted_threshold``.
+    """
+
+    calibrator: ClearRangeCalibrator
+    bounds: str
+    proposals: str
+    config_score_threshold: float
+
+    @property
+    def fitted_threshold(self) -> float:
+        """``max(config_score_threshold, lambda)``: the score the reported detections reach."""
+        return max(self.config_score_threshold, self.calibrator.score_threshold_)
+
+    def applies(self, bounds: str, proposals: str, score_threshold: float) -> bool:
+        """Whether a detector so configured reports (a superset of held) detections the
+        guarantee holds for: same bounds and proposals, a score threshold not above the
+        fitted one (the detector then raises its own to ``fitted_threshold``)."""
+        return (
+            bounds == self.bounds
+            and proposals == self.proposals
+            and score_threshold <= self.fitted_threshold
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": "clear_range_entry",
+            "calibrator": self.calibrator.to_dict(),
+            "bounds": self.bounds,
+            "proposals": self.proposals,
+            "config_score_threshold": float(self.config_score_threshold),
+        }
+
+    @classmethod
+    def from_dict(cls, state: Mapping[str, Any]) -> ClearRangeEntry:
+        """Rebuild from :meth:`to_dict`; ``ValueError`` naming what is wrong."""
+        if not isinstance(state, Mapping) or state.get("kind") != "clear_range_entry":
+            raise ValueError("the clear_range entry is not a fitted clear range (kind mismatch)")
+        missing = [
+            k
+            for k in ("calibrator", "bounds", "proposals", "config_score_threshold")
+            if k not in state
+        ]
+        if missing:
+            raise ValueError(f"the clear_range entry lacks {missing}")
+        try:
+            calibrator = ClearRangeCalibrator.from_dict(state["calibrator"])
+        except (KeyError, TypeError, ConfigError) as exc:
+            raise ValueError(f"bad clear_range calibrator state: {exc}") from None
+        return cls(
+            calibrator=calibrator,
+            bounds=str(state["bounds"]),
+            proposals=str(state["proposals"]),
+            config_score_threshold=float(state["config_score_threshold"]),
+        )
+
+
+def evaluate_accounted(
+    frames: Sequence[FrameCars], clear_range: np.ndarray, edges: Sequence[float]
+) -> AccountedShare:
+    """The object-level table of docs/design.md §5 over frames of reported detections.
+
+    ``frames`` per frame its visible cars matched to the *reported* detections
+    (:func:`frame_cars`); ``clear_range`` (n_frames, C) metres. Held: matched
+    with all 8 corners inside the bounds; detected: matched.
+    """
+    cars = stack_frames(frames)
+    matched = np.isfinite(cars.match_score)
+    return accounted_share(
+        cars.frame, cars.x, cars.z, cars.contained & matched, clear_range, edges, detected=matched
+    )

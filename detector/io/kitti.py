@@ -12,7 +12,10 @@ download::
 
 Predictions (docs/design.md §1): ``PRED/NNNNNN.txt`` in KITTI's result format and
 beside it ``PRED/NNNNNN.npz`` with ``corners``, ``lower``, ``upper`` (K, 8, 3,
-camera frame, metres), ``nmi`` and ``mau`` (K) in the same row order.
+camera frame, metres), ``nmi`` and ``mau`` (K) in the same row order, and the
+frame's ``clear_range_m`` (C,), ``corridor_edges_m`` (C + 1,) and ``condition``
+(F,) (:class:`~detector.frames.Detections`; empty when the detector has no clear
+range), read back by :func:`read_clear_range`.
 
 Every writer goes through a temporary file and ``os.replace``, so an
 interrupted write never leaves a half-written file where a complete one stood.
@@ -31,6 +34,7 @@ from typing import IO
 import numpy as np
 from PIL import Image
 
+from detector.errors import DataError
 from detector.frames import LABEL_FIELDS, Calibration, Detections, Frame, FrameMeta, ObjectLabels
 
 FRAME_ID_DIGITS = 6
@@ -353,8 +357,80 @@ def read_split_bounds(
     return lower, upper
 
 
-def write_bounds(path: str | Path, bounds: PredictionBounds) -> None:
+PER_FRAME_FIELDS = ("clear_range_m", "corridor_edges_m", "condition")
+"""Per-frame arrays of a ``PRED/<id>.npz`` beside the per-row bounds."""
+
+
+@dataclass(frozen=True)
+class FrameClearRange:
+    """The per-frame fields of a prediction file: ``clear_range_m`` (C,) metres forward,
+    ``corridor_edges_m`` (C + 1,) camera x, metres; ``condition`` (F,) features."""
+
+    clear_range_m: np.ndarray
+    corridor_edges_m: np.ndarray
+    condition: np.ndarray
+
+
+def read_clear_range(path: str | Path) -> FrameClearRange | None:
+    """The clear range of ``PRED/<id>.npz``, or None where it holds none.
+
+    None when the file has none of :data:`PER_FRAME_FIELDS` (written before
+    they existed) or an empty clear range (a detector without one). Raises
+    :class:`~detector.errors.DataError`, one line naming the file, when it is
+    unreadable, has some of the fields but not all, or holds a clear range
+    that is not ``C >= 1`` finite ranges ``>= 0`` with ``C + 1`` finite,
+    strictly increasing edges, or a condition that is not a finite vector.
+    """
+    try:
+        with np.load(path) as data:
+            present = [k for k in PER_FRAME_FIELDS if k in data.files]
+            arrays = {k: np.asarray(data[k]) for k in present}
+    except (OSError, ValueError, EOFError) as exc:
+        raise DataError(f"{path}: cannot read the prediction file: {exc}") from None
+    if not present:
+        return None
+    if len(present) != len(PER_FRAME_FIELDS):
+        absent = [k for k in PER_FRAME_FIELDS if k not in present]
+        raise DataError(f"{path}: has {', '.join(present)} but lacks {', '.join(absent)}")
+    for key, array in arrays.items():
+        if array.ndim != 1 or array.dtype.kind not in "fiu":
+            raise DataError(
+                f"{path}: {key} must be a 1-D numeric array, got shape {array.shape} {array.dtype}"
+            )
+    ranges = arrays["clear_range_m"].astype(np.float64)
+    edges = arrays["corridor_edges_m"].astype(np.float64)
+    condition = arrays["condition"].astype(np.float64)
+    if not np.all(np.isfinite(condition)):
+        raise DataError(f"{path}: condition must be finite, got {condition.tolist()}")
+    if len(ranges) == 0:
+        if len(edges):
+            raise DataError(f"{path}: corridor_edges_m has {len(edges)} entries but no clear range")
+        return None
+    if len(edges) != len(ranges) + 1:
+        raise DataError(
+            f"{path}: corridor_edges_m must have C + 1 = {len(ranges) + 1} entries for "
+            f"{len(ranges)} clear ranges, got {len(edges)}"
+        )
+    if not (np.all(np.isfinite(edges)) and np.all(np.diff(edges) > 0)):
+        raise DataError(
+            f"{path}: corridor_edges_m must be finite and strictly increasing, got {edges.tolist()}"
+        )
+    if not (np.all(np.isfinite(ranges)) and np.all(ranges >= 0)):
+        raise DataError(f"{path}: clear_range_m must be finite and >= 0, got {ranges.tolist()}")
+    return FrameClearRange(clear_range_m=ranges, corridor_edges_m=edges, condition=condition)
+
+
+def write_bounds(
+    path: str | Path,
+    bounds: PredictionBounds,
+    per_frame: dict[str, np.ndarray] | None = None,
+) -> None:
+    """``PRED/<id>.npz``: the bounds and, when given, the :data:`PER_FRAME_FIELDS`."""
     arrays = {key: getattr(bounds, key) for key in ("corners", "lower", "upper", "nmi", "mau")}
+    for key, value in (per_frame or {}).items():
+        if key not in PER_FRAME_FIELDS:
+            raise ValueError(f"unknown per-frame field {key!r}; known: {PER_FRAME_FIELDS}")
+        arrays[key] = np.asarray(value, dtype=np.float64).reshape(-1)
     _atomic_write(path, lambda handle: np.savez(handle, **arrays))
 
 
@@ -380,7 +456,8 @@ def detections_to_labels(detections: Detections, calib: Calibration) -> ObjectLa
 def write_predictions(
     pred_dir: str | Path, frame_id: str, detections: Detections, calib: Calibration
 ) -> None:
-    """``PRED/<id>.txt`` (KITTI results) and ``PRED/<id>.npz`` (bounds), same row order."""
+    """``PRED/<id>.txt`` (KITTI results) and ``PRED/<id>.npz`` (bounds, same row order,
+    and the frame's clear range, corridor edges and condition features)."""
     pred_dir = Path(pred_dir)
     write_labels(pred_dir / f"{frame_id}.txt", detections_to_labels(detections, calib))
     write_bounds(
@@ -392,6 +469,7 @@ def write_predictions(
             nmi=detections.nmi,
             mau=detections.mau,
         ),
+        {key: getattr(detections, key) for key in PER_FRAME_FIELDS},
     )
 
 
