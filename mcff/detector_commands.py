@@ -440,7 +440,14 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="also fit the certified clear range per corridor, with the score threshold it "
-        "needs, at level --alpha on coordinate bounds (default on)",
+        "needs, at level --alpha (default on)",
+    )
+    ca.add_argument(
+        "--clear-range-bounds",
+        choices=CALIBRATION_KINDS[:-1],
+        default="coordinate",
+        help="bounds whose containment of a car's 8 corners makes it held; the clear range "
+        "applies only when predicting with this --calibration (default coordinate, predict's)",
     )
     _add_lidar_set(ca)
     _add_progress(ca)
@@ -675,6 +682,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 nmi_bins_split=args.nmi_bins_split,
                 lidar_overrides=lidar_overrides,
                 clear_range=args.clear_range,
+                clear_range_bounds=args.clear_range_bounds,
             )
         except ValueError as exc:
             return usage_error("detector calibrate", exc, status=1)

@@ -322,13 +322,22 @@ class PredictionBounds:
 
 
 def read_bounds(path: str | Path) -> PredictionBounds:
-    with np.load(path) as data:
-        missing = {"corners", "lower", "upper", "nmi", "mau"} - set(data.files)
-        if missing:
-            raise ValueError(f"{path}: bounds file lacks {sorted(missing)}")
-        return PredictionBounds(
-            **{key: data[key] for key in ("corners", "lower", "upper", "nmi", "mau")}
-        )
+    """The bounds of ``PRED/<id>.npz``; DataError naming the file when it is unreadable,
+    lacks a field or holds fields of the wrong sizes."""
+    try:
+        with np.load(path) as data:
+            missing = {"corners", "lower", "upper", "nmi", "mau"} - set(data.files)
+            if missing:
+                raise DataError(f"{path}: bounds file lacks {sorted(missing)}")
+            arrays = {key: data[key] for key in ("corners", "lower", "upper", "nmi", "mau")}
+    except DataError:
+        raise
+    except (OSError, ValueError, EOFError) as exc:
+        raise DataError(f"{path}: cannot read the prediction file: {exc}") from None
+    try:
+        return PredictionBounds(**arrays)
+    except ValueError as exc:
+        raise DataError(f"{path}: bounds of mismatched sizes: {exc}") from None
 
 
 def read_split_bounds(
