@@ -250,6 +250,7 @@ def _one_pass(detector: MCFFDetector, frame: Frame, proposals: Proposals) -> dic
         network=timings.network_ms,
         nms=timings.nms_ms,
         calibration=timings.calibration_ms,
+        condition=timings.condition_ms,
     )
     out["total"] = sum(out.values())
     return out

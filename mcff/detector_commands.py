@@ -215,7 +215,7 @@ def run_eval(args: argparse.Namespace) -> int:
         figures.update(_finite_or_none(unc.to_dict()))
     if object_level is not None:
         print(_object_level_table(object_level))
-        figures["object_level"] = _finite_or_none(object_level.to_dict())
+        figures["object_level"] = _object_level_figures(object_level)
 
     # --- save ---------------------------------------------------------------------
     if args.json is not None:
@@ -234,7 +234,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def _read_object_level(pred: Path, loaded: Any) -> Any:
-    """The object-level summary (``AccountedSummary``) of a prediction folder, or None
+    """The object-level figures (``ObjectLevel``) of a prediction folder, or None
     when none of its ``.npz`` files holds a clear range.
 
     A listed frame without any prediction file counts with a clear range of 0
@@ -282,18 +282,29 @@ def _read_object_level(pred: Path, loaded: Any) -> Any:
             frame_cars(gt, float(scale), bounds.corners, bounds.lower, bounds.upper, score)
         )
         ranges.append(np.zeros(len(edges) - 1) if field_ is None else field_.clear_range_m)
-    return evaluate_accounted(frames, np.stack(ranges), tuple(edges)).summary
+    return evaluate_accounted(frames, np.stack(ranges), tuple(edges))
 
 
-def _object_level_table(summary: Any) -> str:
+def _object_level_figures(level: Any) -> dict[str, Any]:
+    """The object-level figures for the JSON (``object_level``)."""
+    out: dict[str, Any] = _finite_or_none(level.share.summary.to_dict())
+    out["clear_event_rate"] = [float(v) for v in level.clear_events.mean(axis=0)]
+    return out
+
+
+def _object_level_table(level: Any) -> str:
     """The object-level figures in a few lines."""
+    summary = level.share.summary
+    rates = ", ".join(f"{v:.3f}" for v in level.clear_events.mean(axis=0))
     return (
         f"object level: {summary.n_cars} visible (moderate) cars in {summary.n_frames} frames\n"
         f"  accounted {summary.accounted_share:.3f}  (held {summary.held_share:.3f} + beyond "
         f"their corridor's clear range {summary.beyond_share:.3f})\n"
         f"  detected {summary.detected_share:.3f}\n"
         f"  median clear range of the ego corridor ({summary.ego_corridor}) "
-        f"{summary.median_ego_range_m:.1f} m"
+        f"{summary.median_ego_range_m:.1f} m\n"
+        f"  frames whose corridor has no un-held car inside its clear range (the certified "
+        f"event, per corridor): {rates}"
     )
 
 

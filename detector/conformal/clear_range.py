@@ -135,6 +135,7 @@ __all__ = [
     "ClearRangeConfig",
     "ClearRangeEntry",
     "FrameCars",
+    "ObjectLevel",
     "ClearRangeNotFittedError",
     "ScoreThreshold",
     "VisibleCars",
@@ -1289,9 +1290,18 @@ class ClearRangeEntry:
         )
 
 
+class ObjectLevel(NamedTuple):
+    """:func:`evaluate_accounted`'s result: the per-car ``share`` and, per frame and
+    corridor, ``clear_events`` (n_frames, C) bools, the event the calibration guarantees
+    (:func:`clear_events`), whose mean per corridor should be ``>= 1 - alpha``."""
+
+    share: AccountedShare
+    clear_events: np.ndarray
+
+
 def evaluate_accounted(
     frames: Sequence[FrameCars], clear_range: np.ndarray, edges: Sequence[float]
-) -> AccountedShare:
+) -> ObjectLevel:
     """The object-level table of docs/design.md §5 over frames of reported detections.
 
     ``frames`` per frame its visible cars matched to the *reported* detections
@@ -1300,6 +1310,6 @@ def evaluate_accounted(
     """
     cars = stack_frames(frames)
     matched = np.isfinite(cars.match_score)
-    return accounted_share(
-        cars.frame, cars.x, cars.z, cars.contained & matched, clear_range, edges, detected=matched
-    )
+    held = cars.contained & matched
+    share = accounted_share(cars.frame, cars.x, cars.z, held, clear_range, edges, detected=matched)
+    return ObjectLevel(share, clear_events(cars, held, np.asarray(clear_range), edges))

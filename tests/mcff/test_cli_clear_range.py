@@ -188,6 +188,8 @@ def test_eval_reports_the_known_accounted_share(tmp_path, hand_built, capsys):
     assert level["held_share"] == pytest.approx(1 / 4)
     assert level["beyond_share"] == pytest.approx(2 / 4)
     assert level["median_ego_range_m"] == pytest.approx(30.0)
+    # Per corridor: frame 0 breaks corridor 3 (C at 5 m < 10 m), nothing else breaks.
+    assert level["clear_event_rate"] == [1.0, 1.0, 1.0, 0.5, 1.0]
     assert "accounted 0.750" in capsys.readouterr().out
 
 

@@ -116,7 +116,7 @@ def test_calibrate_writes_a_checkpoint_with_all_three_calibrators(
     assert summary.n["coordinate"] == summary.num_detections == summary.num_gt == 2 + 3 + 4 + 5
     assert sum(summary.mondrian_bins) == summary.n["mondrian"]
     after = load_checkpoint(path)
-    assert set(after["calibrators"]) == {"coordinate", "boxwise", "mondrian"}
+    assert set(after["calibrators"]) == {"coordinate", "boxwise", "mondrian", "clear_range"}
     assert after["configs"] == before["configs"]
     for name, state in before["models"]["mcff"].items():
         assert np.array_equal(after["models"]["mcff"][name].numpy(), state.numpy()), name
@@ -134,7 +134,13 @@ def test_calibrate_to_another_file_leaves_the_input(tmp_path, dataset, write_unt
     with pytest.warns(SmallCalibrationSetWarning):
         # 14 objects over 4 NMI bins: some bins are too small for alpha = 0.1.
         calibrate(
-            path, dataset, progress=False, match_iou=0.0, out_path=out, detector_config=oracle
+            path,
+            dataset,
+            progress=False,
+            match_iou=0.0,
+            out_path=out,
+            detector_config=oracle,
+            clear_range=False,
         )
     assert load_checkpoint(path)["calibrators"] == {}
     assert set(load_checkpoint(out)["calibrators"]) == {"coordinate", "boxwise", "mondrian"}
