@@ -9,6 +9,7 @@ group alone, for tests.
 ``mcff detector train --data DIR --out CKPT [--epochs E] [--seed S] [--modalities M]
 [--fixed-nmi X] [--batch-size B] [--proposal-epochs P] [--proposal-stride 4|8] [--resume]``,
 ``mcff detector calibrate --data DIR --checkpoint CKPT [--split calib] [--alpha 0.1]
+[--no-clear-range] [--clear-range-bounds coordinate|boxwise|mondrian]
 [--out CKPT2] [--lidar-set FIELD=VALUE]``, ``mcff detector predict --data DIR --split test
 --checkpoint CKPT|default [--calibration coordinate|boxwise|mondrian|none]
 [--proposals merged|rgb|lidar|oracle] --out PRED [--overwrite] [--lidar-set FIELD=VALUE]``,

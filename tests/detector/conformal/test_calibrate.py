@@ -98,6 +98,7 @@ def dataset(tmp_path_factory):
     return root
 
 
+@pytest.mark.filterwarnings("ignore:choose_score_threshold:UserWarning")  # untrained: misses
 def test_calibrate_writes_a_checkpoint_with_all_three_calibrators(
     tmp_path, dataset, write_untrained_checkpoint
 ):
