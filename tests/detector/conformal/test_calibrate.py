@@ -113,6 +113,7 @@ def dataset(tmp_path_factory):
     return root
 
 
+@pytest.mark.filterwarnings("ignore:choose_score_threshold:UserWarning")  # untrained: misses
 def test_calibrate_writes_a_checkpoint_with_all_three_calibrators(
     tmp_path, dataset, write_untrained_checkpoint
 ):
@@ -137,7 +138,7 @@ def test_calibrate_writes_a_checkpoint_with_all_three_calibrators(
     assert summary.n["coordinate"] == summary.num_detections == summary.num_gt == 2 + 3 + 4 + 5
     assert sum(summary.mondrian_bins) == summary.n["mondrian"]
     after = load_checkpoint(path)
-    assert set(after["calibrators"]) == STORED
+    assert set(after["calibrators"]) == STORED | {"clear_range"}
     assert after["meta"]["calibration"]["match"] == "iou" == summary.match
     assert after["configs"] == before["configs"]
     for name, state in before["models"]["mcff"].items():
@@ -155,7 +156,9 @@ def test_calibrate_to_another_file_leaves_the_input(tmp_path, dataset, write_unt
     oracle = DetectorConfig(proposals="oracle", nms_iou_bev=1.0, score_threshold=0.0)
     with pytest.warns(SmallCalibrationSetWarning):
         # 14 objects over 4 NMI bins: some bins are too small for alpha = 0.1.
-        summary = calibrate(path, dataset, progress=False, out_path=out, detector_config=oracle)
+        summary = calibrate(
+            path, dataset, progress=False, out_path=out, detector_config=oracle, clear_range=False
+        )
     assert load_checkpoint(path)["calibrators"] == {}
     assert set(load_checkpoint(out)["calibrators"]) == STORED
     # Centre matching is the default, stored with its distance.
