@@ -76,6 +76,19 @@ over the corridors; the model ``f_c`` only shapes how the range adapts, any
 with each other; calibrate on frames far enough apart (or on whole
 episodes) for the assumption to be fair.
 
+Two objectives (``ClearRangeConfig.objective``). The guarantee above is the
+``"frames"`` one: per (frame, corridor) cell. Most cells hold no car, so a
+cell-level 1 - alpha still leaves far more than alpha of the *cars*
+unaccounted (on the sandbox's validation mix, about 0.19 with box-wise
+bounds). The default ``"cars"`` instead controls the object-level risk by
+conformal risk control (:func:`car_risk_factors`): ``t_c`` is the largest
+factor with ``(sum_i U_i(t) + B) / (n + 1) <= alpha N``, where ``U_i(t)`` counts
+the un-held visible cars of frame ``i`` inside the range, ``B`` bounds it and
+``N`` is the mean number of visible cars per frame in the corridor; then in
+expectation at most ``alpha`` of a corridor's visible cars lie un-held inside
+its range (docs/design.md §5, the accounted share), with ``B`` and ``N``
+plugged in from the conformal part.
+
 Mondrian option (``mondrian_bins = B > 1``): per corridor, the range of the
 nominal ranges ``f_c`` is cut into ``B`` bins at equal-count quantiles of
 ``f_c`` on the model part (so the edges do not depend on the conformal
@@ -579,6 +592,60 @@ def lower_rank(n: int | np.ndarray, alpha: float) -> np.ndarray:
     return np.floor(alpha * (np.asarray(n, dtype=np.float64) + 1.0) + _RANK_SLACK).astype(np.int64)
 
 
+def car_risk_factors(
+    cars: VisibleCars,
+    held: np.ndarray,
+    nominal: np.ndarray,
+    alpha: float,
+    edges: Sequence[float] = DEFAULT_EDGES,
+    horizon_m: float = 80.0,
+    min_nominal_m: float = 1.0,
+) -> np.ndarray:
+    """(C,) the largest factors ``t_c`` whose ranges leave at most ``alpha`` of the cars out.
+
+    Conformal risk control (Angelopoulos et al. 2024) of the loss
+    ``U_i(t)``: the number of un-held visible cars of frame ``i`` in corridor
+    ``c`` with ``z < min(H, t f_c(phi_i))``, which grows with ``t``. With
+    ``n`` frames, ``B`` the most visible cars any of them holds in the
+    corridor (the loss's bound, taken from these frames) and ``N`` their mean
+    count of visible cars there, ``t_c`` is the largest ``t`` with
+    ``(sum_i U_i(t) + B) / (n + 1) <= alpha N``; then, for an exchangeable new
+    frame, ``E[U_new] <= alpha E[N]`` up to the plug-in of ``B`` and ``N``:
+    in expectation at most ``alpha`` of the visible cars in the corridor lie
+    un-held inside its range (the object-level accounted share). When every
+    un-held car may be inside, ``horizon_m / min_nominal_m`` (the range is the horizon).
+
+    ``held`` (M,) per car; ``nominal`` (n_frames, C) ``f_c(phi_i)``, metres.
+    """
+    e = check_edges(edges)
+    c_count = len(e) - 1
+    held = np.asarray(held, dtype=bool).reshape(-1)
+    nominal = np.asarray(nominal, dtype=np.float64)
+    if nominal.shape != (cars.n_frames, c_count):
+        raise ValueError(
+            f"nominal must have shape ({cars.n_frames}, {c_count}), got {nominal.shape}"
+        )
+    corridor = corridor_index(cars.x, e)
+    n = cars.n_frames
+    out = np.zeros(c_count)
+    for c in range(c_count):
+        in_c = corridor == c
+        per_frame = np.bincount(cars.frame[in_c], minlength=n)
+        bound = float(per_frame.max()) if n else 0.0
+        budget = alpha * float(per_frame.mean()) * (n + 1) - bound
+        out_cars = in_c & ~held & (cars.z < horizon_m)
+        ratios = np.sort(cars.z[out_cars] / nominal[cars.frame[out_cars], c])
+        if budget < 0:
+            out[c] = 0.0  # even no car inside the range breaks the bound: certify nothing
+        elif int(budget) >= len(ratios):
+            # Any range will do: the factor that takes every nominal range to the horizon.
+            out[c] = horizon_m / min_nominal_m
+        else:
+            # t at the (K+1)-th smallest ratio leaves K = floor(budget) cars inside.
+            out[c] = float(ratios[int(budget)])
+    return out
+
+
 def _lower_quantile(values: np.ndarray, alpha: float) -> float:
     k = int(lower_rank(len(values), alpha))
     if k < 1:
@@ -646,6 +713,13 @@ class ClearRangeConfig:
     """Reweighting steps of the quantile regression, int >= 1."""
     mondrian_bins: int = 1
     """Bins of the nominal range with their own conformal quantile, int >= 1 (1: none)."""
+    objective: Literal["cars", "frames"] = "cars"
+    """What step 3 controls per corridor: ``"cars"``, the expected number of un-held
+    visible cars inside the range against ``alpha`` times the expected number of
+    visible cars (conformal risk control; the object-level accounted share), or
+    ``"frames"``, the probability that any un-held car lies inside it (split
+    conformal; stronger per frame, but most (frame, corridor) cells hold no car, so
+    it leaves more of the cars unaccounted). ``"cars"`` needs ``mondrian_bins = 1``."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:
@@ -688,6 +762,15 @@ class ClearRangeConfig:
             )
         if not (math.isfinite(self.ridge) and self.ridge >= 0):
             raise ConfigError(f"ClearRangeConfig.ridge must be finite and >= 0, got {self.ridge!r}")
+        if self.objective not in ("cars", "frames"):
+            raise ConfigError(
+                f"ClearRangeConfig.objective must be 'cars' or 'frames', got {self.objective!r}"
+            )
+        if self.objective == "cars" and self.mondrian_bins != 1:
+            raise ConfigError(
+                "ClearRangeConfig.mondrian_bins must be 1 with objective='cars' "
+                f"(Mondrian bins are for 'frames'), got {self.mondrian_bins!r}"
+            )
         for name in ("iterations", "mondrian_bins"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -710,6 +793,7 @@ class ClearRangeConfig:
             "ridge": self.ridge,
             "iterations": self.iterations,
             "mondrian_bins": self.mondrian_bins,
+            "objective": self.objective,
         }
 
     @classmethod
@@ -727,6 +811,8 @@ class ClearRangeConfig:
             ridge=float(state["ridge"]),
             iterations=int(state["iterations"]),
             mondrian_bins=int(state["mondrian_bins"]),
+            # Fitted before the object-level objective existed: the per-frame one.
+            objective="cars" if state.get("objective", "frames") == "cars" else "frames",
         )
 
 
@@ -877,13 +963,25 @@ class ClearRangeCalibrator:
         bins = self._bins(nominal_c)
         t = np.zeros((cfg.n_corridors, n_bins))
         counts = np.zeros((cfg.n_corridors, n_bins), dtype=np.int64)
-        for c in range(cfg.n_corridors):
+        if cfg.objective == "cars":
+            sub_c = cars.select_frames(part_c)
+            t[:, 0] = car_risk_factors(
+                sub_c,
+                sub_c.held(threshold),
+                nominal_c,
+                cfg.alpha,
+                cfg.edges,
+                cfg.horizon_m,
+                cfg.min_nominal_m,
+            )
+            counts[:, 0] = len(part_c)
+        for c in range(cfg.n_corridors if cfg.objective == "frames" else 0):
             for b in range(n_bins):
                 values = ratio[bins[:, c] == b, c]
                 counts[c, b] = len(values)
                 t[c, b] = _lower_quantile(values, cfg.alpha)
         short = lower_rank(counts, cfg.alpha) < 1
-        if np.any(short):
+        if cfg.objective == "frames" and np.any(short):
             warnings.warn(
                 f"ClearRangeCalibrator: {int(short.sum())} (corridor, bin) cells hold fewer "
                 f"than {math.ceil(1.0 / cfg.alpha - 1.0 - _RANK_SLACK)} conformal frames "

@@ -29,6 +29,7 @@ from detector.conformal.clear_range import (
     ClearRangeNotFittedError,
     VisibleCars,
     accounted_share,
+    car_risk_factors,
     check_edges,
     choose_score_threshold,
     clear_depth,
@@ -42,7 +43,9 @@ from detector.conformal.clear_range import (
 ALPHA = 0.1
 TARGET = 0.55
 """Step 1's target on the simulated detector, which detects about 60% of the cars."""
-CONFIG = ClearRangeConfig(alpha=ALPHA, target_detected_share=TARGET)
+CONFIG = ClearRangeConfig(alpha=ALPHA, target_detected_share=TARGET, objective="frames")
+"""The per-frame objective; ``CARS`` is the object-level default."""
+CARS = ClearRangeConfig(alpha=ALPHA, target_detected_share=TARGET)
 TIE_SLACK = 0.005
 """Allowed excess of the event rate over 1 - alpha + 1/(n + 1), from ties at the horizon."""
 
@@ -141,7 +144,9 @@ def test_worse_condition_gives_a_shorter_range() -> None:
 
 def test_mondrian_bins_hold_the_level_in_the_short_range_bin() -> None:
     rng = np.random.default_rng(7)
-    config = ClearRangeConfig(alpha=ALPHA, target_detected_share=TARGET, mondrian_bins=2)
+    config = ClearRangeConfig(
+        alpha=ALPHA, target_detected_share=TARGET, mondrian_bins=2, objective="frames"
+    )
     rates = []
     for _ in range(20):
         cars, phi, _ = _simulate(rng, 1500)
@@ -173,14 +178,16 @@ def test_a_fixed_threshold_skips_step_one() -> None:
 
 def test_too_few_conformal_frames_give_range_zero_and_warn() -> None:
     cars, phi, _ = _simulate(np.random.default_rng(10), 20)
-    no_step1 = ClearRangeConfig(target_detected_share=None)
+    no_step1 = ClearRangeConfig(target_detected_share=None, objective="frames")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         calibrator = ClearRangeCalibrator(no_step1).fit(cars, phi, np.random.default_rng(11))
     # 20 frames: 30% / (1 - 30%) of them for the model, 11 conformal: floor(0.1 * 12) = 1.
     assert calibrator.part_sizes_ == (0, 9, 11)
     assert calibrator.t_ is not None and np.all(calibrator.t_ > 0)
-    tiny = ClearRangeCalibrator(ClearRangeConfig(target_detected_share=None, model_share=0.6))
+    tiny = ClearRangeCalibrator(
+        ClearRangeConfig(target_detected_share=None, model_share=0.6, objective="frames")
+    )
     with pytest.warns(UserWarning, match="clear range is 0"):
         tiny.fit(cars, phi, np.random.default_rng(11))
     assert tiny.part_sizes_ == (0, 17, 3)
@@ -386,11 +393,15 @@ def test_visible_cars_from_frames_and_select() -> None:
 # --------------------------------------------------------------------------- #
 
 
-@pytest.mark.parametrize("bins", [1, 3])
+@pytest.mark.parametrize(("bins", "objective"), [(1, "cars"), (1, "frames"), (3, "frames")])
 @pytest.mark.parametrize("target", [TARGET, None])
-def test_to_dict_round_trip_through_json(bins: int, target: float | None) -> None:
+def test_to_dict_round_trip_through_json(bins: int, objective: str, target: float | None) -> None:
     cars, phi, _ = _simulate(np.random.default_rng(12), 600)
-    config = ClearRangeConfig(target_detected_share=target, mondrian_bins=bins)
+    config = ClearRangeConfig(
+        target_detected_share=target,
+        mondrian_bins=bins,
+        objective="cars" if objective == "cars" else "frames",
+    )
     calibrator = ClearRangeCalibrator(config).fit(
         cars, phi, np.random.default_rng(13), feature_names=("cond", "noise")
     )
@@ -459,3 +470,58 @@ def test_not_fitted_and_shape_errors() -> None:
 def test_config_errors_name_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=f"ClearRangeConfig.{field}"):
         ClearRangeConfig(**kwargs)
+
+
+def test_the_car_objective_leaves_at_most_alpha_of_the_cars_unaccounted() -> None:
+    """Object level: the share of visible cars un-held inside their corridor's range."""
+    rng = np.random.default_rng(20261224)
+    reps, n_cal, n_test = 40, 1000, 2000
+    shares, medians = [], []
+    for _ in range(reps):
+        cars, phi, _ = _simulate(rng, n_cal)
+        calibrator = ClearRangeCalibrator(CARS).fit(cars, phi, rng)
+        test, test_phi, _ = _simulate(rng, n_test)
+        ranges = calibrator.predict(test_phi)
+        held = test.held(calibrator.score_threshold_)
+        corridor = corridor_index(test.x, calibrator.edges)
+        inside = corridor >= 0
+        within = test.z < ranges[test.frame, np.maximum(corridor, 0)]
+        unaccounted = inside & ~held & within
+        shares.append(unaccounted.sum() / inside.sum())
+        medians.append(np.median(ranges))
+    share = float(np.mean(shares))
+    tol = 3.0 * float(np.std(shares, ddof=1)) / math.sqrt(reps)
+    assert share <= ALPHA + tol, (share, tol)
+    # Conformal risk control is tight: the bound is nearly used up, and the range is useful.
+    assert share >= ALPHA - 0.03, share
+    assert float(np.mean(medians)) > 20.0
+
+
+def test_the_car_objective_adapts_and_certifies_less_than_the_frames_one_leaves() -> None:
+    cars, phi, _ = _simulate(np.random.default_rng(5), 3000)
+    by_cars = ClearRangeCalibrator(CARS).fit(cars, phi, np.random.default_rng(6))
+    good, bad = by_cars.predict(np.array([0.1, 0.0])), by_cars.predict(np.array([0.9, 0.0]))
+    assert np.all(good > 1.5 * bad), (good, bad)
+    # Cars missed beyond the conformal part's budget: no car is ever certified out.
+    nobody = ClearRangeConfig(alpha=0.001, target_detected_share=TARGET)
+    assert np.all(ClearRangeCalibrator(nobody).fit(cars, phi, np.random.default_rng(6)).t_ == 0)
+
+
+def test_car_risk_factors_against_a_hand_count() -> None:
+    # One corridor (edges -6, 6), 4 frames of one car each at z = 10, 20, 30, 40; none held;
+    # nominal 10 m everywhere: ratios 1, 2, 3, 4. B = 1, N = 1, n = 4: budget
+    # alpha * 1 * 5 - 1; alpha = 0.6 -> 2 cars may be inside -> t = the third ratio, 3.
+    cars = VisibleCars(
+        frame=np.arange(4),
+        x=np.zeros(4),
+        z=np.array([10.0, 20.0, 30.0, 40.0]),
+        match_score=np.full(4, -np.inf),
+        contained=np.zeros(4, dtype=bool),
+        n_frames=4,
+    )
+    nominal = np.full((4, 1), 10.0)
+    held = np.zeros(4, dtype=bool)
+    edges = (-6.0, 6.0)
+    assert car_risk_factors(cars, held, nominal, 0.6, edges)[0] == 3.0
+    assert car_risk_factors(cars, held, nominal, 0.1, edges)[0] == 0.0  # budget < 0
+    assert car_risk_factors(cars, np.ones(4, dtype=bool), nominal, 0.6, edges)[0] == 80.0
