@@ -27,7 +27,7 @@ def _env_kwargs(pairs: list[tuple[str, Any]] | None) -> dict[str, Any]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``agent`` command group: ``train``, ``eval``, ``compare``, ``crashes``."""
+    """Add the ``agent`` command group: ``train``, ``eval``, ``compare``, ``crashes``, ``sweep``."""
     from mcff_gym.sensing.degradation import PRESET_NAMES
 
     group = subparsers.add_parser("agent", help="SB3 agents on uncertainty observations")
@@ -175,6 +175,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     crashes.add_argument("--json", type=Path, default=None, help="write the results here")
     crashes.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     crashes.set_defaults(handler=run_crashes)
+
+    sweep = commands.add_parser(
+        "sweep",
+        help="a grid of variants x seeds of train + eval on Ray, resumable, in one table",
+        description="Train and evaluate every (variant, seed) run of a sweep YAML "
+        "(docs/agents.md, Sweeps) as Ray tasks of one CPU each, locally on all cores or on a "
+        "cluster (--address); gather the reports into DIR/sweep.csv and DIR/sweep.md.",
+    )
+    sweep.add_argument("--config", type=Path, required=True, help="the sweep YAML")
+    sweep.add_argument(
+        "--address", default=None, help="a Ray cluster to join, e.g. HOST:6379 (default: local)"
+    )
+    sweep.add_argument(
+        "--num-cpus", type=positive_int, default=None, help="local Ray's cores (default: all)"
+    )
+    sweep.add_argument(
+        "--out", type=folder, default=None, help="the sweep's folder (default: the YAML's out)"
+    )
+    sweep.add_argument(
+        "--resume", action="store_true", help="skip finished runs, continue interrupted ones"
+    )
+    sweep.set_defaults(handler=run_sweep)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -385,6 +407,46 @@ def run_crashes(args: argparse.Namespace) -> int:
     if args.json is not None:
         write_json({"results": results}, args.json)
     return 0
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    """``mcff agent sweep``: validate every run, then run the unfinished ones on Ray."""
+    from agents import sweep
+
+    command = "agent sweep"
+    if args.address is not None and args.num_cpus is not None:
+        return usage_error(command, "argument --num-cpus: a cluster (--address) has its own")
+    try:
+        spec = sweep.load_sweep(args.config)
+    except ImportError as exc:
+        print(f"mcff {command}: {exc}", file=sys.stderr)
+        return 1
+    out = args.out if args.out is not None else spec.out
+    if out is None:
+        return usage_error(command, "give --out or an 'out' folder in the sweep file")
+    runs = sweep.plan_runs(spec, out)  # ConfigError / DataError: one line, exit 2 (main)
+    sweep.check_out_dir(runs, args.resume)
+    todo = [run for run in runs if sweep.run_status(run) != "done"]
+    print(f"{len(runs)} runs, {len(runs) - len(todo)} finished (skipped), {len(todo)} to run")
+    failed: dict[str, str] = {}
+    if todo:
+
+        def on_done(run: Any, outcome: Any, error: str | None) -> None:
+            if error is not None:
+                failed[run.name] = error
+                print(f"  {run.name}: failed: {error}", file=sys.stderr)
+            else:
+                print(f"  {run.name}: {outcome.num_timesteps} steps ({outcome.status}), "
+                      f"{outcome.report_path}")  # fmt: skip
+
+        try:
+            sweep.run_on_ray(todo, address=args.address, num_cpus=args.num_cpus, on_done=on_done)
+        except ImportError as exc:
+            print(f"mcff {command}: {exc}", file=sys.stderr)
+            return 1
+    csv_path, md_path, missing = sweep.write_tables(runs, out)
+    print(f"table of {len(runs) - len(missing)} runs: {csv_path}, {md_path}")
+    return 1 if failed or missing else 0
 
 
 DEMO_OUT = Path("mcff-demo")
