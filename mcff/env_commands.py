@@ -118,6 +118,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=ROAD_RENDERERS[0],
         help="how the camera draws the road (default analytic)",
     )
+    bench.add_argument(
+        "--train-throughput",
+        action="store_true",
+        help="also time SB3 PPO training (env steps/s with updates) on both envs, with 1 env "
+        "and with --train-workers SubprocVecEnv workers",
+    )
+    bench.add_argument(
+        "--train-steps", type=positive_int, default=1024, help="timed training steps (1024)"
+    )
+    bench.add_argument(
+        "--train-n-steps", type=positive_int, default=128, help="PPO rollout per env (128)"
+    )
+    bench.add_argument(
+        "--train-workers", type=positive_int, default=2, help="SubprocVecEnv workers (2)"
+    )
     bench.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
     bench.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     bench.set_defaults(handler=run_env_bench)
@@ -176,7 +191,7 @@ def _format_stages(stages: dict[str, float]) -> str:
 
 
 def run_env_bench(args: argparse.Namespace) -> int:
-    """``mcff env bench``: parse, time the three envs, print, save."""
+    """``mcff env bench``: parse, time the three envs (and training), print, save."""
     from mcff_gym.env_bench import EnvBenchConfig, run_bench
 
     command = "env bench"
@@ -195,6 +210,10 @@ def run_env_bench(args: argparse.Namespace) -> int:
             lanes_count=args.lanes,
             detector_checkpoint=args.detector_checkpoint,
             env_kwargs={"road_renderer": args.road_renderer},
+            train_throughput=args.train_throughput,
+            train_steps=args.train_steps,
+            train_n_steps=args.train_n_steps,
+            train_workers=args.train_workers,
         )
     except ValueError as exc:
         return usage_error(command, str(exc))
@@ -207,7 +226,13 @@ def run_env_bench(args: argparse.Namespace) -> int:
             print(f"mcff {command}: {exc}", file=sys.stderr)
             return 1
 
-    result = run_bench(config, progress=not args.no_progress)
+    extractor = None
+    if config.train_throughput:
+        # The agents' extractor, as `mcff agent train` uses it (mcff_gym cannot import agents).
+        from agents.features import ObjectSetExtractor
+
+        extractor = ObjectSetExtractor
+    result = run_bench(config, progress=not args.no_progress, features_extractor=extractor)
     runs = [result.highway_fast, result.mcff] + ([result.oracle] if result.oracle else [])
     print(f"{config.steps} steps each, torch threads {config.threads}, policy {config.policy}")
     for run in runs:
@@ -218,6 +243,19 @@ def run_env_bench(args: argparse.Namespace) -> int:
     print(f"  ratio ({config.perception} / highway-fast-v0): {result.ratio:.3f}")
     if result.oracle_ratio is not None:
         print(f"  ratio (oracle / highway-fast-v0): {result.oracle_ratio:.3f}")
+    if result.training is not None and result.training_ratios is not None:
+        print(f"PPO training, n_steps {config.train_n_steps}, rollouts and updates timed:")
+        for timing in result.training:
+            name = (
+                timing.env_id
+                if timing.perception is None
+                else (f"{timing.env_id} ({timing.perception})")
+            )
+            envs = f"{timing.n_envs} {timing.vec_env}"
+            print(f"  {name:<30} {envs:<10} {timing.steps_per_s:8.2f} steps/s  ({timing.policy})")
+        for n_envs, ratio in result.training_ratios.items():
+            print(f"  training ratio ({n_envs} env(s), {config.perception} / highway-fast-v0): "
+                  f"{ratio:.3f}")  # fmt: skip
     if args.json is not None:
         _write_json(args.json, result.to_dict())
     return 0

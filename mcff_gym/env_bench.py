@@ -16,6 +16,16 @@ reset are excluded, so lazy initialisation does not count. The per-stage
 breakdown is the mean of the env's ``info["timings_ms"]`` over the timed steps;
 ``other`` is the rest of the measured step (Gymnasium's wrappers, info assembly).
 
+With ``train_throughput`` it also times SB3 PPO training on both envs
+(:func:`time_training`): environment steps per second of ``model.learn``,
+rollouts and updates together, once with one env in the learner's process
+(``DummyVecEnv``) and once with ``train_workers`` ``SubprocVecEnv`` workers. One
+rollout of warm-up is run first and not timed (env start-up, the first
+backward pass). The policy is SB3's default for the observation space
+(``MlpPolicy`` for highway-fast-v0's kinematics array, ``MultiInputPolicy``
+for MCFFDrive-v0's Dict) unless the caller passes a features extractor for
+MCFFDrive-v0 (``mcff env bench`` passes the agents' ``ObjectSetExtractor``).
+
 torch runs on ``threads`` intra-op threads (default 1: the speed targets are
 for one core), a process-wide setting made by the entry point.
 """
@@ -70,9 +80,25 @@ class EnvBenchConfig:
     """Detector checkpoint for the mcff and blind runs (path or ``"default"``)."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Further ``gym.make("MCFFDrive-v0", **env_kwargs)`` keys (e.g. ``weather``)."""
+    train_throughput: bool = False
+    """Also time SB3 PPO training on both envs (:func:`time_training`)."""
+    train_steps: int = 1024
+    """Timed training steps per measurement, >= 1 (rounded up to whole rollouts)."""
+    train_n_steps: int = 128
+    """PPO's rollout length per env, >= 2."""
+    train_workers: int = 2
+    """``SubprocVecEnv`` workers of the second measurement, >= 2."""
 
     def __post_init__(self) -> None:
-        for name, low in (("steps", 1), ("warmup", 0), ("threads", 1), ("seed", 0)):
+        for name, low in (
+            ("steps", 1),
+            ("warmup", 0),
+            ("threads", 1),
+            ("seed", 0),
+            ("train_steps", 1),
+            ("train_n_steps", 2),
+            ("train_workers", 2),
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(
@@ -113,6 +139,26 @@ class EnvTiming:
 
 
 @dataclass(frozen=True)
+class TrainTiming:
+    """SB3 PPO training throughput on one env kind: env steps per second of ``learn``."""
+
+    env_id: str
+    perception: str | None
+    n_envs: int
+    vec_env: str
+    """``"dummy"`` (the envs in the learner's process) or ``"subproc"`` (one process each)."""
+    policy: str
+    """SB3 policy and features extractor, e.g. ``MultiInputPolicy(ObjectSetExtractor)``."""
+    n_steps: int
+    rollouts: int
+    """Timed rollouts, each followed by PPO's update (10 epochs over it)."""
+    steps: int
+    """Timed environment steps, ``rollouts * n_steps * n_envs``."""
+    seconds: float
+    steps_per_s: float
+
+
+@dataclass(frozen=True)
 class BenchResult:
     """Everything ``mcff env bench --json`` writes."""
 
@@ -125,6 +171,10 @@ class BenchResult:
     oracle: EnvTiming | None
     oracle_ratio: float | None
     targets: dict[str, float]
+    training: list[TrainTiming] | None = None
+    """With ``train_throughput``: highway-fast-v0 and MCFFDrive-v0, 1 env then workers."""
+    training_ratios: dict[str, float] | None = None
+    """MCFFDrive-v0's training steps/s over highway-fast-v0's, keyed by ``n_envs``."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -210,6 +260,73 @@ def time_env(
     )
 
 
+def time_training(
+    make_env: Callable[[], Any],
+    n_envs: int,
+    steps: int,
+    n_steps: int,
+    seed: int,
+    env_id: str,
+    perception: str | None = None,
+    subproc: bool = False,
+    features_extractor: type | None = None,
+) -> TrainTiming:
+    """Time SB3 PPO's ``learn`` over at least ``steps`` env steps on ``n_envs`` envs.
+
+    The envs are ``make_env()`` (pickled to each worker with ``subproc``). One
+    untimed rollout and update come first; then ``ceil(steps / (n_steps * n_envs))``
+    rollouts are timed with ``time.perf_counter``, each with its PPO update (SB3's
+    defaults: 10 epochs of minibatches of 64, clipped to the rollout). The learner
+    runs on the CPU with this process's torch threads.
+    """
+    from gymnasium import spaces
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    vec_cls: type[DummyVecEnv] | type[SubprocVecEnv] = SubprocVecEnv if subproc else DummyVecEnv
+    env = make_vec_env(make_env, n_envs=n_envs, seed=seed, vec_env_cls=vec_cls)
+    try:
+        dict_obs = isinstance(env.observation_space, spaces.Dict)
+        policy = "MultiInputPolicy" if dict_obs else "MlpPolicy"
+        policy_kwargs: dict[str, Any] = {}
+        if dict_obs and features_extractor is not None:
+            policy_kwargs["features_extractor_class"] = features_extractor
+        rollout = n_steps * n_envs
+        model = PPO(
+            policy,
+            env,
+            n_steps=n_steps,
+            batch_size=min(64, rollout),
+            seed=seed,
+            device="cpu",
+            verbose=0,
+            policy_kwargs=policy_kwargs,
+        )
+        model.learn(total_timesteps=rollout)  # warm-up: start-up and the first update
+        before = model.num_timesteps
+        rollouts = -(-steps // rollout)
+        start = time.perf_counter()
+        model.learn(total_timesteps=rollouts * rollout, reset_num_timesteps=False)
+        seconds = time.perf_counter() - start
+        timed = model.num_timesteps - before
+    finally:
+        env.close()
+    extractor = policy_kwargs.get("features_extractor_class")
+    return TrainTiming(
+        env_id=env_id,
+        perception=perception,
+        n_envs=n_envs,
+        vec_env="subproc" if subproc else "dummy",
+        policy=policy if extractor is None else f"{policy}({extractor.__name__})",
+        n_steps=n_steps,
+        rollouts=timed // rollout,
+        steps=timed,
+        seconds=seconds,
+        steps_per_s=timed / seconds if seconds > 0 else float("inf"),
+    )
+
+
 def _highway_fast_maker(config: EnvBenchConfig) -> Callable[[], Any]:
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers highway-fast-v0)
@@ -219,7 +336,10 @@ def _highway_fast_maker(config: EnvBenchConfig) -> Callable[[], Any]:
         overrides["vehicles_count"] = config.vehicles_count
     if config.lanes_count is not None:
         overrides["lanes_count"] = config.lanes_count
-    return lambda: gym.make("highway-fast-v0", config=overrides, disable_env_checker=True)
+    # The module prefix makes a subprocess worker import highway_env, which registers the id.
+    return lambda: gym.make(
+        "highway_env:highway-fast-v0", config=overrides, disable_env_checker=True
+    )
 
 
 def _mcff_maker(config: EnvBenchConfig, perception: str) -> Callable[[], Any]:
@@ -235,7 +355,40 @@ def _mcff_maker(config: EnvBenchConfig, perception: str) -> Callable[[], Any]:
         kwargs["vehicles_count"] = config.vehicles_count
     if config.lanes_count is not None:
         kwargs["lanes_count"] = config.lanes_count
-    return lambda: gym.make("MCFFDrive-v0", disable_env_checker=True, **kwargs)
+    return lambda: gym.make("mcff_gym:MCFFDrive-v0", disable_env_checker=True, **kwargs)
+
+
+def run_training_bench(
+    config: EnvBenchConfig, features_extractor: type | None = None
+) -> tuple[list[TrainTiming], dict[str, float]]:
+    """:func:`time_training` of highway-fast-v0 and MCFFDrive-v0 (``config.perception``)
+    with one env, then ``config.train_workers`` subprocess workers; returns the timings
+    and MCFFDrive-v0's steps/s over highway-fast-v0's per env count."""
+    envs = (
+        (_highway_fast_maker(config), "highway-fast-v0", None, None),
+        (_mcff_maker(config, config.perception), "MCFFDrive-v0", config.perception,
+         features_extractor),
+    )  # fmt: skip
+    timings = []
+    ratios: dict[str, float] = {}
+    for n_envs, subproc in ((1, False), (config.train_workers, True)):
+        pair = []
+        for make, env_id, perception, extractor in envs:
+            timing = time_training(
+                make,
+                n_envs,
+                config.train_steps,
+                config.train_n_steps,
+                config.seed,
+                env_id,
+                perception=perception,
+                subproc=subproc,
+                features_extractor=extractor,
+            )
+            pair.append(timing)
+        timings += pair
+        ratios[str(n_envs)] = pair[1].steps_per_s / pair[0].steps_per_s
+    return timings, ratios
 
 
 def machine_info(threads: int) -> dict[str, Any]:
@@ -253,8 +406,12 @@ def machine_info(threads: int) -> dict[str, Any]:
     }
 
 
-def run_bench(config: EnvBenchConfig, progress: bool = True) -> BenchResult:
-    """Time highway-fast-v0, MCFFDrive-v0 (``config.perception``) and, optionally, oracle."""
+def run_bench(
+    config: EnvBenchConfig, progress: bool = True, features_extractor: type | None = None
+) -> BenchResult:
+    """Time highway-fast-v0, MCFFDrive-v0 (``config.perception``) and, optionally, oracle;
+    with ``config.train_throughput`` PPO training on both too (``features_extractor``:
+    MCFFDrive-v0's, as in :func:`time_training`)."""
     import torch
 
     torch.set_num_threads(config.threads)
@@ -271,6 +428,9 @@ def run_bench(config: EnvBenchConfig, progress: bool = True) -> BenchResult:
     oracle = None
     if config.compare_oracle and config.perception != "oracle":
         oracle = measure(_mcff_maker(config, "oracle"), "MCFFDrive-v0", "oracle")
+    training, training_ratios = None, None
+    if config.train_throughput:
+        training, training_ratios = run_training_bench(config, features_extractor)
     return BenchResult(
         config=asdict(config),
         machine=machine_info(config.threads),
@@ -280,4 +440,6 @@ def run_bench(config: EnvBenchConfig, progress: bool = True) -> BenchResult:
         oracle=oracle,
         oracle_ratio=None if oracle is None else oracle.steps_per_s / highway.steps_per_s,
         targets={"ratio": TARGET_RATIO, "oracle_ratio": TARGET_ORACLE_RATIO},
+        training=training,
+        training_ratios=training_ratios,
     )
