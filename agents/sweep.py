@@ -51,7 +51,7 @@ INSTALL_HINT = "pip install -c constraints.txt -e '.[ray]'"
 
 TOP_KEYS = ("out", "seeds", "train", "eval", "variants")
 """The keys of a sweep file."""
-SWEEP_SET_FIELDS = ("out_dir", "seed", "resume")
+SWEEP_SET_FIELDS = ("out_dir", "seed", "resume", "torch_threads")
 """TrainConfig fields the sweep sets for every run; a sweep file must not."""
 TRAIN_DEFAULTS: dict[str, Any] = {"n_envs": 1, "vec_env": "dummy", "progress_bar": False}
 """The sweep's defaults where they differ from TrainConfig's: one env in the task's process
@@ -163,7 +163,7 @@ def parse_sweep(data: Any, source: str = "<sweep>") -> SweepSpec:
         if set_here:
             raise ConfigError(
                 f"{where}: {set_here} are set by the sweep (seed from seeds, out_dir as "
-                "DIR/<variant>/seed<S>, resume with --resume)"
+                "DIR/<variant>/seed<S>, resume with --resume, torch_threads 1)"
             )
         _check_fields(values, train_fields | extra, where, "TrainConfig")
 
@@ -280,6 +280,12 @@ def plan_runs(spec: SweepSpec, out_dir: Path) -> list[RunSpec]:
         for seed in spec.seeds:
             where = f"{spec.source}: variants.{variant}, seed {seed}"
             merged = {**TRAIN_DEFAULTS, **spec.train, **train_fields}
+            for name, value in (
+                ("env_kwargs", merged.get("env_kwargs", {})),
+                ("eval.env_kwargs", eval_fields.get("env_kwargs", {})),
+            ):
+                if not isinstance(value, dict):
+                    raise ConfigError(f"{where}: {name} must be a mapping, got {value!r}")
             try:
                 train = TrainConfig(
                     **_coerce(TrainConfig, merged),
@@ -423,7 +429,8 @@ class RunOutcome:
 
 def execute_run(run: RunSpec) -> RunOutcome:
     """Train (or resume, or skip a finished training) and evaluate one run; write
-    ``eval.json``. One torch thread: the run holds one CPU of the sweep.
+    ``eval.json``. One torch thread (``TrainConfig.torch_threads`` and here for the
+    evaluation): the run holds one CPU of the sweep.
 
     An entry point of a Ray worker (or of any process): it sets torch's thread count.
     """
@@ -442,7 +449,7 @@ def execute_run(run: RunSpec) -> RunOutcome:
     steps = trained_steps(run)
     if steps is None:
         # resume=True also starts a run that saved nothing yet (agents.train's manifest check).
-        result = train(dataclasses.replace(run.train, resume=True, torch_threads=1))
+        result = train(dataclasses.replace(run.train, resume=True))
         steps, resumed_from = result.num_timesteps, result.resumed_from
     loaded = load_policy(str(run.run_dir / FINAL_MODEL), run.train.algo)
     report = evaluate(loaded.policy, run.eval, label=run.variant)

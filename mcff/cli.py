@@ -424,6 +424,8 @@ def run_sweep(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else spec.out
     if out is None:
         return usage_error(command, "give --out or an 'out' folder in the sweep file")
+    if out.exists() and not out.is_dir():
+        return usage_error(command, f"the sweep folder {str(out)!r} is a file")
     runs = sweep.plan_runs(spec, out)  # ConfigError / DataError: one line, exit 2 (main)
     sweep.check_out_dir(runs, args.resume)
     todo = [run for run in runs if sweep.run_status(run) != "done"]

@@ -61,6 +61,7 @@ def _runs(tmp_path: Path, **changes: Any) -> list[sweep.RunSpec]:
         ({"train": {"timestep": 5}}, r"train: unknown TrainConfig field\(s\) \['timestep'\]"),
         ({"eval": {"episode": 5}}, r"eval: unknown EvalConfig field\(s\) \['episode'\]"),
         ({"variants": {"a": {"seed": 3}}}, r"variants.a: \['seed'\] are set by the sweep"),
+        ({"train": {"torch_threads": 2}}, r"train: \['torch_threads'\] are set by the sweep"),
         ({"variants": {"a": {"eval": {"preset": ["fog"]}}}}, r"variants.a.eval: unknown"),
         ({"variants": {"../a": {}}}, "variant name '../a'"),
         ({"variants": {}}, "variants must be a non-empty mapping"),
@@ -121,6 +122,8 @@ def test_plan_eval_fields_override_and_replace_env_kwargs(tmp_path: Path) -> Non
         ({"learning_rate": "fast"}, "TrainConfig: .*learning_rate|TrainConfig: '>' not"),
         ({"eval": {"episodes": 0}}, r"seed 0: EvalConfig: episodes must be an integer >= 1"),
         ({"eval": {"presets": ["snow"]}}, "EvalConfig: presets: 'snow' is not one of"),
+        ({"env_kwargs": [1]}, r"seed 0: env_kwargs must be a mapping, got \[1\]"),
+        ({"eval": {"env_kwargs": None}}, "seed 0: eval.env_kwargs must be a mapping, got None"),
         ({"eval": {"stochastic": True}, "cost_constraint": {"limt": 1}}, "cost_constraint"),
     ],
 )
