@@ -335,3 +335,19 @@ def test_local_sweep_on_two_workers_then_resume_skips_the_finished_runs(
     assert "2 runs, 2 finished (skipped), 0 to run" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in reports} == reports
     assert (out / "sweep.md").read_text() == table
+
+    # An interrupted training (its last checkpoint at 16 of 32 steps, no final model, no
+    # report) continues from that checkpoint; the run then is evaluated as before.
+    run = sweep.plan_runs(sweep.load_sweep(config), out)[0]
+    (run.run_dir / "checkpoints" / "model_32_steps.zip").unlink()
+    (run.run_dir / "final_model.zip").unlink()
+    report = json.loads(run.report_path.read_text())
+    run.report_path.unlink()
+    (run.run_dir / "manifest.json").write_text(json.dumps(run.train.manifest()))
+    assert sweep.run_status(run) == "resume"
+    outcome = sweep.execute_run(run)
+    assert outcome.resumed_from == run.run_dir / "checkpoints" / "model_16_steps.zip"
+    assert (outcome.status, outcome.num_timesteps) == ("resume", 32)
+    assert sweep.run_status(run) == "done"
+    again = json.loads(run.report_path.read_text())
+    assert again["sweep"] == report["sweep"] and set(again["presets"]) == {"clear"}
