@@ -138,7 +138,7 @@ class DetectorConfig:
     (1 disables NMS). Cars do not overlap on the road, so the default is low."""
     proposal_score_weight: float = 0.5
     """Exponent ``w`` of the proposal score in the detection score, in [0, 1]."""
-    calibration: CalibrationKind = "coordinate"
+    calibration: CalibrationKind = "boxwise"
     """Stored calibrator giving the bounds: ``"coordinate"``, ``"boxwise"``,
     ``"normalized"`` / ``"normalized_coordinate"`` (normalised CQR, box-wise or
     per coordinate: the correction scales with each box's own raw width),

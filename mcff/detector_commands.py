@@ -503,9 +503,9 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     ca.add_argument(
         "--clear-range-bounds",
         choices=CALIBRATION_KINDS[:-1],
-        default="coordinate",
+        default="boxwise",
         help="bounds whose containment of a car's 8 corners makes it held; the clear range "
-        "applies only when predicting with this --calibration (default coordinate, predict's)",
+        "applies only when predicting with this --calibration (default boxwise, predict's)",
     )
     _add_lidar_set(ca)
     _add_progress(ca)
@@ -521,7 +521,12 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
     pr.add_argument("--data", required=True, type=Path, help="KITTI-layout folder")
     pr.add_argument("--split", default="test", help="split list (default test)")
     pr.add_argument("--checkpoint", default="default", help="CKPT or 'default'")
-    pr.add_argument("--calibration", choices=CALIBRATION_KINDS, default="coordinate")
+    pr.add_argument(
+        "--calibration",
+        choices=CALIBRATION_KINDS,
+        default="boxwise",
+        help="bounds to write (default boxwise: all 8 corners at once, what the clear range uses)",
+    )
     pr.add_argument("--proposals", choices=PROPOSAL_SOURCES, default="merged")
     pr.add_argument("--out", required=True, type=Path, metavar="PRED", help="prediction folder")
     pr.add_argument("--overwrite", action="store_true", help="allow a non-empty PRED")

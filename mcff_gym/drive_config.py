@@ -96,7 +96,7 @@ class DriveConfig:
     """Fields of the detector's LiDAR stage (``LidarProposalConfig``) replacing the
     checkpoint's, e.g. ``{"near_clutter_points_1m": 0}`` to perceive as before
     2026-12-22, when the near-clutter test came in."""
-    calibration: str = "coordinate"
+    calibration: str = "boxwise"
     """The checkpoint's calibrator giving the bounds: one of ``CALIBRATIONS``."""
     detector_threads: int = 1
     """torch threads while detecting, >= 1 (1: one core per env, as vector envs want)."""

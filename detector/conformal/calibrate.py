@@ -398,7 +398,7 @@ def calibrate(
     max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
     clear_range: bool = True,
     clear_range_config: ClearRangeConfig | None = None,
-    clear_range_bounds: str = "coordinate",
+    clear_range_bounds: str = "boxwise",
     clear_range_seed: int = 0,
 ) -> CalibrationSummary:
     """Fit and store the conformal calibrators of a checkpoint (module docstring).

@@ -695,7 +695,7 @@ class ClearRangeConfig:
     """Corridor edges along camera x, strictly increasing, covering [-6, 6] m."""
     horizon_m: float = 80.0
     """Largest range ever certified (depths beyond count as clear), metres, > 0."""
-    target_detected_share: float | None = 0.9
+    target_detected_share: float | None = 0.93
     """Step 1's target detected share of visible cars, in (0, 1); None skips step 1
     (every reported detection counts, unless ``fit`` is given a threshold)."""
     threshold_rule: Literal["crc", "empirical"] = "crc"
@@ -711,7 +711,7 @@ class ClearRangeConfig:
     """Ridge penalty on the standardised slopes of the range model, >= 0."""
     iterations: int = 100
     """Reweighting steps of the quantile regression, int >= 1."""
-    mondrian_bins: int = 1
+    mondrian_bins: int = 3
     """Bins of the nominal range with their own conformal quantile, int >= 1 (1: none)."""
     objective: Literal["cars", "frames"] = "cars"
     """What step 3 controls per corridor: ``"cars"``, the expected number of un-held
@@ -719,7 +719,7 @@ class ClearRangeConfig:
     visible cars (conformal risk control; the object-level accounted share), or
     ``"frames"``, the probability that any un-held car lies inside it (split
     conformal; stronger per frame, but most (frame, corridor) cells hold no car, so
-    it leaves more of the cars unaccounted). ``"cars"`` needs ``mondrian_bins = 1``."""
+    it leaves more of the cars unaccounted). Either takes Mondrian bins."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:
@@ -765,11 +765,6 @@ class ClearRangeConfig:
         if self.objective not in ("cars", "frames"):
             raise ConfigError(
                 f"ClearRangeConfig.objective must be 'cars' or 'frames', got {self.objective!r}"
-            )
-        if self.objective == "cars" and self.mondrian_bins != 1:
-            raise ConfigError(
-                "ClearRangeConfig.mondrian_bins must be 1 with objective='cars' "
-                f"(Mondrian bins are for 'frames'), got {self.mondrian_bins!r}"
             )
         for name in ("iterations", "mondrian_bins"):
             value = getattr(self, name)
@@ -964,17 +959,24 @@ class ClearRangeCalibrator:
         t = np.zeros((cfg.n_corridors, n_bins))
         counts = np.zeros((cfg.n_corridors, n_bins), dtype=np.int64)
         if cfg.objective == "cars":
-            sub_c = cars.select_frames(part_c)
-            t[:, 0] = car_risk_factors(
-                sub_c,
-                sub_c.held(threshold),
-                nominal_c,
-                cfg.alpha,
-                cfg.edges,
-                cfg.horizon_m,
-                cfg.min_nominal_m,
-            )
-            counts[:, 0] = len(part_c)
+            # Per Mondrian bin of each corridor's nominal range, the risk control on the
+            # part's frames of that bin (bins differ by corridor, so one pass per cell).
+            for b in range(n_bins):
+                for c in range(cfg.n_corridors):
+                    rows = np.flatnonzero(bins[:, c] == b)
+                    counts[c, b] = len(rows)
+                    if len(rows) == 0:
+                        continue
+                    sub_c = cars.select_frames(part_c[rows])
+                    t[c, b] = car_risk_factors(
+                        sub_c,
+                        sub_c.held(threshold),
+                        nominal_c[rows],
+                        cfg.alpha,
+                        cfg.edges,
+                        cfg.horizon_m,
+                        cfg.min_nominal_m,
+                    )[c]
         for c in range(cfg.n_corridors if cfg.objective == "frames" else 0):
             for b in range(n_bins):
                 values = ratio[bins[:, c] == b, c]

@@ -47,7 +47,7 @@ def test_calibrate_predict_eval_carry_the_clear_range(tmp_path, data, checkpoint
     calibrate = ["detector", "calibrate", "--data", str(data), "--match-iou", "0", "--no-progress"]
     args = [*calibrate, "--checkpoint", str(checkpoint), "--out", str(calibrated)]
     assert main([*args, "--json", str(cal_json)]) == 0
-    assert "clear range at alpha 0.1 on coordinate bounds" in capsys.readouterr().out
+    assert "clear range at alpha 0.1 on boxwise bounds" in capsys.readouterr().out
     fit = json.loads(cal_json.read_text())["clear_range"]
     assert fit["num_frames"] == 3 and sum(fit["part_sizes"]) == 3
     payload = load_checkpoint(calibrated)

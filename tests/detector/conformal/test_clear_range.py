@@ -178,7 +178,7 @@ def test_a_fixed_threshold_skips_step_one() -> None:
 
 def test_too_few_conformal_frames_give_range_zero_and_warn() -> None:
     cars, phi, _ = _simulate(np.random.default_rng(10), 20)
-    no_step1 = ClearRangeConfig(target_detected_share=None, objective="frames")
+    no_step1 = ClearRangeConfig(target_detected_share=None, objective="frames", mondrian_bins=1)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         calibrator = ClearRangeCalibrator(no_step1).fit(cars, phi, np.random.default_rng(11))
@@ -186,7 +186,9 @@ def test_too_few_conformal_frames_give_range_zero_and_warn() -> None:
     assert calibrator.part_sizes_ == (0, 9, 11)
     assert calibrator.t_ is not None and np.all(calibrator.t_ > 0)
     tiny = ClearRangeCalibrator(
-        ClearRangeConfig(target_detected_share=None, model_share=0.6, objective="frames")
+        ClearRangeConfig(
+            target_detected_share=None, model_share=0.6, objective="frames", mondrian_bins=1
+        )
     )
     with pytest.warns(UserWarning, match="clear range is 0"):
         tiny.fit(cars, phi, np.random.default_rng(11))
@@ -525,3 +527,24 @@ def test_car_risk_factors_against_a_hand_count() -> None:
     assert car_risk_factors(cars, held, nominal, 0.6, edges)[0] == 3.0
     assert car_risk_factors(cars, held, nominal, 0.1, edges)[0] == 0.0  # budget < 0
     assert car_risk_factors(cars, np.ones(4, dtype=bool), nominal, 0.6, edges)[0] == 80.0
+
+
+def test_mondrian_bins_of_the_car_objective_hold_it_in_the_worse_condition_bin() -> None:
+    rng = np.random.default_rng(11)
+    config = ClearRangeConfig(alpha=ALPHA, target_detected_share=TARGET, mondrian_bins=2)
+    shares = []
+    for _ in range(15):
+        cars, phi, _ = _simulate(rng, 1500)
+        calibrator = ClearRangeCalibrator(config).fit(cars, phi, rng)
+        test, test_phi, _ = _simulate(rng, 2000)
+        ranges = calibrator.predict(test_phi)
+        corridor = corridor_index(test.x, calibrator.edges)
+        inside = corridor >= 0
+        c = np.maximum(corridor, 0)
+        short = calibrator.mondrian_bin(test_phi)[test.frame, c] == 0  # the worse half
+        out = inside & short & ~test.held(calibrator.score_threshold_)
+        out &= test.z < ranges[test.frame, c]
+        shares.append(out.sum() / (inside & short).sum())
+    tol = 3.0 * float(np.std(shares, ddof=1)) / math.sqrt(len(shares))
+    assert float(np.mean(shares)) <= ALPHA + tol, shares
+    assert calibrator.t_ is not None and calibrator.t_.shape == (5, 2)

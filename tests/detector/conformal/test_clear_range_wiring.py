@@ -28,7 +28,7 @@ def _box_corners(x: float, z: float) -> np.ndarray:
     return boxes_to_corners(np.array([[1.5, 1.6, 3.9, x, 1.6, z, 0.0]]))[0]
 
 
-def _entry(threshold: float, bounds: str = "coordinate", seed: int = 0) -> ClearRangeEntry:
+def _entry(threshold: float, bounds: str = "boxwise", seed: int = 0) -> ClearRangeEntry:
     """A clear range fitted on random frames with the detector's feature count."""
     rng = np.random.default_rng(seed)
     n, f = 60, len(CONDITION_FEATURES)
@@ -40,7 +40,7 @@ def _entry(threshold: float, bounds: str = "coordinate", seed: int = 0) -> Clear
         contained=np.zeros(n, dtype=bool),
         n_frames=n,
     )
-    calibrator = ClearRangeCalibrator(ClearRangeConfig(alpha=0.2)).fit(
+    calibrator = ClearRangeCalibrator(ClearRangeConfig(alpha=0.2, mondrian_bins=1)).fit(
         cars,
         rng.normal(size=(n, f)),
         rng,
@@ -114,12 +114,10 @@ def test_entry_round_trip_and_when_it_applies():
     phi = np.random.default_rng(1).normal(size=len(CONDITION_FEATURES))
     np.testing.assert_array_equal(again.calibrator.predict(phi), entry.calibrator.predict(phi))
     assert again.fitted_threshold == 0.3
-    assert entry.applies("coordinate", "merged", 0.05) and entry.applies(
-        "coordinate", "merged", 0.3
-    )
-    assert not entry.applies("boxwise", "merged", 0.05)
-    assert not entry.applies("coordinate", "rgb", 0.05)
-    assert not entry.applies("coordinate", "merged", 0.31)
+    assert entry.applies("boxwise", "merged", 0.05) and entry.applies("boxwise", "merged", 0.3)
+    assert not entry.applies("coordinate", "merged", 0.05)
+    assert not entry.applies("boxwise", "rgb", 0.05)
+    assert not entry.applies("boxwise", "merged", 0.31)
     with pytest.raises(ValueError, match="kind"):
         ClearRangeEntry.from_dict({"kind": "coordinate"})
 
@@ -152,13 +150,13 @@ def test_detect_reports_the_clear_range_at_its_fitted_threshold(detector, frame)
     np.testing.assert_array_equal(det.condition, all_det.condition)
     # Another bounds kind, or a threshold above the fitted one: no clear range, own threshold.
     for config in (
-        DetectorConfig(calibration="boxwise"),
+        DetectorConfig(calibration="coordinate"),
         DetectorConfig(score_threshold=min(1.0, threshold + 0.01)),
     ):
         other = with_range.with_config(config).detect(frame)
         assert other.clear_range_m.shape == (0,)
         assert len(other.condition) == len(CONDITION_FEATURES)
-    low = with_range.with_config(DetectorConfig(calibration="boxwise", score_threshold=0.0))
+    low = with_range.with_config(DetectorConfig(calibration="coordinate", score_threshold=0.0))
     assert len(low.detect(frame)) == len(all_det)
 
 
