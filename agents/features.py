@@ -16,7 +16,10 @@ Use with any SB3 algorithm that takes a Dict observation::
         features_extractor_class=ObjectSetExtractor,
         features_extractor_kwargs=dict(slot_dim=64)))
 
-Keys other than ``ego``, ``objects``, ``mask`` and ``scene`` (the optional raw
+The per-lane certified clear range (``clear_range``) and the sensor-condition
+summary (``sensor_condition``), where the space has them, join ``scene`` in
+the scene MLP; a space without them (a policy trained before they existed)
+builds the same network as before. Other keys (the optional raw
 ``rgb``/``lidar`` arrays) are ignored: the extractor reads the detector's
 output, not the sensors.
 """
@@ -30,6 +33,8 @@ from torch import nn
 
 REQUIRED_KEYS = ("ego", "objects", "mask", "scene")
 """Observation keys the extractor reads."""
+CONTEXT_KEYS = ("clear_range", "sensor_condition")
+"""Vector keys read with ``scene`` when the observation space has them."""
 
 _MASKED_FILL = -1e9
 """Stands in for -inf in the masked max: finite, so no inf * 0 = NaN in the backward pass."""
@@ -128,7 +133,14 @@ class ObjectSetExtractor(BaseFeaturesExtractor):
         # Small random start so that the empty set is distinguishable from any pool at init.
         self.empty_pool = nn.Parameter(0.01 * torch.randn(2 * slot_dim))
         self.ego_net = _mlp(ego_shape[0], hidden_dim, ego_dim)
-        self.scene_net = _mlp(scene_shape[0], hidden_dim, scene_dim)
+        self.context_keys = tuple(k for k in CONTEXT_KEYS if k in observation_space.spaces)
+        context_dim = 0
+        for key in self.context_keys:
+            shape = observation_space[key].shape
+            if shape is None or len(shape) != 1:
+                raise ValueError(f"observation {key!r} must be a vector, got {shape}")
+            context_dim += shape[0]
+        self.scene_net = _mlp(scene_shape[0] + context_dim, hidden_dim, scene_dim)
 
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
         valid = observations["mask"] > 0.5  # (B, K)
@@ -144,7 +156,11 @@ class ObjectSetExtractor(BaseFeaturesExtractor):
             [
                 self.rho(pooled),
                 self.ego_net(observations["ego"].float()),
-                self.scene_net(observations["scene"].float()),
+                self.scene_net(
+                    torch.cat(
+                        [observations[k].float() for k in ("scene", *self.context_keys)], dim=-1
+                    )
+                ),
             ],
             dim=-1,
         )

@@ -141,3 +141,28 @@ def test_builds_with_sb3_algorithms(algo: str) -> None:
     actions, _ = policy.predict(obs, deterministic=True)
     assert actions.shape[0] == 2
     assert all((discrete if algo != "sac" else continuous).contains(a) for a in actions)
+
+
+def test_the_clear_range_and_condition_join_the_scene_when_the_space_has_them() -> None:
+    space = spaces.Dict(
+        {
+            **_space().spaces,
+            "clear_range": spaces.Box(0.0, 1.0, shape=(5,), dtype=np.float32),
+            "sensor_condition": spaces.Box(0.0, 1.0, shape=(11,), dtype=np.float32),
+        }
+    )
+    torch.manual_seed(0)
+    with_context = ObjectSetExtractor(space).eval()
+    assert with_context.context_keys == ("clear_range", "sensor_condition")
+    assert with_context.scene_net[0].in_features == 3 + 5 + 11
+    rng = np.random.default_rng(3)
+    batch = _batch(rng, 4, np.ones((4, K), dtype=bool))
+    batch["clear_range"] = torch.ones(4, 5)
+    batch["sensor_condition"] = torch.full((4, 11), 0.5)
+    with torch.no_grad():
+        far = with_context(batch)
+        batch["clear_range"] = torch.zeros(4, 5)
+        near = with_context(batch)
+    assert not torch.allclose(far, near)  # the range reaches the features
+    # Without the keys: the network of a policy trained before them, unchanged.
+    assert ObjectSetExtractor(_space()).scene_net[0].in_features == 3
