@@ -34,6 +34,9 @@ checks they agree). Written out so that the scene and the sensors, which need on
 this module's types, do not import highway-env (over a second)."""
 
 _ACTION_TYPES = {"discrete": "DiscreteMetaAction", "continuous": "ContinuousAction"}
+TRAFFIC_BACKENDS = ("highway-env", "vector")
+"""``TrafficConfig.traffic_backend`` values: highway-env's own step, or
+``mcff_gym.world.vector_traffic``."""
 MAX_TARGET_SPEED_MPS = 40.0
 """Upper bound of ``TrafficConfig.target_speeds_mps``: ``mcff_gym.observation``'s speed scale."""
 
@@ -110,6 +113,10 @@ class TrafficConfig:
     """Whether other vehicles check collisions among themselves (highway-fast-v0: no)."""
     color_jitter: float = 0.05
     """Uniform jitter in [0, 0.5] added to each channel of a vehicle's base paint."""
+    traffic_backend: str = "highway-env"
+    """Who steps the traffic after highway-env's reset: ``"highway-env"`` (its own
+    per-vehicle Python) or ``"vector"`` (the same models as numpy array operations,
+    ``mcff_gym.world.vector_traffic``; its docstring lists where the two differ)."""
 
     def __post_init__(self) -> None:
         for name, low in (("lanes_count", 1), ("vehicles_count", 0), ("policy_frequency_hz", 1)):
@@ -167,6 +174,11 @@ class TrafficConfig:
             raise ConfigError(
                 f"TrafficConfig.initial_lane_id must be None or in [0, {self.lanes_count - 1}], "
                 f"got {lane!r}"
+            )
+        if self.traffic_backend not in TRAFFIC_BACKENDS:
+            raise ConfigError(
+                f"TrafficConfig.traffic_backend must be one of {list(TRAFFIC_BACKENDS)}, "
+                f"got {self.traffic_backend!r}"
             )
         if not 0.0 <= self.color_jitter <= 0.5:
             raise ConfigError(
@@ -272,6 +284,7 @@ class Traffic:
         self._rng: np.random.Generator | None = None
         self._extras: dict[int, _Extras] = {}
         self._next_id = 0
+        self._vector: Any = None  # the VectorTraffic of this episode, when that backend steps
 
     def _highway_config(self) -> dict[str, Any]:
         cfg = self.config
@@ -314,7 +327,15 @@ class Traffic:
         self._env.reset(seed=int(rng.integers(0, 2**63 - 1)))
         self._extras = {}
         self._next_id = 0
-        return self._state()
+        state = self._state()
+        if self.config.traffic_backend == "vector":
+            from mcff_gym.world.vector_traffic import VectorTraffic
+
+            self._vector = VectorTraffic.from_highway_env(
+                self._env, state.ids, state.height_m, state.color_rgb
+            )
+            return self._vector.state()
+        return state
 
     def step(self, action: Any) -> TrafficState:
         """Apply one decision and advance ``1 / policy_frequency_hz`` seconds."""
@@ -330,6 +351,8 @@ class Traffic:
                 action = action * np.array([1.0, -1.0], dtype=np.float32)
         elif not space.contains(action):
             raise ValueError(f"action must lie in {space}, got {action!r}")
+        if self._vector is not None:
+            return self._vector.step(action)
         env = self._env
         # AbstractEnv.step minus the observation, reward and info it would compute
         # and the env discards: the same dynamics and timing.
