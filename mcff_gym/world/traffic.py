@@ -175,14 +175,14 @@ class TrafficConfig:
                 f"TrafficConfig.initial_lane_id must be None or in [0, {self.lanes_count - 1}], "
                 f"got {lane!r}"
             )
+        if not 0.0 <= self.color_jitter <= 0.5:
+            raise ConfigError(
+                f"TrafficConfig.color_jitter must lie in [0, 0.5], got {self.color_jitter}"
+            )
         if self.traffic_backend not in TRAFFIC_BACKENDS:
             raise ConfigError(
                 f"TrafficConfig.traffic_backend must be one of {list(TRAFFIC_BACKENDS)}, "
                 f"got {self.traffic_backend!r}"
-            )
-        if not 0.0 <= self.color_jitter <= 0.5:
-            raise ConfigError(
-                f"TrafficConfig.color_jitter must lie in [0, 0.5], got {self.color_jitter}"
             )
 
 
@@ -334,7 +334,7 @@ class Traffic:
             self._vector = VectorTraffic.from_highway_env(
                 self._env, state.ids, state.height_m, state.color_rgb
             )
-            return self._vector.state()
+            return TrafficState(**self._vector.state())
         return state
 
     def step(self, action: Any) -> TrafficState:
@@ -352,7 +352,7 @@ class Traffic:
         elif not space.contains(action):
             raise ValueError(f"action must lie in {space}, got {action!r}")
         if self._vector is not None:
-            return self._vector.step(action)
+            return TrafficState(**self._vector.step(action))
         env = self._env
         # AbstractEnv.step minus the observation, reward and info it would compute
         # and the env discards: the same dynamics and timing.

@@ -77,7 +77,6 @@ from typing import Any
 import numpy as np
 
 from detector.errors import ConfigError
-from mcff_gym.world.traffic import TrafficState
 
 __all__ = ["VectorTraffic"]
 
@@ -164,7 +163,7 @@ class VectorTraffic:
 
     Build it with :meth:`from_highway_env` right after highway-env's reset (and
     after the wrapper has set each vehicle's size); then :meth:`step` advances
-    one decision and returns the world-frame :class:`TrafficState`.
+    one decision and returns the fields of the world-frame ``TrafficState``.
     """
 
     def __init__(self) -> None:  # filled by from_highway_env
@@ -330,8 +329,10 @@ class VectorTraffic:
 
     # --- world-frame state ---------------------------------------------------------
 
-    def state(self) -> TrafficState:
-        """The vehicles now, converted as ``Traffic._state`` converts highway-env's."""
+    def state(self) -> dict[str, Any]:
+        """The fields of the vehicles' ``TrafficState`` now, converted as
+        ``Traffic._state`` converts highway-env's (``Traffic`` builds the state, so
+        that this module need not import the one that selects it)."""
         heading = -self.heading
         s, r = self._s, self._r
         lanes = self._lanes
@@ -340,7 +341,7 @@ class VectorTraffic:
             np.abs(r[0, k]) <= lanes.width[k] / 2
             and -lanes.vehicle_length <= s[0] < lanes.length[k] + lanes.vehicle_length
         )
-        return TrafficState(
+        return dict(
             ids=self.ids.copy(),
             position_m=self.position * np.array([1.0, -1.0]),
             heading_rad=(heading + np.pi) % (2 * np.pi) - np.pi,
@@ -357,8 +358,8 @@ class VectorTraffic:
 
     # --- one decision ----------------------------------------------------------------
 
-    def step(self, action: Any) -> TrafficState:
-        """Apply one (already validated) decision and advance one policy period.
+    def step(self, action: Any) -> dict[str, Any]:
+        """Apply one (already validated) decision, advance one policy period, return :meth:`state`.
 
         ``action``: a meta-action index (discrete), or highway-env's continuous
         command ``[acceleration, steering]`` in [-1, 1] in highway-env's sign.
