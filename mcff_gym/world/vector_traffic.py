@@ -32,28 +32,36 @@ constant are highway-env's, read from its classes and objects at reset:
   vehicles ``crashed`` when the rectangles intersect, and the half-translation
   ``impact`` applied at the next sub-step (setting ``crashed``) when they will.
 
-Leaders and followers come from one sort per lane by longitudinal position
-(ties broken as highway-env's loop breaks them); the only Python loops of a
+Leaders and followers on every lane come from one sort by longitudinal
+position (the straight road's lanes share it) and running minima / maxima
+over each lane's members in that order; the only Python loops of a
 step run over the sub-steps and, while lane changes are being aborted, a
 fixed-point pass whose length is the number of vehicles changing lanes
 (highway-env resolves aborts vehicle by vehicle in list order, each seeing the
 targets its predecessors have just set; the pass reproduces that order).
 
-Where the two backends differ, and why:
+Where the two backends differ, and why (and where they do not although they
+might seem to):
 
 1. Floating point. The formulas are evaluated in highway-env's order, but
    numpy's array kernels (``sin``, ``cos``, ``arcsin``, ``arctan``, ``power``)
    and its 2-vector ``dot`` / ``norm`` (BLAS, possibly fused multiply-add) may
    round differently in the last bit from the scalar calls highway-env makes.
-   Trajectories agree to ~1e-12 m until a discrete decision (a MOBIL
-   threshold, a crash test, the closest lane) falls within that rounding of its
-   threshold; from then on the two episodes may part. ``bench/traffic_parity.py``
-   counts how often.
+   Trajectories then agree to rounding until a discrete decision (a MOBIL
+   threshold, a crash test, the closest lane) falls within that rounding of
+   its threshold; from then on the two episodes may part.
+   ``bench/traffic_parity.py`` measures both (its figures:
+   docs/notes/2026-12-24-vector-traffic.md).
 2. Scope: the straight multi-lane road of ``RoadNetwork.straight_road_network``
    (one road of ``StraightLane`` s; reaching its end, where ``follow_road``
    finds no next road, changes nothing in highway-env either), ``IDMVehicle``
-   others, no road objects, no trajectory history (``show_trajectories``);
-   :meth:`VectorTraffic.from_highway_env` refuses anything else.
+   others without a route, parallel lanes starting side by side, no road
+   objects, no trajectory history (``show_trajectories``), no connected-lane
+   neighbour search; :meth:`VectorTraffic.from_highway_env` refuses anything
+   else with a ``ConfigError``. Crash detection is not simplified: the rotated
+   rectangles and their separating-axis test are highway-env's.
+   After reset highway-env's own objects are no longer stepped: with this
+   backend ``Traffic``'s highway-env env keeps the reset state.
 3. highway-env's ``Road.act`` lets each vehicle read the other vehicles'
    ``target_lane_index`` as the vehicles before it in the list have just set
    it. Only the abort test reads other vehicles' targets, and it is resolved in
@@ -62,6 +70,9 @@ Where the two backends differ, and why:
    within a sub-step (the ego, first in the list, decides first in both).
 4. Exactly equal longitudinal positions: highway-env's leader is the last such
    vehicle in its list, its follower the first; the sort reproduces this.
+5. The lane-change timer is not random: highway-env starts it from the
+   position at creation (above) and adds ``dt`` per sub-step; it is copied at
+   reset and advanced with the same additions.
 
 Frames: arrays hold highway-env's frame (y to the right, heading clockwise);
 :meth:`VectorTraffic.state` converts to the world frame exactly as
