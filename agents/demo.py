@@ -27,11 +27,10 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from agents.evaluate import policy_observation
 from detector.errors import ConfigError, MissingCheckpointError
 from mcff_gym import PERCEPTION_MODES as PERCEPTIONS
 from mcff_gym.sensing.degradation import PRESET_NAMES
@@ -40,16 +39,8 @@ VIDEO_PREFIX = "mcff-demo"
 SUMMARY_NAME = "summary.json"
 
 
-class Policy(Protocol):
-    """What the demo drives with: SB3's ``predict``, returning ``(action, state)``."""
-
-    def predict(
-        self,
-        observation: dict[str, np.ndarray],
-        state: Any = None,
-        episode_start: Any = None,
-        deterministic: bool = True,
-    ) -> tuple[Any, Any]: ...
+if TYPE_CHECKING:
+    from agents.evaluate import Policy
 
 
 @dataclass(frozen=True)
@@ -165,7 +156,7 @@ def run_demo(
     from gymnasium.wrappers import RecordVideo
 
     import mcff_gym  # noqa: F401  (registers MCFFDrive-v0)
-    from agents.evaluate import check_policy_fits
+    from agents.evaluate import check_policy_fits, run_episode
     from mcff_gym.observation import MAX_HALF_WIDTH_M
 
     checkpoint = None
@@ -196,49 +187,27 @@ def run_demo(
         disable_logger=True,
     )
 
-    # --- drive ------------------------------------------------------------------------
-    rewards: list[float] = []
-    speeds: list[float] = []
+    # --- drive (the agents' episode loop) ---------------------------------------------
     costs: list[float] = []
     maus: list[float] = []
     nmis: list[float] = []
-    crashed = False
-    distance = 0.0
-    weather, severity = config.weather, None
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=total, desc="mcff demo", unit="step")
+
+    def record(obs: dict[str, Any], reward: float, info: dict[str, Any]) -> None:
+        costs.append(float(info.get("cost", 0.0)))
+        scene = np.asarray(obs["scene"], dtype=np.float64)
+        if scene[2] > 0:
+            maus.append(float(scene[0]) * MAX_HALF_WIDTH_M)
+            nmis.append(float(scene[1]))
+        if bar is not None:
+            bar.update(1)
+
     try:
-        obs, _ = env.reset(seed=config.seed)
-        # The state carries a stateful policy's memory (the cautious rule's unsafe lanes).
-        state, episode_start = None, np.ones((1,), dtype=bool)
-        done = False
-        while not done and (config.steps is None or len(rewards) < config.steps):
-            action, state = policy.predict(
-                policy_observation(policy, obs),
-                state=state,
-                episode_start=episode_start,
-                deterministic=True,
-            )
-            episode_start = np.zeros((1,), dtype=bool)
-            obs, reward, terminated, truncated, info = env.step(action)
-            done = bool(terminated or truncated)
-            rewards.append(float(reward))
-            speeds.append(float(info.get("speed_mps", np.nan)))
-            costs.append(float(info.get("cost", 0.0)))
-            crashed = crashed or bool(info.get("crashed", False))
-            distance = float(info.get("progress_m", distance))
-            if len(rewards) == 1:
-                weather = str(info.get("weather", weather))
-                severity = None if info.get("severity") is None else float(info["severity"])
-            scene = np.asarray(obs["scene"], dtype=np.float64)
-            if scene[2] > 0:
-                maus.append(float(scene[0]) * MAX_HALF_WIDTH_M)
-                nmis.append(float(scene[1]))
-            if bar is not None:
-                bar.update(1)
+        stats = run_episode(env, policy, config.seed, on_step=record, max_steps=config.steps)
     finally:
         if bar is not None:
             bar.close()
@@ -249,16 +218,16 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     videos = sorted(out.glob(f"{VIDEO_PREFIX}-episode-0*.mp4"))
     summary = DemoSummary(
-        episode_return=float(np.sum(rewards)),
-        steps=len(rewards),
-        collision=crashed,
-        mean_speed_mps=float(np.nanmean(speeds)) if speeds else 0.0,
-        distance_m=distance,
+        episode_return=stats.episode_return,
+        steps=stats.steps,
+        collision=stats.crashed,
+        mean_speed_mps=stats.mean_speed_mps,
+        distance_m=stats.progress_m,
         mean_mau_m=float(np.mean(maus)) if maus else None,
         mean_nmi=float(np.mean(nmis)) if nmis else None,
         cost=float(np.sum(costs)),
-        weather=weather,
-        severity=severity,
+        weather=str(stats.weather) if stats.weather is not None else config.weather,
+        severity=stats.severity,
         perception=config.perception,
         seed=config.seed,
         detector_checkpoint=checkpoint,

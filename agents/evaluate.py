@@ -253,16 +253,26 @@ def policy_observation(policy: Any, observation: Any) -> Any:
 StepObserver = Callable[[dict[str, Any], dict[str, Any], Any], None]
 """Called as ``(observation, info, env_action)`` before each step: what the policy
 saw (with the ``info`` of the same frame) and the action it chose."""
+StepResult = Callable[[dict[str, Any], float, dict[str, Any]], None]
+"""Called as ``(observation, reward, info)`` after each step: what the step returned."""
 
 
 def run_episode(
-    env: Any, policy: Policy, seed: int, observer: StepObserver | None = None
+    env: Any,
+    policy: Policy,
+    seed: int,
+    observer: StepObserver | None = None,
+    on_step: StepResult | None = None,
+    max_steps: int | None = None,
 ) -> EpisodeStats:
     """Run one episode of ``env`` (a Gymnasium env) with ``policy``, reset with ``seed``.
 
     The policy acts deterministically, except a :class:`SampledPolicy`: its
     draws are reseeded from ``seed``, so the episode replays exactly.
-    ``observer``, if given, sees every decision (``StepObserver``).
+    ``observer``, if given, sees every decision (``StepObserver``), ``on_step``
+    every step's result (``StepResult``); ``max_steps`` ends the episode
+    early (None: at termination or truncation). The one episode loop of the
+    package: evaluation, crash replays and ``mcff demo`` all drive through it.
     """
     from gymnasium import spaces
 
@@ -286,7 +296,7 @@ def run_episode(
     min_ttc = TTC_CAP_S
     progress = 0.0
     done = False
-    while not done:
+    while not done and (max_steps is None or steps < max_steps):
         action, state = policy.predict(
             policy_observation(policy, observation),
             state=state,
@@ -307,6 +317,8 @@ def run_episode(
         min_ttc = min(min_ttc, ttc if math.isfinite(ttc) else TTC_CAP_S)
         progress = float(info.get("progress_m", progress))
         done = bool(terminated or truncated)
+        if on_step is not None:
+            on_step(observation, float(reward), info)
     return EpisodeStats(
         seed=seed,
         steps=steps,

@@ -73,6 +73,12 @@ class DriveConfig:
     down for slower traffic and can only change lanes, into cars its forward sensors
     do not see; with (20, 25, 30) the cautious rule crashed in 5 of 20 clear oracle
     episodes, with this default in 1 (docs/agents.md)."""
+    traffic_backend: str = "vector"
+    """Who steps the traffic: ``"vector"`` (highway-env's IDM / MOBIL / MDPVehicle
+    equations and parameters as numpy array operations over all vehicles,
+    ``mcff_gym/world/vector_traffic.py``: equal to highway-env's step within 1e-12 m
+    in 500 of 500 seeded episodes, about 11x faster; straight road only) or
+    ``"highway-env"`` (its own Python vehicles, the reference)."""
     # --- weather ---
     weather: str = "clear"
     """A ``mcff_gym.sensing.degradation.PRESET_NAMES`` preset, or ``"mix"`` (one drawn per
@@ -284,6 +290,7 @@ class DriveConfig:
             action_type=self.action_type,
             target_speeds_mps=self.target_speeds_mps,
             initial_lane_id=self.initial_lane_id,
+            traffic_backend=self.traffic_backend,
         )
 
     @property

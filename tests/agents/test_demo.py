@@ -28,7 +28,7 @@ SUMMARY_KEYS = {
 
 def test_demo_writes_video_and_summary(tmp_path, capsys, write_untrained_checkpoint) -> None:
     checkpoint = tmp_path / "untrained.pt"
-    write_untrained_checkpoint(checkpoint, calibrators=("coordinate",))
+    write_untrained_checkpoint(checkpoint, calibrators=("boxwise",))
     out = tmp_path / "demo"
     argv = ["demo", "--out", str(out), "--steps", "3", "--seed", "1", "--weather", "fog"]
     argv += ["--vehicles", "3", "--detector-checkpoint", str(checkpoint), "--no-progress"]
