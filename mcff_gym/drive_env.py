@@ -129,12 +129,25 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
 
     ## Info
 
-    ``cost``, ``crashed``, ``speed_mps``, ``progress_m``, ``mean_speed_mps``,
-    ``ttc_s`` (``inf`` when nothing closes in ahead), ``gt_boxes`` (G, 7)
-    ego-frame ``x, y, z (centre), l, w, h, yaw`` of the camera-visible
-    vehicles, ``coverage`` (None when nothing matched), ``running_coverage``,
-    ``aci_alpha_t`` (None without ACI), ``detections``, ``timings_ms``,
-    ``detector_timings_ms``, ``weather``, ``severity``, ``time_s``.
+    Every value is a plain Python scalar or string, a read-only mapping, or an
+    array whose shape is fixed by the configuration, so that Gymnasium's vector
+    envs can stack them (``gymnasium.make_vec``, ``AsyncVectorEnv``):
+
+    - ``cost`` (float, 0 or 1), ``crashed`` (bool), ``speed_mps``, ``progress_m``,
+      ``mean_speed_mps``, ``time_s``, ``ttc_s`` (floats; ``ttc_s`` is ``inf`` when
+      nothing closes in ahead), ``detections`` (int), ``weather`` (str),
+      ``severity`` (float);
+    - ``gt_boxes`` (vehicles_count, 7) float64 ego-frame ``x, y, z (centre), l, w,
+      h, yaw`` of the camera-visible vehicles in rows ``0 .. gt_count - 1``,
+      zeros below; ``gt_count`` (int) the number of them
+      (``info["gt_boxes"][: info["gt_count"]]``);
+    - ``timings_ms``, ``detector_timings_ms`` (:class:`StepTimings`);
+    - present only where defined (a vector env's ``infos["_coverage"]`` etc.
+      say which envs have them): ``coverage`` (float; absent when nothing
+      matched), ``running_coverage`` (float; absent before the episode's first
+      match), ``aci_alpha_t`` (float; absent without ACI or during its warm-up),
+      ``lidar_points`` (int; absent when no LiDAR is simulated, the pixel-free
+      oracle).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 1}
@@ -312,7 +325,10 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         progress = float(state.position_m[0, 0]) - self._start_x
         meta = capture.frame.meta
         assert meta is not None
-        return {
+        gt_count, gt_boxes = self._padded_gt_boxes(
+            boxes_camera_to_ego(capture.truth.labels.boxes, capture.frame.calib, cfg.rig)
+        )
+        info: dict[str, Any] = {
             "cost": float(cost(state.crashed, ttc, cfg.ttc_threshold_s)),
             "crashed": bool(state.crashed),
             "speed_mps": float(state.speed_mps[0]),
@@ -320,19 +336,42 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
             "mean_speed_mps": progress / state.time_s if state.time_s > 0 else 0.0,
             "time_s": float(state.time_s),
             "ttc_s": float(ttc),
-            "gt_boxes": boxes_camera_to_ego(
-                capture.truth.labels.boxes, capture.frame.calib, cfg.rig
-            ),
+            "gt_boxes": gt_boxes,
+            "gt_count": gt_count,
             "detections": len(detections),
+            "weather": meta.weather,
+            "severity": float(meta.severity),
+            "detector_timings_ms": StepTimings(percept.detector_timings_ms),
+        }
+        # Values that are undefined at a step are left out rather than set to None:
+        # Gymnasium's vector envs stack each key into an array typed by the first
+        # env's value, so a float in one env and None in another cannot be stacked;
+        # a missing key is what their ``infos["_key"]`` masks are for.
+        optional = {
             "coverage": percept.coverage,
             "running_coverage": self.perception.running_coverage,
             "aci_alpha_t": percept.alpha_t,
-            "weather": meta.weather,
-            "severity": float(meta.severity),
-            # None, not 0, when no LiDAR was simulated (the oracle): nothing was lost.
+            # Left out, not 0, when no LiDAR was simulated (the oracle): nothing was lost.
             "lidar_points": len(capture.frame.points) if self._render_sensors else None,
-            "detector_timings_ms": StepTimings(percept.detector_timings_ms),
         }
+        info.update({key: value for key, value in optional.items() if value is not None})
+        return info
+
+    def _padded_gt_boxes(self, boxes: np.ndarray) -> tuple[int, np.ndarray]:
+        """(G, 7) ego-frame boxes -> (G, (vehicles_count, 7) with rows G.. zero).
+
+        A fixed shape, so that vector envs can stack ``info["gt_boxes"]``; at most
+        ``vehicles_count`` other vehicles exist, so no box is ever cut.
+        """
+        capacity = self.config.vehicles_count
+        count = len(boxes)
+        if count > capacity:
+            raise RuntimeError(
+                f"{count} ground-truth boxes but only vehicles_count={capacity} other vehicles"
+            )
+        padded = np.zeros((capacity, 7), dtype=np.float64)
+        padded[:count] = boxes
+        return count, padded
 
     def _checked_action(self, action: Any) -> Any:
         space = self.action_space

@@ -119,12 +119,12 @@ def test_step_info_fresh_arrays_and_episode_end() -> None:
         for key in obs0:
             assert not np.shares_memory(obs0[key], obs1[key]), key
         assert not np.shares_memory(info0["gt_boxes"], info["gt_boxes"])
-        assert info["gt_boxes"].shape[1] == 7
+        assert info["gt_boxes"].shape == (SMALL["vehicles_count"], 7)
         assert set(TIMING_STAGES) <= set(info["timings_ms"]) and "total" in info["timings_ms"]
         assert info["cost"] in (0.0, 1.0) and info["speed_mps"] > 0 and info["progress_m"] > 0
         assert info["weather"] == "clear" and 0.0 <= info["severity"] <= 1.0
-        assert info["lidar_points"] is None  # the pixel-free oracle simulates no LiDAR
-        if len(info["gt_boxes"]):
+        assert "lidar_points" not in info  # the pixel-free oracle simulates no LiDAR
+        if info["gt_count"]:
             assert info["coverage"] == 1.0  # oracle boxes are the ground truth
         done = terminated
         for _ in range(5):
@@ -249,9 +249,10 @@ def test_online_calibration_reports_running_coverage() -> None:
         env.reset(seed=4)
         for _ in range(3):
             *_, info = env.step(1)
-        if info["coverage"] is not None:
+        if "coverage" in info:
             assert info["running_coverage"] == 1.0
-        assert "aci_alpha_t" in info
+        # Absent during the warm-up, then ACI's working miscoverage.
+        assert "aci_alpha_t" not in info or 0.0 < info["aci_alpha_t"] < 1.0
     finally:
         env.close()
 
@@ -391,3 +392,65 @@ def test_dummy_vector_env_workers_own_their_clients() -> None:
     finally:
         vec.close()
     assert all(pybullet.getConnectionInfo(physicsClientId=c)["isConnected"] == 0 for c in clients)
+
+
+def _stackable(value: Any) -> bool:
+    """What Gymnasium's vector envs stack without trouble: no None, no ragged arrays."""
+    return value is not None
+
+
+def test_info_holds_fixed_shapes_and_no_none(untrained_checkpoint) -> None:
+    # Gymnasium's vector envs type each info key by the first env's value: a (G, 7)
+    # array with G varying, or None beside a float, cannot be stacked.
+    from mcff_gym.observation import boxes_camera_to_ego
+
+    shapes: dict[str, set[tuple[int, ...]]] = {}
+    for kwargs in (
+        {"perception": "oracle"},
+        {"detector_checkpoint": str(untrained_checkpoint), "online_calibration": True},
+    ):
+        env = MCFFDriveEnv(**SMALL, **kwargs)
+        try:
+            for seed in (0, 1, 2):
+                _, info = env.reset(seed=seed)
+                infos = [info] + [env.step(1)[-1] for _ in range(2)]
+                for info in infos:
+                    assert all(_stackable(v) for v in info.values()), info
+                    for key, value in info.items():
+                        if isinstance(value, np.ndarray):
+                            shapes.setdefault(key, set()).add(value.shape)
+                info, capture = infos[-1], _capture(env)
+                count = info["gt_count"]
+                assert 0 <= count <= SMALL["vehicles_count"]
+                expected = boxes_camera_to_ego(
+                    capture.truth.labels.boxes, capture.frame.calib, env.config.rig
+                )
+                np.testing.assert_array_equal(info["gt_boxes"][:count], expected)
+                assert np.all(info["gt_boxes"][count:] == 0.0)
+        finally:
+            env.close()
+    assert shapes == {"gt_boxes": {(SMALL["vehicles_count"], 7)}}, shapes
+
+
+def test_make_reset_step_close_cycles_of_the_detector_env_do_not_grow_memory() -> None:
+    # Each env used to trace the detector's networks anew, and TorchScript kept
+    # about 12 MiB of every trace: 15 cycles grew the process by ~200 MiB. The
+    # bound is the soak's (bench/soak.py MAX_CYCLE_SLOPE_MIB, 50 MiB per 200 cycles).
+    soak = load_soak()
+    cycles = 15
+
+    def cycle(seed: int) -> None:
+        env = gym.make("MCFFDrive-v0", **SMALL)
+        try:
+            env.reset(seed=seed)
+            env.step(1)
+        finally:
+            env.close()
+
+    for seed in range(soak.WARMUP_CYCLES):  # caches fill (measured: 3 cycles)
+        cycle(seed)
+    start = soak.rss_mib()
+    for seed in range(cycles):
+        cycle(seed)
+    growth = soak.rss_mib() - start
+    assert growth < soak.MAX_CYCLE_SLOPE_MIB * cycles, growth
