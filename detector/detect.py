@@ -36,7 +36,11 @@ Rows with any non-finite network output are dropped (counted in
 Both networks run as frozen TorchScript graphs by default
 (``DetectorConfig.frozen_graphs``, :mod:`detector.model.frozen`): bit-identical to
 the eager modules, with less Python dispatch per frame. They are copies made
-at construction; ``MCFFDetector.model`` stays the eager network.
+at construction; ``MCFFDetector.model`` stays the eager network. The graphs are
+made once per process and weights and shared by every detector of those
+weights (:func:`detector.model.frozen.cached`), and construction runs under
+``DetectorConfig.num_threads`` as detection does (see that module: tracing at
+torch's default thread count leaves a process unsafe to fork).
 """
 
 from __future__ import annotations
@@ -61,7 +65,13 @@ from detector.conformal.calibrators import (
 from detector.errors import ConfigError
 from detector.frames import Detections, Frame, box_uncertainty
 from detector.io.checkpoint import CheckpointError, config_from_dict, config_with, load_checkpoint
-from detector.model.frozen import FreezeError, FrozenProposalHeads
+from detector.model.frozen import (
+    FreezeError,
+    FrozenProposalHeads,
+    cached,
+    state_digest,
+    torch_threads,
+)
 from detector.model.mcff_net import MCFFNet, ModelConfig
 from detector.model.roi import build_roi_batch, non_ground_points
 from detector.proposals.lidar import LidarProposalConfig, estimate_ground, lidar_proposals
@@ -247,26 +257,44 @@ class MCFFDetector:
         self.config = DetectorConfig() if config is None else config
         self.source = source
         self.model = model.eval()
-        # Batch norms folded once: the same outputs as eval mode, faster per frame.
-        self.proposal_net = proposal_net.fused()
         self.lidar_config = lidar_config
         self.calibrators = dict(calibrators or {})
         self.calibrator = self._pick_calibrator(self.config.calibration)
-        self._set_networks()
+        with torch_threads(self.config.num_threads):
+            # Batch norms folded once: the same outputs as eval mode, faster per frame.
+            self.proposal_net = proposal_net.fused()
+            self._set_networks()
         self.last_timings = DetectorTimings()
 
     def _set_networks(self) -> None:
         """What ``detect`` runs: the frozen copies (``config.frozen_graphs``) or the
-        eager modules; a network that cannot be frozen runs eager, with a warning."""
+        eager modules; a network that cannot be frozen runs eager, with a warning.
+
+        The frozen graphs come from the process's cache, keyed by the weights'
+        digest, the network's config and the thread count, and are made under
+        ``config.num_threads`` (module docstring)."""
         self._mcff: MCFFNet = self.model
         self._proposal_heads: FrozenProposalHeads | None = None
         if not self.config.frozen_graphs:
             return
-        try:
-            self._mcff = self.model.frozen()
-        except FreezeError as exc:
-            warnings.warn(f"{self.source}: {exc}; running it eager", RuntimeWarning, stacklevel=3)
-        self._proposal_heads = FrozenProposalHeads(self.proposal_net, ProposalHeads)
+        with torch_threads(self.config.num_threads) as threads:
+            mcff_key = ("mcff", state_digest(self.model), repr(self.model.config), threads)
+            try:
+                self._mcff = cached(mcff_key, self.model.frozen)
+            except FreezeError as exc:
+                warnings.warn(
+                    f"{self.source}: {exc}; running it eager", RuntimeWarning, stacklevel=3
+                )
+            proposal_key = (
+                "proposal_net",
+                state_digest(self.proposal_net),
+                repr(self.proposal_net.config),
+                threads,
+            )
+            net = self.proposal_net
+            self._proposal_heads = cached(
+                proposal_key, lambda: FrozenProposalHeads(net, ProposalHeads)
+            )
 
     def __getstate__(self) -> dict[str, Any]:
         # TorchScript graphs do not pickle: dropped here, rebuilt from the eager modules.
@@ -319,6 +347,16 @@ class MCFFDetector:
         Raises :class:`~detector.io.checkpoint.CheckpointError` naming the file when it
         is missing, corrupt, from another version, or lacks the configured calibrator.
         """
+        with torch_threads(None if config is None else config.num_threads):
+            return cls._from_checkpoint(path, config, lidar_overrides)
+
+    @classmethod
+    def _from_checkpoint(
+        cls,
+        path: str | os.PathLike[str],
+        config: DetectorConfig | None,
+        lidar_overrides: Mapping[str, Any] | None,
+    ) -> MCFFDetector:
         payload = load_checkpoint(path)
         where = payload["path"]
         configs, models = payload.get("configs", {}), payload.get("models", {})

@@ -20,16 +20,97 @@ torch 2.13 marks ``torch.jit`` deprecated in favour of ``torch.compile``; on
 this project's CPUs inductor took 70 s to compile the camera encoder and ran
 no faster (docs/performance.md), so the traced graphs stay, behind
 ``DetectorConfig.frozen_graphs``, with the eager modules as the fallback.
+
+Each ``torch.jit.trace`` adds a type to TorchScript's process-wide compilation
+unit that is never freed (about 12 MiB per detector's set of graphs), so building
+and closing detectors in a loop would grow the process without bound.
+:func:`cached` keeps the graphs once per process, keyed by what they are made
+from (:func:`state_digest` of the weights, the network's config, the thread
+count), and detectors of the same weights share them: the graphs hold no state
+between calls. :func:`torch_threads` runs the tracing under a given intra-op
+thread count: tracing at torch's default count starts OpenMP's thread pool, and
+a process forked after that (Gymnasium's ``AsyncVectorEnv`` forks its workers
+after building one env in the parent) deadlocks at its first parallel op.
 """
 
 from __future__ import annotations
 
+import hashlib
+import threading
 import warnings
-from collections.abc import Callable
-from typing import Any
+from collections import OrderedDict
+from collections.abc import Callable, Hashable, Iterator
+from contextlib import contextmanager
+from typing import Any, TypeVar
 
 import torch
 from torch import Tensor, nn
+
+T = TypeVar("T")
+
+GRAPH_CACHE_SIZE = 8
+"""Most entries :func:`cached` keeps (least recently used dropped first)."""
+
+_CACHE: OrderedDict[Hashable, Any] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+
+
+def state_digest(module: nn.Module) -> str:
+    """A hex digest of ``module``'s state dict: names, dtypes, shapes and bytes.
+
+    Two modules of one class and config with equal digests compute the same
+    function, whatever file (or none) their weights came from.
+    """
+    digest = hashlib.blake2b(digest_size=16)
+    for name, tensor in module.state_dict().items():
+        value = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}|{value.dtype}|{tuple(value.shape)}|".encode())
+        digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def cached(key: Hashable, build: Callable[[], T]) -> T:
+    """The process's entry for ``key``, made by ``build()`` on the first call.
+
+    A ``build`` that raises caches nothing. At most :data:`GRAPH_CACHE_SIZE`
+    entries are kept, the least recently used dropped first.
+    """
+    with _CACHE_LOCK:
+        if key in _CACHE:
+            _CACHE.move_to_end(key)
+            return _CACHE[key]  # type: ignore[no-any-return]
+        value = build()
+        _CACHE[key] = value
+        while len(_CACHE) > GRAPH_CACHE_SIZE:
+            _CACHE.popitem(last=False)
+        return value
+
+
+def clear_cache() -> None:
+    """Drop every cached entry (their graphs are freed once no detector uses them)."""
+    with _CACHE_LOCK:
+        _CACHE.clear()
+
+
+def cache_size() -> int:
+    """Entries :func:`cached` holds now."""
+    return len(_CACHE)
+
+
+@contextmanager
+def torch_threads(num_threads: int | None) -> Iterator[int]:
+    """torch's intra-op thread count set to ``num_threads`` inside (None: left as is).
+
+    Yields the count in force; the previous count is restored on exit.
+    """
+    previous = torch.get_num_threads()
+    if num_threads is not None and num_threads != previous:
+        torch.set_num_threads(num_threads)
+    try:
+        yield torch.get_num_threads()
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
 
 
 class FreezeError(RuntimeError):
@@ -112,4 +193,15 @@ class FrozenProposalHeads(nn.Module):
         return graph(images)
 
 
-__all__ = ["FreezeError", "FrozenBranch", "FrozenProposalHeads", "freeze"]
+__all__ = [
+    "GRAPH_CACHE_SIZE",
+    "FreezeError",
+    "FrozenBranch",
+    "FrozenProposalHeads",
+    "cache_size",
+    "cached",
+    "clear_cache",
+    "freeze",
+    "state_digest",
+    "torch_threads",
+]

@@ -14,8 +14,20 @@ from torch import nn
 
 from detector.bench import synthetic_frame
 from detector.detect import DetectorConfig, MCFFDetector
+from detector.model import frozen as frozen_module
 from detector.model.camera_encoder import CameraEncoderConfig
-from detector.model.frozen import FreezeError, FrozenBranch, FrozenProposalHeads, freeze
+from detector.model.frozen import (
+    GRAPH_CACHE_SIZE,
+    FreezeError,
+    FrozenBranch,
+    FrozenProposalHeads,
+    cache_size,
+    cached,
+    clear_cache,
+    freeze,
+    state_digest,
+    torch_threads,
+)
 from detector.model.fusion import GaussianLatent
 from detector.model.mcff_net import MCFFNet, ModelConfig
 from detector.model.pointnet import PointNetConfig
@@ -190,6 +202,7 @@ def test_a_network_that_cannot_be_frozen_runs_eager_with_a_warning(
         raise FreezeError("cannot freeze MCFFNet: test")
 
     monkeypatch.setattr(MCFFNet, "frozen", refuse)
+    clear_cache()  # else the graphs another test made for these weights are reused
     with pytest.warns(RuntimeWarning, match="running it eager"):
         detector = MCFFDetector.from_checkpoint(
             untrained_checkpoint, DetectorConfig(calibration="none")
@@ -203,3 +216,86 @@ def test_a_network_that_cannot_be_frozen_runs_eager_with_a_warning(
 def test_frozen_graphs_must_be_a_bool():
     with pytest.raises(ValueError, match="DetectorConfig.frozen_graphs must be True or False"):
         DetectorConfig(frozen_graphs="yes")  # type: ignore[arg-type]
+
+
+def _count_traces(monkeypatch) -> list[int]:
+    """Patches ``torch.jit.trace`` to record the intra-op thread count of each call."""
+    seen: list[int] = []
+    trace = torch.jit.trace
+
+    def recording(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return trace(*args, **kwargs)
+
+    monkeypatch.setattr(torch.jit, "trace", recording)
+    return seen
+
+
+def test_detectors_trace_under_their_configured_thread_count(untrained_checkpoint, monkeypatch):
+    # Tracing at torch's default count starts OpenMP's pool, and a process forked
+    # after that (AsyncVectorEnv's workers) deadlocks at its first parallel op.
+    seen = _count_traces(monkeypatch)
+    clear_cache()
+    with torch_threads(2):
+        detector = MCFFDetector.from_checkpoint(
+            untrained_checkpoint, DetectorConfig(calibration="none", num_threads=1)
+        )
+        oracle = DetectorConfig(
+            proposals="merged", calibration="none", score_threshold=0.0, num_threads=1
+        )
+        detector.with_config(oracle).detect(synthetic_frame(3, np.random.default_rng(0)))
+        assert torch.get_num_threads() == 2  # restored after construction and detection
+    assert len(seen) >= 4 and set(seen) == {1}, seen  # 3 branches + the proposal network
+
+
+def test_detectors_of_the_same_weights_share_one_set_of_graphs(
+    untrained_checkpoint, write_untrained_checkpoint, tmp_path, monkeypatch
+):
+    seen = _count_traces(monkeypatch)
+    clear_cache()
+    config = DetectorConfig(calibration="none", num_threads=1)
+    first = MCFFDetector.from_checkpoint(untrained_checkpoint, config)
+    traces = len(seen)
+    second = MCFFDetector.from_checkpoint(untrained_checkpoint, config)
+    assert len(seen) == traces  # nothing traced again
+    assert second._mcff is first._mcff and second._proposal_heads is first._proposal_heads
+    # The key is the weights, not the file: the same weights under another name share.
+    copy = tmp_path / "copy.pt"
+    copy.write_bytes(untrained_checkpoint.read_bytes())
+    assert MCFFDetector.from_checkpoint(copy, config)._mcff is first._mcff
+    # Other weights, or another thread count, get graphs of their own.
+    other = write_untrained_checkpoint(tmp_path / "other.pt", small=False)
+    assert MCFFDetector.from_checkpoint(other, config)._mcff is not first._mcff
+    two = MCFFDetector.from_checkpoint(
+        untrained_checkpoint, dataclasses.replace(config, num_threads=2)
+    )
+    assert two._mcff is not first._mcff
+    assert cache_size() == 6  # (mcff, proposal net) x (small, large, two threads)
+
+
+def test_state_digest_follows_the_weights():
+    net = _net()
+    before = state_digest(net)
+    assert state_digest(_net()) == before  # same seed, same weights
+    with torch.no_grad():
+        next(net.parameters()).view(-1)[0] += 1e-6
+    assert state_digest(net) != before
+
+
+def test_the_cache_is_bounded_and_keeps_failures_out():
+    clear_cache()
+    built: list[int] = []
+    for k in range(GRAPH_CACHE_SIZE + 3):
+        assert cached(("test", k), lambda k=k: built.append(k) or k) == k
+    assert cache_size() == GRAPH_CACHE_SIZE
+    assert cached(("test", GRAPH_CACHE_SIZE + 2), lambda: -1) == GRAPH_CACHE_SIZE + 2
+    assert cached(("test", 0), lambda: -1) == -1  # the oldest was dropped
+
+    def fail():
+        raise FreezeError("test")
+
+    with pytest.raises(FreezeError):
+        cached(("test", "fail"), fail)
+    assert ("test", "fail") not in frozen_module._CACHE
+    clear_cache()
+    assert cache_size() == 0
