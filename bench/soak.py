@@ -1,15 +1,21 @@
 """Soak test of MCFFDrive-v0.
 
-    python bench/soak.py --steps 10000 --json OUT [--cycles 500] [--perception oracle]
+    python bench/soak.py --steps 10000 --json OUT [--cycles 500] [--perception mcff]
 
 1. ``--steps`` random actions spread evenly over every weather preset
    (``mcff_gym.sensing.degradation.PRESET_NAMES``, severity drawn per episode):
    every observation must be finite and inside the observation space, and
-   no step may raise. Resident memory (``/proc/self/status`` VmRSS) is
-   sampled after a warm-up episode and at the end; its growth is reported.
+   no step may raise. Resident memory (``/proc/self/statm``) is sampled every
+   ``RSS_EVERY_STEPS`` steps; the least-squares slope of the second half of
+   the samples must stay below ``MAX_STEP_SLOPE_MIB`` per 1000 steps (the first
+   half is warm-up: each preset's first episodes fill caches, a leak goes on).
 2. ``--cycles`` construct / reset / step / close cycles: the open pybullet
    clients (``pybullet.getConnectionInfo`` over the client ids) and the open
-   file descriptors (``/proc/self/fd``) must come back to their starting counts.
+   file descriptors (``/proc/self/fd``) must come back to their starting counts,
+   and the resident memory after each cycle (past ``WARMUP_CYCLES``) must grow
+   by less than ``MAX_CYCLE_SLOPE_MIB`` per cycle (least-squares slope).
+
+The perception defaults to the shipped MCFF detector (``--perception mcff``).
 
 Exits with status 1 when a check fails; ``--json`` writes the figures.
 """
@@ -33,6 +39,14 @@ from mcff_gym.sensing.degradation import PRESET_NAMES
 
 MAX_CLIENT_ID = 256
 """Client ids probed for open pybullet connections."""
+WARMUP_CYCLES = 3
+"""Cycles before the memory series starts (allocator and renderer caches fill in them)."""
+MAX_CYCLE_SLOPE_MIB = 0.25
+"""Largest accepted RSS slope over make/close cycles, MiB per cycle (50 MiB per 200)."""
+RSS_EVERY_STEPS = 50
+"""Steps between RSS samples of the step soak."""
+MAX_STEP_SLOPE_MIB = 2.0
+"""Largest accepted RSS slope over the step soak, MiB per 1000 steps."""
 
 
 def open_pybullet_clients() -> int:
@@ -49,12 +63,17 @@ def open_file_descriptors() -> int:
 
 
 def rss_mib() -> float:
-    """Resident set size of this process in MiB (Linux ``/proc/self/status``)."""
-    with open("/proc/self/status", encoding="ascii") as status:
-        for line in status:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+    """Resident set size of this process in MiB (Linux ``/proc/self/statm``, pages)."""
+    with open("/proc/self/statm", encoding="ascii") as statm:
+        resident_pages = int(statm.read().split()[1])
+    return resident_pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def slope(values: list[float]) -> float:
+    """Least-squares slope of ``values`` against their index (units per sample); 0 if < 2."""
+    if len(values) < 2:
+        return 0.0
+    return float(np.polyfit(np.arange(len(values), dtype=np.float64), values, 1)[0])
 
 
 @dataclass
@@ -70,7 +89,11 @@ class SoakResult:
     exceptions: list[str] = field(default_factory=list)
     rss_start_mib: float = float("nan")
     rss_end_mib: float = float("nan")
+    rss_step_series_mib: list[float] = field(default_factory=list)
+    """RSS every ``RSS_EVERY_STEPS`` steps after the warm-up episode."""
     cycles: int = 0
+    rss_cycle_series_mib: list[float] = field(default_factory=list)
+    """RSS after each cycle past ``WARMUP_CYCLES``."""
     pybullet_clients_before: int = 0
     pybullet_clients_after: int = 0
     fds_before: int = 0
@@ -82,6 +105,24 @@ class SoakResult:
         return self.rss_end_mib - self.rss_start_mib
 
     @property
+    def rss_step_slope_mib_per_1k(self) -> float:
+        """RSS slope over the second half of the step soak, MiB per 1000 steps."""
+        series = self.rss_step_series_mib
+        return slope(series[len(series) // 2 :]) * 1000.0 / RSS_EVERY_STEPS
+
+    @property
+    def rss_cycle_slope_mib(self) -> float:
+        """RSS slope over the make/close cycles, MiB per cycle."""
+        return slope(self.rss_cycle_series_mib)
+
+    @property
+    def memory_ok(self) -> bool:
+        return (
+            self.rss_step_slope_mib_per_1k < MAX_STEP_SLOPE_MIB
+            and self.rss_cycle_slope_mib < MAX_CYCLE_SLOPE_MIB
+        )
+
+    @property
     def ok(self) -> bool:
         return (
             not self.exceptions
@@ -89,11 +130,15 @@ class SoakResult:
             and self.out_of_space_observations == 0
             and self.pybullet_clients_after == self.pybullet_clients_before
             and self.fds_after <= self.fds_before
+            and self.memory_ok
         )
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["rss_growth_mib"] = self.rss_growth_mib
+        out["rss_step_slope_mib_per_1k"] = self.rss_step_slope_mib_per_1k
+        out["rss_cycle_slope_mib"] = self.rss_cycle_slope_mib
+        out["memory_ok"] = self.memory_ok
         out["ok"] = self.ok
         return out
 
@@ -125,6 +170,8 @@ def soak_steps(
             while done_steps < count:
                 obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
                 done_steps += 1
+                if (result.steps + done_steps) % RSS_EVERY_STEPS == 0:
+                    result.rss_step_series_mib.append(rss_mib())
                 result.nonfinite_observations += int(not _finite(obs))
                 result.out_of_space_observations += int(not env.observation_space.contains(obs))
                 if terminated or truncated:
@@ -142,7 +189,8 @@ def soak_steps(
 
 
 def reset_close_cycles(cycles: int, result: SoakResult, env_kwargs: dict[str, Any]) -> None:
-    """``cycles`` times: make, reset, one step, close; client and fd counts into ``result``."""
+    """``cycles`` times: make, reset, one step, close; client and fd counts and the RSS
+    after each cycle past ``WARMUP_CYCLES`` into ``result``."""
     # One cycle first, so that lazily opened files (shared libraries, fonts) are not counted.
     env = gym.make("MCFFDrive-v0", **env_kwargs)
     env.reset(seed=0)
@@ -160,6 +208,8 @@ def reset_close_cycles(cycles: int, result: SoakResult, env_kwargs: dict[str, An
             env.close()
             env.close()  # closing twice must be safe
         result.cycles += 1
+        if i >= WARMUP_CYCLES:
+            result.rss_cycle_series_mib.append(rss_mib())
     result.pybullet_clients_after = open_pybullet_clients()
     result.fds_after = open_file_descriptors()
 
@@ -178,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=10_000, help="random steps in all (>= 0)")
     parser.add_argument("--cycles", type=int, default=500, help="make/reset/close cycles (>= 0)")
-    parser.add_argument("--perception", default="oracle", choices=("mcff", "oracle", "blind"))
+    parser.add_argument("--perception", default="mcff", choices=("mcff", "oracle", "blind"))
     parser.add_argument("--checkpoint", default="default", help="detector checkpoint (mcff/blind)")
     parser.add_argument("--vehicles", type=int, default=20, help="other vehicles per episode")
     parser.add_argument("--seed", type=int, default=0)
