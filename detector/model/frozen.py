@@ -21,9 +21,10 @@ this project's CPUs inductor took 70 s to compile the camera encoder and ran
 no faster (docs/performance.md), so the traced graphs stay, behind
 ``DetectorConfig.frozen_graphs``, with the eager modules as the fallback.
 
-Each ``torch.jit.trace`` adds a type to TorchScript's process-wide compilation
-unit that is never freed (about 12 MiB per detector's set of graphs), so building
-and closing detectors in a loop would grow the process without bound.
+Memory that tracing takes is not given back when the graphs are dropped:
+building a detector with a fresh set of graphs grew the process by about 9 MiB
+each time (eager-only builds by under 0.1 MiB), so building and closing
+detectors in a loop would grow it without bound.
 :func:`cached` keeps the graphs once per process, keyed by what they are made
 from (:func:`state_digest` of the weights, the network's config, the thread
 count), and detectors of the same weights share them: the graphs hold no state
