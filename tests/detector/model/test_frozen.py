@@ -249,7 +249,7 @@ def test_detectors_trace_under_their_configured_thread_count(untrained_checkpoin
 
 
 def test_detectors_of_the_same_weights_share_one_set_of_graphs(
-    untrained_checkpoint, write_untrained_checkpoint, tmp_path, monkeypatch
+    untrained_checkpoint, tmp_path, monkeypatch
 ):
     seen = _count_traces(monkeypatch)
     clear_cache()
@@ -264,13 +264,20 @@ def test_detectors_of_the_same_weights_share_one_set_of_graphs(
     copy.write_bytes(untrained_checkpoint.read_bytes())
     assert MCFFDetector.from_checkpoint(copy, config)._mcff is first._mcff
     # Other weights, or another thread count, get graphs of their own.
-    other = write_untrained_checkpoint(tmp_path / "other.pt", small=False)
-    assert MCFFDetector.from_checkpoint(other, config)._mcff is not first._mcff
+    model = MCFFNet(first.model.config)
+    model.load_state_dict(first.model.state_dict())
+    with torch.no_grad():
+        next(model.parameters()).view(-1)[0] += 1.0
+    proposal_net = ProposalNet(
+        first.proposal_net.config, generator=torch.Generator().manual_seed(1)
+    )
+    other = MCFFDetector(model, proposal_net, first.lidar_config, config=config)
+    assert other._mcff is not first._mcff and other._proposal_heads is not first._proposal_heads
     two = MCFFDetector.from_checkpoint(
         untrained_checkpoint, dataclasses.replace(config, num_threads=2)
     )
     assert two._mcff is not first._mcff
-    assert cache_size() == 6  # (mcff, proposal net) x (small, large, two threads)
+    assert cache_size() == 6  # (mcff, proposal net) x (first, other, two threads)
 
 
 def test_state_digest_follows_the_weights():
