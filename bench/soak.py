@@ -6,9 +6,10 @@
    (``mcff_gym.sensing.degradation.PRESET_NAMES``, severity drawn per episode):
    every observation must be finite and inside the observation space, and
    no step may raise. Resident memory (``/proc/self/statm``) is sampled every
-   ``RSS_EVERY_STEPS`` steps; the least-squares slope of the second half of
-   the samples must stay below ``MAX_STEP_SLOPE_MIB`` per 1000 steps (the first
-   half is warm-up: each preset's first episodes fill caches, a leak goes on).
+   ``RSS_EVERY_STEPS`` steps (reported: a live env's RSS climbs in steps, the
+   allocator's high-water marks) and after each preset's env is closed: the
+   least-squares slope of the second half of that series must stay below
+   ``MAX_PRESET_SLOPE_MIB`` per env (the first half is warm-up, a leak goes on).
 2. ``--cycles`` construct / reset / step / close cycles: the open pybullet
    clients (``pybullet.getConnectionInfo`` over the client ids) and the open
    file descriptors (``/proc/self/fd``) must come back to their starting counts,
@@ -45,8 +46,8 @@ MAX_CYCLE_SLOPE_MIB = 0.25
 """Largest accepted RSS slope over make/close cycles, MiB per cycle (50 MiB per 200)."""
 RSS_EVERY_STEPS = 50
 """Steps between RSS samples of the step soak."""
-MAX_STEP_SLOPE_MIB = 2.0
-"""Largest accepted RSS slope over the step soak, MiB per 1000 steps."""
+MAX_PRESET_SLOPE_MIB = 2.0
+"""Largest accepted slope of the RSS after each preset's env closed, MiB per env."""
 
 
 def open_pybullet_clients() -> int:
@@ -116,9 +117,15 @@ class SoakResult:
         return slope(self.rss_cycle_series_mib)
 
     @property
+    def rss_preset_slope_mib(self) -> float:
+        """RSS slope after each preset's env closed, second half of the presets, MiB per env."""
+        series = list(self.rss_after_preset_mib.values())
+        return slope(series[len(series) // 2 :])
+
+    @property
     def memory_ok(self) -> bool:
         return (
-            self.rss_step_slope_mib_per_1k < MAX_STEP_SLOPE_MIB
+            self.rss_preset_slope_mib < MAX_PRESET_SLOPE_MIB
             and self.rss_cycle_slope_mib < MAX_CYCLE_SLOPE_MIB
         )
 
@@ -137,6 +144,7 @@ class SoakResult:
         out = asdict(self)
         out["rss_growth_mib"] = self.rss_growth_mib
         out["rss_step_slope_mib_per_1k"] = self.rss_step_slope_mib_per_1k
+        out["rss_preset_slope_mib"] = self.rss_preset_slope_mib
         out["rss_cycle_slope_mib"] = self.rss_cycle_slope_mib
         out["memory_ok"] = self.memory_ok
         out["ok"] = self.ok

@@ -454,3 +454,18 @@ def test_make_reset_step_close_cycles_of_the_detector_env_do_not_grow_memory() -
         cycle(seed)
     growth = soak.rss_mib() - start
     assert growth < soak.MAX_CYCLE_SLOPE_MIB * cycles, growth
+
+
+def test_the_soak_fails_on_memory_growth() -> None:
+    soak = load_soak()
+    level = soak.SoakResult(rss_cycle_series_mib=[400.0 + 0.01 * (i % 3) for i in range(50)])
+    level.rss_after_preset_mib = {name: 400.0 for name in PRESET_NAMES}
+    assert level.memory_ok and level.ok
+    assert soak.slope([1.0, 3.0, 5.0]) == pytest.approx(2.0)
+    leaking = soak.SoakResult(rss_cycle_series_mib=[400.0 + 12.3 * i for i in range(50)])
+    assert leaking.rss_cycle_slope_mib == pytest.approx(12.3)
+    assert not leaking.memory_ok and not leaking.ok
+    growing = soak.SoakResult()
+    growing.rss_after_preset_mib = {name: 400.0 + 5.0 * i for i, name in enumerate(PRESET_NAMES)}
+    assert growing.rss_preset_slope_mib == pytest.approx(5.0) and not growing.ok
+    assert "rss_cycle_slope_mib" in leaking.to_dict() and leaking.to_dict()["ok"] is False
