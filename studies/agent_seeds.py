@@ -14,7 +14,7 @@ disjoint episode sets (e.g. two evaluation seeds) into one report per run.
 Per seed: each side's collision rate, mean speed and return, and the paired
 crashes on the shared episode seeds (McNemar). Over seeds: the
 mean with a Student-t interval over training seeds, A's collision rate
-relative to B's (the issue's "30 % lower"), its speed relative to B's, the
+relative to B's (the target's "30 % lower"), its speed relative to B's, the
 paired t-test and the exact sign-flip test over seeds of the collision-rate
 difference (the latter assumes no normality; up to 20 seeds), and McNemar on
 all episodes pooled. ``--by-weather`` adds the seeds' episodes pooled by the
