@@ -76,9 +76,11 @@ def test_the_detectors_clear_range_reaches_the_observation(
     try:
         perceive = env.unwrapped.perception
         obs, _ = env.reset(seed=3)
-        # The checkpoint has no clear-range calibration: unknown, so nothing certified.
+        # The checkpoint has no clear-range calibration: unknown, so nothing certified; the
+        # detector still measures the sensors' condition on every frame (blind hides it).
         assert len(env.unwrapped.last_perception.detections.clear_range_m) == 0
-        assert not obs["clear_range"].any() and not obs["sensor_condition"].any()
+        assert not obs["clear_range"].any()
+        assert obs["sensor_condition"].any() == (perception == "mcff")
 
         detect = perceive.detect
 

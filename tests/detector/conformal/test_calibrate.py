@@ -169,8 +169,8 @@ def test_calibrate_to_another_file_leaves_the_input(tmp_path, dataset, write_unt
 
 
 def test_a_checkpoint_calibrated_before_the_match_field_reads_as_iou():
-    # The shipped checkpoint's calibration summary predates the field.
-    assert calibration_match(load_checkpoint("default")["meta"]) == "iou"
+    # The shipped checkpoint is calibrated by the centre rule (2026-12-24).
+    assert calibration_match(load_checkpoint("default")["meta"]) == "centre"
     assert calibration_match({"calibration": {"match_iou": 0.7}}) == "iou"
     assert calibration_match({}) == "iou"
     assert calibration_match({"calibration": {"match": "centre"}}) == "centre"
