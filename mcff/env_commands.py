@@ -27,6 +27,7 @@ from mcff_gym import PERCEPTION_MODES as PERCEPTIONS
 from mcff_gym.sensing.degradation import PRESET_NAMES
 from mcff_gym.sensing.raycast import CASTERS
 from mcff_gym.sensing.road_image import ROAD_RENDERERS
+from mcff_gym.world.traffic import TRAFFIC_BACKENDS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -126,6 +127,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="how the camera draws the road (default analytic)",
     )
     bench.add_argument(
+        "--traffic-backend",
+        choices=TRAFFIC_BACKENDS,
+        default="vector",
+        help="who steps MCFFDrive-v0's traffic (default vector; highway-env: its own Python "
+        "vehicles, as highway-fast-v0 does)",
+    )
+    bench.add_argument(
         "--train-throughput",
         action="store_true",
         help="also time SB3 PPO training (env steps/s with updates) on both envs, with 1 env "
@@ -222,7 +230,10 @@ def run_env_bench(args: argparse.Namespace) -> int:
             vehicles_count=args.vehicles,
             lanes_count=args.lanes,
             detector_checkpoint=args.detector_checkpoint,
-            env_kwargs={"road_renderer": args.road_renderer},
+            env_kwargs={
+                "road_renderer": args.road_renderer,
+                "traffic_backend": args.traffic_backend,
+            },
             train_throughput=args.train_throughput,
             train_steps=args.train_steps,
             train_n_steps=args.train_n_steps,

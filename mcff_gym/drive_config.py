@@ -33,7 +33,14 @@ from mcff_gym.tracking import TrackerConfig
 from mcff_gym.world.scene import SceneConfig
 from mcff_gym.world.traffic import TrafficConfig
 
-CALIBRATIONS: tuple[str, ...] = ("coordinate", "boxwise", "mondrian", "none")
+CALIBRATIONS: tuple[str, ...] = (
+    "coordinate",
+    "boxwise",
+    "normalized",
+    "normalized_coordinate",
+    "mondrian",
+    "none",
+)
 """The detector's stored calibrators (``detector.detect.CALIBRATION_KINDS``)."""
 ACTION_TYPES: tuple[str, ...] = ("discrete", "continuous")
 
