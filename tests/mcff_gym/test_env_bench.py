@@ -97,7 +97,10 @@ def test_cli_bench_writes_the_figures(tmp_path, capsys) -> None:
     args = build_parser().parse_args(argv)
     assert args.handler(args) == 0
     result = json.loads(out.read_text())
-    assert result["config"]["env_kwargs"] == {"road_renderer": "tinyrenderer"}
+    assert result["config"]["env_kwargs"] == {
+        "road_renderer": "tinyrenderer",
+        "traffic_backend": "vector",
+    }
     assert {"highway_fast", "mcff", "ratio", "oracle", "oracle_ratio", "machine", "config"} <= set(
         result
     )
