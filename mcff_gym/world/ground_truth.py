@@ -319,9 +319,12 @@ def _union_of_spans(
 ) -> np.ndarray:
     """(R, C) bool union of the (M,) inclusive column spans ``first..last`` on rows ``row``
     (all inside the window), merged through a difference array."""
-    diff = np.zeros((shape[0], shape[1] + 1), dtype=np.int32)
-    np.add.at(diff, (row, first), 1)
-    np.add.at(diff, (row, last + 1), -1)
+    # bincount rather than np.add.at: the same integer counts, without add.at's per-call cost.
+    width = shape[1] + 1
+    size = shape[0] * width
+    opened = np.bincount(row * width + first, minlength=size)
+    closed = np.bincount(row * width + last + 1, minlength=size)
+    diff = (opened - closed).reshape(shape[0], width)
     return np.cumsum(diff[:, :-1], axis=1) > 0
 
 
@@ -445,23 +448,26 @@ def geometric_view(
     keep = first <= last
     face, row = face[keep], row[keep]
     first, last = first[keep].astype(np.int64), last[keep].astype(np.int64)
+    # ``owner`` is non-decreasing (faces come vehicle by vehicle) and so are the
+    # spans' faces: each vehicle's spans and vertices are one contiguous slice.
     span_owner = owner[face]
+    span_bounds = np.searchsorted(span_owner, np.arange(len(rows) + 1))
+    vertex_bounds = polygons.shape[1] * np.searchsorted(owner, np.arange(len(rows) + 1))
     flat = polygons.reshape(-1, 2)
-    flat_owner = np.repeat(owner, polygons.shape[1])
     silhouettes: dict[int, tuple[np.ndarray, int]] = {}
     order = np.argsort(-poses[rows, 2, 3], kind="stable")  # far first
     for v in order:
-        spans = np.flatnonzero(span_owner == v)
-        if len(spans) == 0:
+        s0, s1 = span_bounds[v], span_bounds[v + 1]
+        if s0 == s1:
             continue
-        r, f, la = row[spans], first[spans], last[spans]
+        r, f, la = row[s0:s1], first[s0:s1], last[s0:s1]
         r0, c0 = int(r.min()), int(f.min())
         shape = (int(r.max()) - r0 + 1, int(la.max()) - c0 + 1)
         silhouette = _union_of_spans(r - r0, f - c0, la - c0, shape)
         mask[r0 : r0 + silhouette.shape[0], c0 : c0 + silhouette.shape[1]][silhouette] = ids[
             rows[v]
         ]
-        vertices = flat[flat_owner == v]
+        vertices = flat[vertex_bounds[v] : vertex_bounds[v + 1]]
         extent = np.concatenate([vertices.min(axis=0), vertices.max(axis=0)])
         silhouettes[int(rows[v])] = (extent, int(silhouette.sum()))
     return GeometricView(mask, silhouettes)
@@ -474,10 +480,108 @@ def _rect_from_world(camera_from_world: np.ndarray, calib: Calibration) -> np.nd
     return rect @ camera_from_world
 
 
-def _count_of(values: np.ndarray, counts: np.ndarray, key: int) -> int:
-    """Count of ``key`` in the output of ``np.unique(..., return_counts=True)``."""
-    at = int(np.searchsorted(values, key))
-    return int(counts[at]) if at < len(values) and values[at] == key else 0
+def _counts_of(values: np.ndarray, counts: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """(K,) counts of ``keys`` in ``np.unique(..., return_counts=True)``'s output (0: absent)."""
+    keys = np.asarray(keys, dtype=np.int64)
+    if len(values) == 0:
+        return np.zeros(len(keys), dtype=np.int64)
+    at = np.minimum(np.searchsorted(values, keys), len(values) - 1)
+    return np.where(values[at] == keys, counts[at], 0).astype(np.int64)
+
+
+def _mask_boxes(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(H, W) id mask -> ``(ids (U,), pixels (U,), bbox (U, 4))`` of every id >= 0, ids sorted.
+
+    ``bbox`` float64 ``left, top, right, bottom``: the extreme pixel centres of
+    each id (one sort of the shown pixels instead of a full-image scan per id).
+    """
+    width = mask.shape[1]
+    flat = mask.reshape(-1)
+    where = np.flatnonzero(flat >= 0)
+    if len(where) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 4))
+    values = flat[where]
+    order = np.argsort(values, kind="stable")
+    values, where = values[order], where[order]
+    starts = np.flatnonzero(np.concatenate([[True], values[1:] != values[:-1]]))
+    pixels = np.diff(np.append(starts, len(values)))
+    r, c = np.divmod(where, width)
+    bbox = np.column_stack(
+        [
+            np.minimum.reduceat(c, starts),
+            np.minimum.reduceat(r, starts),
+            np.maximum.reduceat(c, starts),
+            np.maximum.reduceat(r, starts),
+        ]
+    ).astype(np.float64)
+    return values[starts].astype(np.int64), pixels.astype(np.int64), bbox
+
+
+def _full_silhouettes(
+    corners_rect: np.ndarray, P2: np.ndarray, near: float, image_hw: tuple[int, int]
+) -> list[tuple[np.ndarray, int] | None]:
+    """(V, P, 8, 3) part corners of V vehicles -> each one's ``(extent (4,), pixels)``, or None.
+
+    Exactly what ``project_vehicle`` then ``silhouette_window`` give vehicle by
+    vehicle (None where ``project_vehicle`` does: wholly behind the near
+    plane), with every vehicle's faces projected and scanned in one batch:
+    the same per-face and per-row arithmetic, the spans then clipped to each
+    vehicle's own window and their union counted row by row.
+    """
+    height, width = image_hw
+    n_vehicles = len(corners_rect)
+    faces = corners_rect[:, :, _BOX_FACES].reshape(-1, 4, 3)  # (V P 6, 4, 3)
+    hom = faces @ P2[:, :3].T + P2[:, 3]
+    polygons, in_front = project_polygons(*clip_polygons_near(hom, near))
+    owner = np.repeat(np.arange(n_vehicles), len(faces) // max(n_vehicles, 1))[in_front]
+    polygons = polygons[in_front]
+    out: list[tuple[np.ndarray, int] | None] = [None] * n_vehicles
+    if len(polygons) == 0:
+        return out
+    # Faces come vehicle by vehicle, so each one's are a contiguous slice.
+    present = np.flatnonzero(np.bincount(owner, minlength=n_vehicles) > 0)
+    starts = np.searchsorted(owner, present)
+    lo = np.minimum.reduceat(polygons.min(axis=1), starts)  # (U, 2) u_min, v_min
+    hi = np.maximum.reduceat(polygons.max(axis=1), starts)
+    extent = np.concatenate([lo, hi], axis=1)  # (U, 4)
+    # Each vehicle's window: the pixel centres inside its extent, clipped to the image.
+    window = np.full((n_vehicles, 4), [0, -1, 0, -1], dtype=np.int64)  # c_lo c_hi r_lo r_hi
+    window[present, 0] = np.maximum(np.ceil(extent[:, 0]), 0)
+    window[present, 1] = np.minimum(np.floor(extent[:, 2]), width - 1)
+    window[present, 2] = np.maximum(np.ceil(extent[:, 1]), 0)
+    window[present, 3] = np.minimum(np.floor(extent[:, 3]), height - 1)
+    face, row, first, last = _row_intervals(polygons, np.arange(height))
+    vehicle = owner[face]
+    w = window[vehicle]
+    first, last = np.maximum(first, w[:, 0]), np.minimum(last, w[:, 1])
+    keep = (row >= w[:, 2]) & (row <= w[:, 3]) & (first <= last) & (w[:, 0] <= w[:, 1])
+    pixels = _union_lengths(vehicle[keep], row[keep], first[keep], last[keep], width, n_vehicles)
+    for j, v in enumerate(present):
+        out[v] = (extent[j], int(pixels[v]))
+    return out
+
+
+def _union_lengths(
+    group: np.ndarray, row: np.ndarray, first: np.ndarray, last: np.ndarray, width: int, n: int
+) -> np.ndarray:
+    """(n,) pixels covered by the union of each group's inclusive column spans, row by row.
+
+    Spans sorted by (group, row, first); a span adds the columns past the
+    running maximum of the ends before it in its (group, row), found with
+    one accumulate over keys offset so that rows never mix.
+    """
+    if len(group) == 0:
+        return np.zeros(n, dtype=np.int64)
+    first, last = first.astype(np.int64), last.astype(np.int64)
+    key = group.astype(np.int64) * (int(row.max()) + 1) + row
+    order = np.lexsort((first, key))
+    stride = width + 2  # > any column + 1: a key's offset clears every earlier key's ends
+    f = first[order] + key[order] * stride
+    la = last[order] + key[order] * stride
+    reach = np.maximum.accumulate(la)
+    before = np.concatenate([[np.iinfo(np.int64).min // 2], reach[:-1]])
+    added = np.maximum(la - np.maximum(f, before + 1) + 1, 0)
+    return np.bincount(group[order], weights=added, minlength=n).astype(np.int64)
 
 
 # --- the frame's labels --------------------------------------------------------------
@@ -492,6 +596,7 @@ def ground_truth(
     min_visible_px: int = MIN_VISIBLE_PX,
     near_m: float = NEAR_M,
     silhouettes: dict[int, tuple[np.ndarray, int]] | None = None,
+    parts: np.ndarray | None = None,
 ) -> GroundTruth:
     """KITTI labels of every non-ego vehicle the camera shows.
 
@@ -503,7 +608,9 @@ def ground_truth(
     the id of every LiDAR hit, -1 for ground, or None when no LiDAR was cast
     (``lidar_hits`` are then -1). Rows come in ``state`` order.
     ``silhouettes``: the full silhouettes already rasterised by
-    ``geometric_view`` (same ``near_m``), reused instead of recomputed.
+    ``geometric_view`` (same ``near_m``), reused instead of recomputed;
+    ``parts`` (N, P, 2, 3) ``car_parts`` of the state's sizes, if already at
+    hand (they change only when the traffic's vehicles do).
     """
     if min_visible_px < 1:
         raise ValueError(f"min_visible_px must be >= 1, got {min_visible_px}")
@@ -520,58 +627,68 @@ def ground_truth(
     if len(ids) <= 1:
         return GroundTruth.empty()
 
-    # Candidates: other vehicles with enough pixels in the mask.
-    shown, shown_px = np.unique(mask[mask >= 0], return_counts=True)
+    # Candidates: other vehicles with enough pixels in the mask; one pass over
+    # the mask gives every vehicle's pixel count and 2D box.
+    shown, shown_px, bbox_of_shown = _mask_boxes(mask)
     hit_ids = hit_counts = np.zeros(0, dtype=np.int64)
     if lidar_vehicle_id is not None:
         lidar_ids = np.asarray(lidar_vehicle_id).reshape(-1)
         hit_ids, hit_counts = np.unique(lidar_ids[lidar_ids >= 0], return_counts=True)
-    rect_from_world = _rect_from_world(camera_from_world, calib)
-    poses = world_from_vehicle(state.position_m, state.heading_rad)
-    all_parts = np.asarray(car_parts(state.length_m, state.width_m, state.height_m))
-
-    vids: list[int] = []
-    bboxes: list[tuple[float, float, float, float]] = []
-    boxes_list: list[np.ndarray] = []
-    extents: list[np.ndarray] = []
-    visible_list: list[float] = []
-    hits: list[int] = []
-    for row in range(1, len(ids)):
-        vid = int(ids[row])
-        n_px = _count_of(shown, shown_px, vid)
-        if n_px < min_visible_px:
-            continue
-        parts = all_parts[row]
-        rect_from_vehicle = rect_from_world @ poses[row]
-        if silhouettes is not None and row in silhouettes:
-            extent, full_px = silhouettes[row]
-        else:
-            corners = part_corners(parts) @ rect_from_vehicle[:3, :3].T + rect_from_vehicle[:3, 3]
-            projection = project_vehicle(corners, calib.P2, near_m)
-            if projection is None:
-                continue
-            _, _, silhouette = silhouette_window(projection.polygons, projection.extent, image_hw)
-            extent, full_px = projection.extent, int(silhouette.sum())
-        r, c = np.nonzero(mask == vid)
-        bottom, size = tight_box(parts)
-        location = rect_from_vehicle[:3, :3] @ bottom + rect_from_vehicle[:3, 3]
-        heading = rect_from_vehicle[:3, 0]
-        ry = float(wrap_angle(np.arctan2(-heading[2], heading[0])))
-        vids.append(vid)
-        bboxes.append((float(c.min()), float(r.min()), float(c.max()), float(r.max())))
-        boxes_list.append(np.array([size[2], size[1], size[0], *location, ry]))
-        extents.append(extent)
-        # Rasterisation at the render's pixel centres can differ from the
-        # renderer's by an edge pixel: the fraction is capped at 1.
-        visible_list.append(min(1.0, n_px / full_px) if full_px > 0 else 1.0)
-        hits.append(-1 if lidar_vehicle_id is None else _count_of(hit_ids, hit_counts, vid))
-    if not vids:
+    n_px_all = _counts_of(shown, shown_px, ids)
+    rows = np.flatnonzero(n_px_all >= min_visible_px)
+    rows = rows[rows > 0]
+    if len(rows) == 0:
         return GroundTruth.empty()
-
-    boxes = np.stack(boxes_list)
-    bbox = np.array(bboxes, dtype=np.float64)
-    visible = np.array(visible_list, dtype=np.float64)
-    truncated = truncation(np.stack(extents), image_hw)
+    rect_from_world = _rect_from_world(camera_from_world, calib)
+    poses = world_from_vehicle(state.position_m, state.heading_rad)[rows]
+    if parts is None:
+        parts = car_parts(state.length_m, state.width_m, state.height_m)
+    parts = np.asarray(parts, dtype=np.float64)[rows]  # (V, P, 2, 3)
+    rect_from_vehicle = rect_from_world @ poses  # (V, 4, 4)
+    silhouettes = {} if silhouettes is None else silhouettes
+    missing = np.array([k for k, row in enumerate(rows) if int(row) not in silhouettes], dtype=int)
+    full = dict(zip(rows.tolist(), (silhouettes.get(int(r)) for r in rows), strict=True))
+    if len(missing):
+        rotation, translation = (
+            rect_from_vehicle[missing, None, :3, :3],
+            rect_from_vehicle[missing, None, None, :3, 3],
+        )
+        corners = part_corners(parts[missing]) @ np.swapaxes(rotation, -1, -2) + translation
+        for row, value in zip(
+            rows[missing].tolist(),
+            _full_silhouettes(corners, calib.P2, near_m, image_hw),
+            strict=True,
+        ):
+            full[row] = value
+    # A vehicle with no face in front of the near plane has no silhouette (and no label).
+    keep = np.array([full[int(r)] is not None for r in rows], dtype=bool)
+    rows, parts, rect_from_vehicle = rows[keep], parts[keep], rect_from_vehicle[keep]
+    if len(rows) == 0:
+        return GroundTruth.empty()
+    vids = ids[rows]
+    n_px = n_px_all[rows]
+    bbox = bbox_of_shown[np.searchsorted(shown, vids)]
+    lo = (parts[:, :, 0] - parts[:, :, 1]).min(axis=1)  # (V, 3) tight box, vehicle frame
+    hi = (parts[:, :, 0] + parts[:, :, 1]).max(axis=1)
+    centre = 0.5 * (lo + hi)
+    bottom = np.stack([centre[:, 0], centre[:, 1], lo[:, 2]], axis=1)
+    size = hi - lo
+    location = (rect_from_vehicle[:, :3, :3] @ bottom[:, :, None])[:, :, 0] + rect_from_vehicle[
+        :, :3, 3
+    ]
+    heading = rect_from_vehicle[:, :3, 0]
+    ry = wrap_angle(np.arctan2(-heading[:, 2], heading[:, 0]))
+    boxes = np.column_stack([size[:, 2], size[:, 1], size[:, 0], location, ry])
+    extent = np.stack([full[int(r)][0] for r in rows])
+    full_px = np.array([full[int(r)][1] for r in rows], dtype=np.int64)
+    # Rasterisation at the render's pixel centres can differ from the
+    # renderer's by an edge pixel: the fraction is capped at 1.
+    visible = np.where(full_px > 0, np.minimum(1.0, n_px / np.maximum(full_px, 1)), 1.0)
+    if lidar_vehicle_id is None:
+        hits = np.full(len(rows), -1, dtype=np.int64)
+    else:
+        hits = _counts_of(hit_ids, hit_counts, vids)
+    truncated = truncation(extent, image_hw)
     occluded = occlusion_level(visible)
     n = len(vids)
     labels = ObjectLabels(
@@ -587,8 +704,8 @@ def ground_truth(
     return GroundTruth(
         labels=labels,
         corners=boxes_to_corners(boxes),
-        vehicle_ids=np.array(vids, dtype=np.int64),
-        lidar_hits=np.array(hits, dtype=np.int64),
+        vehicle_ids=vids.astype(np.int64),
+        lidar_hits=hits.astype(np.int64),
         difficulty=difficulty_level(bbox[:, 3] - bbox[:, 1], occluded, truncated, image_hw[0]),
         visible_fraction=visible,
     )
