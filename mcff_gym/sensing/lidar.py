@@ -231,13 +231,17 @@ class Lidar:
         ray_from = np.ascontiguousarray(np.broadcast_to(origin, ray_to.shape))
         return transform, ray_from, ray_to
 
-    def scan(self, scene: Scene, state: TrafficState) -> LidarScan:
-        """One sweep from the ego pose of ``state`` (``scene`` synced to it for ``"pybullet"``)."""
+    def scan(self, scene: Scene, state: TrafficState, parts: np.ndarray | None = None) -> LidarScan:
+        """One sweep from the ego pose of ``state`` (``scene`` synced to it for ``"pybullet"``).
+
+        ``parts`` (N, P, 2, 3): ``car_parts`` of all the state's sizes (row 0
+        the ego), if already at hand; the analytic caster computes them otherwise.
+        """
         cfg = self.config
         pose = np.array([state.position_m[0, 0], state.position_m[0, 1], state.heading_rad[0]])
         if cfg.caster == "analytic":
             transform = world_from_lidar(pose, self.rig)
-            vehicle_all, range_all, normals = self._cast_analytic(state, transform)
+            vehicle_all, range_all, normals = self._cast_analytic(state, transform, parts)
         else:
             transform, ray_from, ray_to = self.rays_world(pose)
             vehicle_all, range_all, normals = self._cast_pybullet(scene, ray_from, ray_to)
@@ -265,14 +269,17 @@ class Lidar:
         )
 
     def _cast_analytic(
-        self, state: TrafficState, transform: np.ndarray
+        self, state: TrafficState, transform: np.ndarray, all_parts: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(vehicle (R,), range_m (R,), normals (V, 3))`` by closed-form casts.
 
         ``vehicle`` is a ``TrafficState.ids`` value, -1 for the ground, -2 for
         a miss; ``normals`` the world normals of the V vehicle hits, in ray order.
         """
-        parts = car_parts(state.length_m[1:], state.width_m[1:], state.height_m[1:])
+        if all_parts is None:
+            parts = car_parts(state.length_m[1:], state.width_m[1:], state.height_m[1:])
+        else:
+            parts = np.asarray(all_parts, dtype=np.float64)[1:]
         yaw = np.asarray(state.heading_rad[1:], dtype=np.float64)
         # The scene places each body at (x, y, 0) turned by its heading.
         centres = np.einsum("nij,npj->npi", yaw_rotations(yaw), parts[..., 0, :])

@@ -22,6 +22,7 @@ from mcff_gym.sensing.rig import RigConfig, rigid_inverse, world_from_camera
 from mcff_gym.world.ground_truth import GroundTruth, geometric_view, ground_truth
 from mcff_gym.world.scene import Scene, SceneConfig
 from mcff_gym.world.traffic import TrafficState
+from mcff_gym.world.vehicle_shape import car_parts
 
 CAPTURE_STAGES: tuple[str, ...] = ("scene_sync", "camera", "lidar", "ground_truth", "degradation")
 """Keys of ``Capture.timings_ms``, in pipeline order."""
@@ -80,8 +81,24 @@ class SensorSuite:
         self.calib: Calibration = calibration(self.camera_config, self.rig)
         self.camera = Camera(self.camera_config, self.rig)
         self.lidar = Lidar(self.lidar_config, self.rig)
+        self._parts_key: bytes | None = None
+        self._parts = np.zeros((0, 0, 2, 3))
         # Last: the scene opens the pybullet client, which nothing above can leak.
         self.scene = Scene(self.scene_config)
+
+    def _car_parts(self, state: TrafficState) -> np.ndarray:
+        """(N, P, 2, 3) ``car_parts`` of ``state``'s sizes, kept while the sizes stay.
+
+        A vehicle's size never changes, so from step to step the traffic's
+        sizes change only when a vehicle comes or goes: the ground truth, the
+        pixel-free view and the LiDAR share one computation, redone only then.
+        """
+        sizes = np.stack([state.length_m, state.width_m, state.height_m]).astype(np.float64)
+        key = sizes.tobytes()
+        if key != self._parts_key:
+            self._parts = car_parts(sizes[0], sizes[1], sizes[2])
+            self._parts_key = key
+        return self._parts
 
     @property
     def image_scale(self) -> float:
@@ -116,11 +133,12 @@ class SensorSuite:
         t1 = clock()
         image = self.camera.render(self.scene, state)
         t2 = clock()
-        scan = self.lidar.scan(self.scene, state)
+        parts = self._car_parts(state)
+        scan = self.lidar.scan(self.scene, state, parts)
         t3 = clock()
         camera_from_world = rigid_inverse(image.world_from_camera)
         truth = ground_truth(
-            state, camera_from_world, self.calib, image.vehicle_id, scan.vehicle_id
+            state, camera_from_world, self.calib, image.vehicle_id, scan.vehicle_id, parts=parts
         )
         t4 = clock()
         sensors = degradation.apply(
@@ -154,8 +172,14 @@ class SensorSuite:
         t0 = time.perf_counter()
         camera_from_world = rigid_inverse(world_from_camera(state.ego_pose, self.rig))
         image_hw = (self.camera_config.height_px, self.camera_config.width_px)
+        parts = self._car_parts(state)
         view = geometric_view(
-            state, camera_from_world, self.calib, image_hw, far_m=self.camera_config.far_m
+            state,
+            camera_from_world,
+            self.calib,
+            image_hw,
+            far_m=self.camera_config.far_m,
+            parts=parts,
         )
         truth = ground_truth(
             state,
@@ -164,6 +188,7 @@ class SensorSuite:
             view.vehicle_id_mask,
             None,
             silhouettes=view.silhouettes,
+            parts=parts,
         )
         t1 = time.perf_counter()
         meta = FrameMeta(

@@ -407,6 +407,7 @@ def geometric_view(
     image_hw: tuple[int, int],
     near_m: float = NEAR_M,
     far_m: float = math.inf,
+    parts: np.ndarray | None = None,
 ) -> GeometricView:
     """The camera's vehicle-id buffer without a render (the oracle's pixel-free path).
 
@@ -420,7 +421,8 @@ def geometric_view(
     plane, metres of depth) is not drawn; one straddling it is drawn whole,
     where the renderer cuts it at the plane. ``camera_from_world`` (4, 4) and
     ``calib`` as in ``ground_truth``; ``tests/mcff_gym/test_ground_truth.py``
-    compares the result with pybullet's id buffer.
+    compares the result with pybullet's id buffer. ``parts`` (N, P, 2, 3):
+    ``car_parts`` of the state's sizes, if already at hand.
     """
     height, width = image_hw
     mask = np.full((height, width), -1, dtype=np.int64)
@@ -429,7 +431,9 @@ def geometric_view(
         return GeometricView(mask, {})
     rect_from_world = _rect_from_world(np.asarray(camera_from_world, dtype=np.float64), calib)
     poses = rect_from_world @ world_from_vehicle(state.position_m, state.heading_rad)  # (N, 4, 4)
-    parts = np.asarray(car_parts(state.length_m, state.width_m, state.height_m))  # (N, P, 2, 3)
+    if parts is None:
+        parts = car_parts(state.length_m, state.width_m, state.height_m)
+    parts = np.asarray(parts, dtype=np.float64)  # (N, P, 2, 3)
     local = part_corners(parts)  # (N, P, 8, 3)
     corners = np.einsum("nij,npkj->npki", poses[:, :3, :3], local) + poses[:, None, None, :3, 3]
     depth = corners[..., 2].reshape(len(ids), -1)  # (N, P * 8)
