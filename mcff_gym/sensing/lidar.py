@@ -26,7 +26,7 @@ ground and one for vehicles.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import chain
 from operator import itemgetter
 from typing import TYPE_CHECKING
@@ -35,7 +35,13 @@ import numpy as np
 import pybullet
 
 from detector.errors import ConfigError
-from mcff_gym.sensing.raycast import CASTERS, cast_rays, yaw_rotations
+from mcff_gym.sensing.raycast import (
+    CASTERS,
+    AzimuthIndex,
+    azimuth_index,
+    cast_rays,
+    yaw_rotations,
+)
 from mcff_gym.sensing.rig import RigConfig, world_from_lidar
 from mcff_gym.world.vehicle_shape import car_parts
 
@@ -221,6 +227,9 @@ class Lidar:
         self.rig = rig if rig is not None else RigConfig()
         self.directions = ray_directions(self.config)
         self.beams = ray_beams(self.config)
+        # The rays sorted by azimuth in the LiDAR's frame, once: a sweep turns
+        # them by the ego's yaw only (the LiDAR sits level on the ego).
+        self._azimuths: AzimuthIndex = azimuth_index(self.directions)
 
     def rays_world(self, ego_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(world_from_lidar (4, 4), ray_from (R, 3), ray_to (R, 3))`` in world metres."""
@@ -291,6 +300,9 @@ class Lidar:
             centres,
             parts[..., 1, :],
             yaw,
+            index=replace(
+                self._azimuths, yaw_rad=float(np.arctan2(transform[1, 0], transform[0, 0]))
+            ),
         )
         others = np.asarray(state.ids[1:], dtype=np.int32)
         vehicle = np.where(

@@ -126,12 +126,41 @@ def _azimuth_window(
     return np.concatenate(spans)
 
 
+AZIMUTH_SLACK_RAD = 1e-9
+"""Widening of each azimuth window cut from an ``AzimuthIndex``: far above the
+rounding between a ray's azimuth and its rotated one (~1e-15 rad), so that the
+window still holds every ray the exact test then keeps."""
+
+
+@dataclass(frozen=True)
+class AzimuthIndex:
+    """Rays sorted by azimuth in a frame turned by ``yaw_rad`` about +z from the world.
+
+    ``order`` (R,) sorts the rays by their azimuth in that frame;
+    ``sorted_azimuth`` (R,) those azimuths, in [-pi, pi]. A LiDAR's rays are
+    fixed in its own frame, so it sorts them once (``azimuth_index``) instead
+    of every sweep; each sweep only names the frame's yaw.
+    """
+
+    order: np.ndarray
+    sorted_azimuth: np.ndarray
+    yaw_rad: float = 0.0
+
+
+def azimuth_index(directions: np.ndarray, yaw_rad: float = 0.0) -> AzimuthIndex:
+    """(R, 3) directions in some frame -> their ``AzimuthIndex`` (that frame's yaw ``yaw_rad``)."""
+    azimuth = np.arctan2(directions[:, 1], directions[:, 0])
+    order = np.argsort(azimuth, kind="stable")
+    return AzimuthIndex(order=order, sorted_azimuth=azimuth[order], yaw_rad=float(yaw_rad))
+
+
 def ray_sphere_candidates(
     origin: np.ndarray,
     directions: np.ndarray,
     centres: np.ndarray,
     radii: np.ndarray,
     max_range_m: float,
+    index: AzimuthIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (ray, sphere) whose ray segment ``[0, max_range_m]`` meets the sphere.
 
@@ -142,13 +171,19 @@ def ray_sphere_candidates(
 
     Rays are first narrowed by azimuth (a sorted search per sphere, so the
     cost grows with the candidates rather than with R x N), then tested exactly.
+    ``index``: the rays already sorted by azimuth in a yawed frame (by default
+    they are sorted here, in the world frame); its windows are widened by
+    ``AZIMUTH_SLACK_RAD``, which only adds rays that the exact test drops.
     """
     offset = np.asarray(centres, dtype=np.float64) - origin  # (N, 3)
     radii = np.asarray(radii, dtype=np.float64)
     distance = np.linalg.norm(offset, axis=1)
-    azimuth = np.arctan2(directions[:, 1], directions[:, 0])
-    order = np.argsort(azimuth, kind="stable")
-    sorted_azimuth = azimuth[order]
+    if index is None:
+        index = azimuth_index(directions)
+        slack, yaw = 0.0, 0.0
+    else:
+        slack, yaw = AZIMUTH_SLACK_RAD, index.yaw_rad
+    order, sorted_azimuth = index.order, index.sorted_azimuth
     # Azimuthal half-width of the cone from the origin that holds the sphere:
     # sin(w) = sin(delta) / cos(elevation); the whole circle when the cone holds a pole.
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -156,12 +191,16 @@ def ray_sphere_candidates(
         cos_elevation = np.sqrt(offset[:, 0] ** 2 + offset[:, 1] ** 2) / distance
         ratio = np.where(cos_elevation > sin_delta, sin_delta / cos_elevation, 2.0)
     centre_azimuth = np.arctan2(offset[:, 1], offset[:, 0])
+    if yaw != 0.0:
+        # Into the index's frame, wrapped to [-pi, pi) (a window of half-width
+        # below pi / 2 then wraps at most once, as _azimuth_window expects).
+        centre_azimuth = np.mod(centre_azimuth - yaw + np.pi, 2.0 * np.pi) - np.pi
     parts_rays, parts_spheres = [], []
     for k in np.flatnonzero(distance - radii <= max_range_m):
         if ratio[k] >= 1.0:
             picked = order
         else:
-            width = float(np.arcsin(ratio[k]))
+            width = float(np.arcsin(ratio[k])) + slack
             picked = _azimuth_window(
                 order, sorted_azimuth, centre_azimuth[k] - width, centre_azimuth[k] + width
             )
@@ -185,6 +224,7 @@ def cast_rays(
     parts_half: np.ndarray,
     yaw_rad: np.ndarray,
     ground_z_m: float = 0.0,
+    index: AzimuthIndex | None = None,
 ) -> RayHits:
     """First hits of rays among N objects made of P yawed boxes each, and the ground.
 
@@ -192,7 +232,8 @@ def cast_rays(
     ``parts_centre`` (N, P, 3) world box centres; ``parts_half`` (N, P, 3)
     half extents; ``yaw_rad`` (N,) each object's yaw (all its boxes share
     it); the ground is the plane ``z = ground_z_m``. A hit farther than
-    ``max_range_m`` is a miss.
+    ``max_range_m`` is a miss. ``index``: the rays sorted by azimuth once
+    (``ray_sphere_candidates``); the hits are the same with or without it.
     """
     origin = np.asarray(origin, dtype=np.float64)
     directions = np.asarray(directions, dtype=np.float64)
@@ -212,7 +253,9 @@ def cast_rays(
         centre = parts_centre.mean(axis=1)
         reach = np.linalg.norm(parts_centre - centre[:, None, :], axis=-1)
         radius = (reach + np.linalg.norm(parts_half, axis=-1)).max(axis=1)
-        ray_index, obj = ray_sphere_candidates(origin, directions, centre, radius, max_range_m)
+        ray_index, obj = ray_sphere_candidates(
+            origin, directions, centre, radius, max_range_m, index
+        )
         if len(ray_index):
             t, n = ray_box_entry(
                 origin,
