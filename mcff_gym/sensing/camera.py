@@ -41,8 +41,9 @@ from mcff_gym.sensing.road_image import (
     FACE_NORMALS,
     RoadColors,
     RoadLayout,
+    downward_rays,
     pixel_rays,
-    road_surface,
+    road_surface_of,
     shade,
     snap,
 )
@@ -236,6 +237,20 @@ class Camera:
         self._sky = np.array(self.config.sky_rgb, dtype=np.uint8)
         self._rays = pixel_rays(self.intrinsics, self.config.height_px, self.config.width_px)
         self._roads: dict[SceneConfig, tuple[RoadLayout, RoadColors]] = {}
+        # The downward rays and their camera-frame directions, kept while the
+        # camera's tilt (its rotation's last row, fixed on a level rig) stays.
+        self._down_key: bytes | None = None
+        self._down = np.zeros(0, dtype=np.int64)
+        self._down_rays = np.zeros((0, 3))
+
+    def _downward(self, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(flat indices (M,), camera-frame rays (M, 3))`` of the pixels whose rays go down."""
+        key = np.ascontiguousarray(world_from_cam[2, :3], dtype=np.float64).tobytes()
+        if key != self._down_key:
+            self._down = downward_rays(self._rays, world_from_cam)
+            self._down_rays = np.ascontiguousarray(self._rays.reshape(-1, 3)[self._down])
+            self._down_key = key
+        return self._down, self._down_rays
 
     def road(self, scene_config: SceneConfig) -> tuple[RoadLayout, RoadColors]:
         """The road's geometry and its faces' flat-shaded colours under this camera's light."""
@@ -283,9 +298,12 @@ class Camera:
         if scene.config.road_renderer == "analytic":
             # TinyRenderer drew the vehicles only; the road shows wherever none was drawn.
             layout, colors = self.road(scene.config)
-            surface, road_depth = road_surface(
+            down, rays_cam = self._downward(world_from_cam)
+            surface, road_depth = road_surface_of(
                 layout,
-                self._rays,
+                rays_cam @ world_from_cam[:3, :3].T,
+                down,
+                shape,
                 world_from_cam,
                 snap(pose[0], scene.config.dash_period_m),
                 cfg.far_m,

@@ -197,12 +197,40 @@ def road_surface(
     height, width = rays_cam.shape[:2]
     pose = np.asarray(world_from_camera, dtype=np.float64)
     rays = rays_cam.reshape(-1, 3) @ pose[:3, :3].T
-    origin = pose[:3, 3]
-    surface = np.zeros(height * width, dtype=np.uint8)
-    depth = np.full(height * width, far_m, dtype=np.float32)
     # Only rays going down can meet the road.
     down = np.flatnonzero(rays[:, 2] < 0.0)
-    d = rays[down]
+    return road_surface_of(layout, rays[down], down, (height, width), pose, snap_x, far_m)
+
+
+def downward_rays(rays_cam: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+    """Flat indices of the (H, W, 3) camera rays that go down (world z < 0) from this pose.
+
+    A ray's world z is the rotation's last row times the ray, so the set is
+    the same for every pose that shares that row: every pose of a level
+    camera on a yawing ego (``Camera`` keeps it between frames).
+    """
+    pose = np.asarray(world_from_camera, dtype=np.float64)
+    return np.flatnonzero(rays_cam.reshape(-1, 3) @ pose[2, :3] < 0.0)
+
+
+def road_surface_of(
+    layout: RoadLayout,
+    d: np.ndarray,
+    down: np.ndarray,
+    image_hw: tuple[int, int],
+    world_from_camera: np.ndarray,
+    snap_x: float,
+    far_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`road_surface` from the downward rays alone.
+
+    ``d`` (M, 3) world directions of the rays with flat pixel indices ``down``
+    (M,), the only ones that can meet the road; every other pixel is sky.
+    """
+    height, width = image_hw
+    origin = np.asarray(world_from_camera, dtype=np.float64)[:3, 3]
+    surface = np.zeros(height * width, dtype=np.uint8)
+    depth = np.full(height * width, far_m, dtype=np.float32)
     x_lo, x_hi = snap_x + layout.x_min, snap_x + layout.x_max
 
     def on_plane(z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
