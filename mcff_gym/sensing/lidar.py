@@ -26,7 +26,7 @@ ground and one for vehicles.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import chain
 from operator import itemgetter
 from typing import TYPE_CHECKING
@@ -35,7 +35,13 @@ import numpy as np
 import pybullet
 
 from detector.errors import ConfigError
-from mcff_gym.sensing.raycast import CASTERS, cast_rays, yaw_rotations
+from mcff_gym.sensing.raycast import (
+    CASTERS,
+    AzimuthIndex,
+    azimuth_index,
+    cast_rays,
+    yaw_rotations,
+)
 from mcff_gym.sensing.rig import RigConfig, world_from_lidar
 from mcff_gym.world.vehicle_shape import car_parts
 
@@ -221,6 +227,9 @@ class Lidar:
         self.rig = rig if rig is not None else RigConfig()
         self.directions = ray_directions(self.config)
         self.beams = ray_beams(self.config)
+        # The rays sorted by azimuth in the LiDAR's frame, once: a sweep turns
+        # them by the ego's yaw only (the LiDAR sits level on the ego).
+        self._azimuths: AzimuthIndex = azimuth_index(self.directions)
 
     def rays_world(self, ego_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(world_from_lidar (4, 4), ray_from (R, 3), ray_to (R, 3))`` in world metres."""
@@ -231,13 +240,17 @@ class Lidar:
         ray_from = np.ascontiguousarray(np.broadcast_to(origin, ray_to.shape))
         return transform, ray_from, ray_to
 
-    def scan(self, scene: Scene, state: TrafficState) -> LidarScan:
-        """One sweep from the ego pose of ``state`` (``scene`` synced to it for ``"pybullet"``)."""
+    def scan(self, scene: Scene, state: TrafficState, parts: np.ndarray | None = None) -> LidarScan:
+        """One sweep from the ego pose of ``state`` (``scene`` synced to it for ``"pybullet"``).
+
+        ``parts`` (N, P, 2, 3): ``car_parts`` of all the state's sizes (row 0
+        the ego), if already at hand; the analytic caster computes them otherwise.
+        """
         cfg = self.config
         pose = np.array([state.position_m[0, 0], state.position_m[0, 1], state.heading_rad[0]])
         if cfg.caster == "analytic":
             transform = world_from_lidar(pose, self.rig)
-            vehicle_all, range_all, normals = self._cast_analytic(state, transform)
+            vehicle_all, range_all, normals = self._cast_analytic(state, transform, parts)
         else:
             transform, ray_from, ray_to = self.rays_world(pose)
             vehicle_all, range_all, normals = self._cast_pybullet(scene, ray_from, ray_to)
@@ -265,14 +278,17 @@ class Lidar:
         )
 
     def _cast_analytic(
-        self, state: TrafficState, transform: np.ndarray
+        self, state: TrafficState, transform: np.ndarray, all_parts: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(vehicle (R,), range_m (R,), normals (V, 3))`` by closed-form casts.
 
         ``vehicle`` is a ``TrafficState.ids`` value, -1 for the ground, -2 for
         a miss; ``normals`` the world normals of the V vehicle hits, in ray order.
         """
-        parts = car_parts(state.length_m[1:], state.width_m[1:], state.height_m[1:])
+        if all_parts is None:
+            parts = car_parts(state.length_m[1:], state.width_m[1:], state.height_m[1:])
+        else:
+            parts = np.asarray(all_parts, dtype=np.float64)[1:]
         yaw = np.asarray(state.heading_rad[1:], dtype=np.float64)
         # The scene places each body at (x, y, 0) turned by its heading.
         centres = np.einsum("nij,npj->npi", yaw_rotations(yaw), parts[..., 0, :])
@@ -284,6 +300,9 @@ class Lidar:
             centres,
             parts[..., 1, :],
             yaw,
+            index=replace(
+                self._azimuths, yaw_rad=float(np.arctan2(transform[1, 0], transform[0, 0]))
+            ),
         )
         others = np.asarray(state.ids[1:], dtype=np.int32)
         vehicle = np.where(
