@@ -75,6 +75,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="how the camera draws the road (default analytic; 'tinyrenderer' reproduces data "
         "written before the closed-form road, byte for byte)",
     )
+    generate.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="processes generating whole episodes, at most --frames; the files are the same "
+        "bytes for any number (default 1)",
+    )
     generate.add_argument("--json", type=Path, default=None, help="write the summary as JSON")
     generate.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     generate.set_defaults(handler=run_generate)
@@ -169,6 +176,11 @@ def run_generate(args: argparse.Namespace) -> int:
     command = "sandbox generate"
     if args.json is not None and args.json.is_dir():
         return usage_error(command, f"argument --json: {str(args.json)!r} is a folder")
+    if args.workers > args.frames:
+        return usage_error(
+            command,
+            f"argument --workers: at most --frames ({args.frames}), got {args.workers}",
+        )
     try:
         config = SandboxConfig(
             frames=args.frames,
@@ -187,7 +199,13 @@ def run_generate(args: argparse.Namespace) -> int:
     if args.json is not None:
         check_writable(args.json, "--json")
 
-    summary = generate(args.out, config, overwrite=args.overwrite, progress=not args.no_progress)
+    summary = generate(
+        args.out,
+        config,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        workers=args.workers,
+    )
     if summary.replaced:
         print(f"replaced the sandbox dataset that was in {summary.out_dir}")
     print(

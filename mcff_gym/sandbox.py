@@ -28,14 +28,19 @@ the start.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
+import multiprocessing
 import os
 import shutil
 import signal
+import sys
 import tempfile
 import threading
 import time
 from collections import Counter
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +51,7 @@ from tqdm import tqdm
 
 from detector.errors import ConfigError, DataError
 from detector.frames import KITTI_IMAGE_HEIGHT_PX, Frame
-from detector.io.kitti import SPLITS, format_frame_id, write_frame, write_split
+from detector.io.kitti import SPLITS, format_frame_id, frame_paths, write_frame, write_split
 from mcff_gym.sensing.camera import CameraConfig, CameraImage
 from mcff_gym.sensing.degradation import PRESET_NAMES, Degradation, DegradationConfig
 from mcff_gym.sensing.lidar import LidarConfig, LidarScan
@@ -296,55 +301,88 @@ def _captured(
     )
 
 
+def episode_seeds(seed: int, episode: int) -> list[np.random.SeedSequence]:
+    """The (traffic, policy, severity, degradation) seeds of episode ``episode``.
+
+    Child ``episode`` of ``SeedSequence(seed)`` (what the ``episode + 1``-th
+    ``spawn(1)`` gives), built directly so that any process can start at any
+    episode without spawning the ones before it.
+    """
+    return np.random.SeedSequence(seed, spawn_key=(episode,)).spawn(4)
+
+
+def _episode_frames(
+    traffic: Traffic,
+    sensors: SensorSuite,
+    config: SandboxConfig,
+    episode: int,
+    first_frame: int,
+    limit: int,
+) -> Generator[CapturedFrame, None, None]:
+    """Up to ``limit`` frames of episode ``episode``, with ids from ``first_frame`` on.
+
+    Its first frame is the reset state, then one every ``steps_between_frames``
+    policy steps until ``limit`` frames, a crash or the traffic's duration.
+    What it yields depends on ``episode`` alone (not on the episodes that
+    ``traffic`` and ``sensors`` ran before), and its first ``k`` frames do not
+    depend on ``limit >= k``: what lets workers split a run by episodes.
+    """
+    traffic_seq, policy_seq, severity_seq, degradation_seq = episode_seeds(config.seed, episode)
+    state = traffic.reset(np.random.default_rng(traffic_seq))
+    policy_rng = np.random.default_rng(policy_seq)
+    lo, hi = config.severity_range
+    severity = float(np.random.default_rng(severity_seq).uniform(lo, hi))
+    degradation = Degradation(DegradationConfig(preset=config.weather, severity=severity))
+    degradation.reset(np.random.default_rng(degradation_seq))
+    action_labels = traffic.action_labels
+    for saved in range(limit):
+        if saved > 0:
+            for _ in range(config.steps_between_frames):
+                action = policy_action(traffic.action_space, config.policy, policy_rng, action_labels)
+                state = traffic.step(action)
+                if state.crashed:
+                    break
+            if state.crashed or state.time_s >= config.traffic.duration_s:
+                return
+        frame_id = format_frame_id(first_frame + saved)
+        yield _captured(sensors, frame_id, episode, state, degradation, config)
+
+
 def iter_frames(config: SandboxConfig) -> Generator[CapturedFrame, None, None]:
     """The ``config.frames`` frames of a run, in order, with ids ``000000``, ``000001``, ...
 
-    Episode ``e`` draws everything from child ``e`` of ``SeedSequence(config.seed)``;
-    its first frame is the reset state, then one every ``steps_between_frames``
-    policy steps until ``frames_per_episode`` frames, a crash or the traffic's
-    duration. The simulation is released when the iterator is exhausted or closed.
+    Episode ``e`` draws everything from child ``e`` of ``SeedSequence(config.seed)``
+    (``episode_seeds``); its first frame is the reset state, then one every
+    ``steps_between_frames`` policy steps until ``frames_per_episode`` frames,
+    a crash or the traffic's duration; the frame budget cuts the last episode.
+    The simulation is released when the iterator is exhausted or closed.
     """
     if not isinstance(config, SandboxConfig):
         raise ConfigError(f"config must be a SandboxConfig, got {type(config).__name__}")
-    root_seed = np.random.SeedSequence(config.seed)
+    traffic, sensors = _simulation(config)
+    try:
+        count = 0
+        episode = 0
+        while count < config.frames:
+            limit = min(config.frames_per_episode, config.frames - count)
+            for captured in _episode_frames(traffic, sensors, config, episode, count, limit):
+                yield captured
+                count += 1
+            episode += 1
+    finally:
+        sensors.close()
+        traffic.close()
+
+
+def _simulation(config: SandboxConfig) -> tuple[Traffic, SensorSuite]:
+    """A fresh traffic simulation and sensor suite for ``config`` (closed by the caller)."""
     traffic = Traffic(config.traffic)
     try:
         sensors = SensorSuite(config.scene, config.camera, config.lidar, config.rig)
     except BaseException:
         traffic.close()
         raise
-    try:
-        count = 0
-        episode = 0
-        while count < config.frames:
-            traffic_seq, policy_seq, severity_seq, degradation_seq = root_seed.spawn(1)[0].spawn(4)
-            state = traffic.reset(np.random.default_rng(traffic_seq))
-            policy_rng = np.random.default_rng(policy_seq)
-            lo, hi = config.severity_range
-            severity = float(np.random.default_rng(severity_seq).uniform(lo, hi))
-            degradation = Degradation(DegradationConfig(preset=config.weather, severity=severity))
-            degradation.reset(np.random.default_rng(degradation_seq))
-            action_labels = traffic.action_labels
-            saved = 0
-            while saved < config.frames_per_episode and count < config.frames:
-                if saved > 0:
-                    for _ in range(config.steps_between_frames):
-                        action = policy_action(
-                            traffic.action_space, config.policy, policy_rng, action_labels
-                        )
-                        state = traffic.step(action)
-                        if state.crashed:
-                            break
-                    if state.crashed or state.time_s >= config.traffic.duration_s:
-                        break
-                frame_id = format_frame_id(count)
-                yield _captured(sensors, frame_id, episode, state, degradation, config)
-                saved += 1
-                count += 1
-            episode += 1
-    finally:
-        sensors.close()
-        traffic.close()
+    return traffic, sensors
 
 
 # --- the output folder -----------------------------------------------------------------
@@ -484,17 +522,24 @@ def _exit_on_sigterm() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+@contextlib.contextmanager
+def _signals_ignored() -> Iterator[None]:
+    """Ignore Ctrl-C and SIGTERM meanwhile (main thread only), so a cleanup is not cut short."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in saved.items():
+            signal.signal(s, h)
+
+
 def _remove_quietly(path: Path) -> None:
     """``rmtree(path)`` that a second Ctrl-C or SIGTERM does not cut short."""
-    in_main = threading.current_thread() is threading.main_thread()
-    if in_main:
-        saved = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with _signals_ignored():
         shutil.rmtree(path, ignore_errors=True)
-    finally:
-        if in_main:
-            for s, h in saved.items():
-                signal.signal(s, h)
 
 
 def _swap_into_place(staging: Path, out: Path, replace: bool) -> bool:
@@ -531,8 +576,12 @@ def generate(
     config: SandboxConfig,
     overwrite: bool = False,
     progress: bool = True,
+    workers: int = 1,
 ) -> SandboxSummary:
     """Write a KITTI-layout sandbox dataset of ``config.frames`` frames to ``out_dir``.
+
+    ``workers`` (1 to ``config.frames``) processes generate whole episodes
+    (``_write_frames``); the files are byte-identical for any ``workers``.
 
     Raises DataError before any work if ``check_out_dir`` refuses ``out_dir``
     or another run holds its lock (``lock_path``). The frames are written into
@@ -543,6 +592,7 @@ def generate(
     """
     if not isinstance(config, SandboxConfig):
         raise ConfigError(f"config must be a SandboxConfig, got {type(config).__name__}")
+    check_workers(workers, config.frames)
     out = check_out_dir(out_dir, overwrite)
     out.absolute().parent.mkdir(parents=True, exist_ok=True)
     with _out_lock(out), _exit_on_sigterm():
@@ -552,7 +602,9 @@ def generate(
         start = time.perf_counter()
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.absolute().parent))
         try:
-            episode_of_frame, truths, weather = _write_frames(staging, config, progress)
+            episode_of_frame, difficulties, weather = _write_frames(
+                staging, config, progress, workers
+            )
             splits = split_episodes(int(episode_of_frame[-1]) + 1, config.split_fractions)
             for k, name in enumerate(SPLITS):
                 ids = [
@@ -567,13 +619,13 @@ def generate(
             raise
     elapsed = time.perf_counter() - start
 
-    difficulty = Counter(int(d) for t in truths for d in t.difficulty)
+    difficulty = Counter(int(d) for levels in difficulties for d in levels)
     names = {0: "easy", 1: "moderate", 2: "hard", -1: "none"}
     return SandboxSummary(
         out_dir=str(out),
         frames=config.frames,
         episodes=len(splits),
-        objects=sum(len(t) for t in truths),
+        objects=sum(len(levels) for levels in difficulties),
         split_frames={
             name: int(np.sum(splits[episode_of_frame] == k)) for k, name in enumerate(SPLITS)
         },
@@ -585,16 +637,30 @@ def generate(
     )
 
 
-def _write_frames(
-    root: Path, config: SandboxConfig, progress: bool
-) -> tuple[np.ndarray, list[GroundTruth], list[str]]:
-    """Write every frame of ``iter_frames(config)`` under ``root``.
+def check_workers(workers: int, frames: int) -> None:
+    """ConfigError unless ``workers`` is an integer in [1, ``frames``]."""
+    if (
+        isinstance(workers, bool)
+        or not isinstance(workers, (int, np.integer))
+        or not 1 <= workers <= frames
+    ):
+        raise ConfigError(
+            f"workers must be an integer in [1, {frames}] (at most one per frame), got {workers!r}"
+        )
 
-    Returns the (frames,) episode index of each frame, the ground truths and
-    the weather presets, in frame order.
+
+def _write_frames(
+    root: Path, config: SandboxConfig, progress: bool, workers: int = 1
+) -> tuple[np.ndarray, list[np.ndarray], list[str]]:
+    """Write every frame of ``iter_frames(config)`` under ``root``, with ``workers`` processes.
+
+    Returns the (frames,) episode index of each frame, the (objects,)
+    difficulty levels of each frame and the weather presets, in frame order.
     """
+    if workers > 1:
+        return _write_frames_in_workers(root, config, progress, workers)
     episodes: list[int] = []
-    truths: list[GroundTruth] = []
+    difficulties: list[np.ndarray] = []
     weather: list[str] = []
     with tqdm(total=config.frames, desc="sandbox", unit="frame", disable=not progress) as bar:
         frames = iter_frames(config)
@@ -602,10 +668,168 @@ def _write_frames(
             for captured in frames:
                 write_frame(root, captured.frame)
                 episodes.append(captured.episode)
-                truths.append(captured.truth)
+                difficulties.append(np.asarray(captured.truth.difficulty))
                 assert captured.frame.meta is not None
                 weather.append(captured.frame.meta.weather)
                 bar.update(1)
         finally:
             frames.close()
-    return np.array(episodes, dtype=np.int64), truths, weather
+    return np.array(episodes, dtype=np.int64), difficulties, weather
+
+
+# --- workers ---------------------------------------------------------------------------
+#
+# Episodes are independent given their index (``_episode_frames``), but how many
+# frames an episode has (a crash, the traffic's duration) is known only once it ran,
+# and so are the global numbers of the frames after it. So a worker writes one whole
+# episode at a time, numbered from 0, into its own folder below the staging folder;
+# the parent, in episode order, renames the frames to their global numbers and cuts
+# the episode that crosses the frame budget. It only hands out episodes that are
+# surely needed (even if every episode before ran to ``frames_per_episode``, the
+# budget is not reached), so no episode is computed in vain, and what is written
+# does not depend on the number of workers nor on the order they finish in.
+
+_WORKER_SIMULATION: tuple[SandboxConfig, Traffic, SensorSuite] | None = None
+"""A worker process's simulation, built once by ``_worker_start``."""
+
+_SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _worker_start(config: SandboxConfig) -> None:
+    """Initializer of a worker process: its own simulation, one thread, Ctrl-C left to the parent."""
+    global _WORKER_SIMULATION
+    # Ctrl-C reaches the whole process group: the parent stops the workers itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    traffic, sensors = _simulation(config)
+    _WORKER_SIMULATION = (config, traffic, sensors)
+
+
+def _worker_episode(folder: str, episode: int, limit: int) -> tuple[int, list[np.ndarray], list[str]]:
+    """Write up to ``limit`` frames of ``episode`` into ``folder``, numbered from 0.
+
+    Returns the frames written, their difficulty levels and their weather.
+    """
+    assert _WORKER_SIMULATION is not None, "_worker_start runs first"
+    config, traffic, sensors = _WORKER_SIMULATION
+    difficulties: list[np.ndarray] = []
+    weather: list[str] = []
+    for captured in _episode_frames(traffic, sensors, config, episode, 0, limit):
+        write_frame(folder, captured.frame)
+        difficulties.append(np.asarray(captured.truth.difficulty))
+        assert captured.frame.meta is not None
+        weather.append(captured.frame.meta.weather)
+    return len(weather), difficulties, weather
+
+
+@contextlib.contextmanager
+def _single_thread_env() -> Iterator[None]:
+    """Set the thread-count variables to 1 meanwhile: what spawned workers start with.
+
+    The libraries already loaded in this process read them at load time, so
+    only the workers (fresh interpreters) are affected.
+    """
+    saved = {name: os.environ.get(name) for name in _SINGLE_THREAD_ENV}
+    os.environ.update({name: "1" for name in _SINGLE_THREAD_ENV})
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+def _stop_workers(executor: ProcessPoolExecutor) -> None:
+    """Kill the workers now (their episodes are discarded) and wait until they are gone.
+
+    ``shutdown`` alone would let the running episodes finish, writing into a
+    staging folder that is about to be removed.
+    """
+    with _signals_ignored():
+        processes = list((executor._processes or {}).values())
+        executor.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join()
+
+
+def _move_episode(source: Path, root: Path, first_frame: int, count: int) -> None:
+    """Rename frames ``0 .. count - 1`` of the episode folder ``source`` to ``first_frame + k``."""
+    for k in range(count):
+        old = frame_paths(source, format_frame_id(k))
+        new = frame_paths(root, format_frame_id(first_frame + k))
+        for name in (f.name for f in dataclasses.fields(old)):
+            src, dst = getattr(old, name), getattr(new, name)
+            if src.exists():
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, dst)
+
+
+def _write_frames_in_workers(
+    root: Path, config: SandboxConfig, progress: bool, workers: int
+) -> tuple[np.ndarray, list[np.ndarray], list[str]]:
+    """``_write_frames`` with ``workers`` spawned processes, one episode per task."""
+    scratch = root / ".episodes"
+    fpe = config.frames_per_episode
+    lengths: list[int] = []  # of the episodes handed out, in order; -1 while running
+    done: dict[int, tuple[int, list[np.ndarray], list[str]]] = {}
+    episodes: list[int] = []
+    difficulties: list[np.ndarray] = []
+    weather: list[str] = []
+    placed = 0  # frames renamed into place, episodes 0 .. next_episode - 1
+    next_episode = 0
+    context = multiprocessing.get_context("spawn")  # no pybullet state shared by fork
+    with (
+        tqdm(total=config.frames, desc="sandbox", unit="frame", disable=not progress) as bar,
+        _single_thread_env(),
+    ):
+        executor = ProcessPoolExecutor(
+            workers, mp_context=context, initializer=_worker_start, initargs=(config,)
+        )
+        try:
+            running: set[Future] = set()
+            while placed < config.frames:
+                while True:
+                    # The most frames the episodes before the next one may write.
+                    most = sum(fpe if n < 0 else n for n in lengths)
+                    if most >= config.frames:
+                        break
+                    least = sum(1 if n < 0 else n for n in lengths)
+                    episode = len(lengths)
+                    folder = scratch / f"{episode:06d}"
+                    limit = min(fpe, config.frames - least)
+                    future = executor.submit(_worker_episode, str(folder), episode, limit)
+                    future.episode = episode  # type: ignore[attr-defined]
+                    running.add(future)
+                    lengths.append(-1)
+                finished, running = wait(running, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    episode = future.episode  # type: ignore[attr-defined]
+                    try:
+                        done[episode] = future.result()
+                    except BrokenProcessPool:
+                        raise DataError(
+                            f"a sandbox worker process died (killed, or out of memory) "
+                            f"while writing episode {episode}: nothing was written"
+                        ) from None
+                    lengths[episode] = done[episode][0]
+                while next_episode in done and placed < config.frames:
+                    count, levels, presets = done.pop(next_episode)
+                    keep = min(count, config.frames - placed)
+                    _move_episode(scratch / f"{next_episode:06d}", root, placed, keep)
+                    episodes += [next_episode] * keep
+                    difficulties += levels[:keep]
+                    weather += presets[:keep]
+                    placed += keep
+                    bar.update(keep)
+                    next_episode += 1
+        except BaseException:
+            _stop_workers(executor)
+            raise
+        executor.shutdown(wait=True)
+    shutil.rmtree(scratch, ignore_errors=True)
+    return np.array(episodes, dtype=np.int64), difficulties, weather
