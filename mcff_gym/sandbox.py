@@ -39,9 +39,9 @@ import tempfile
 import threading
 import time
 from collections import Counter
+from collections.abc import Generator, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -338,7 +338,9 @@ def _episode_frames(
     for saved in range(limit):
         if saved > 0:
             for _ in range(config.steps_between_frames):
-                action = policy_action(traffic.action_space, config.policy, policy_rng, action_labels)
+                action = policy_action(
+                    traffic.action_space, config.policy, policy_rng, action_labels
+                )
                 state = traffic.step(action)
                 if state.crashed:
                     break
@@ -696,7 +698,7 @@ _SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREAD
 
 
 def _worker_start(config: SandboxConfig) -> None:
-    """Initializer of a worker process: its own simulation, one thread, Ctrl-C left to the parent."""
+    """A worker process's initializer: its own simulation, one thread, no Ctrl-C."""
     global _WORKER_SIMULATION
     # Ctrl-C reaches the whole process group: the parent stops the workers itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -706,7 +708,9 @@ def _worker_start(config: SandboxConfig) -> None:
     _WORKER_SIMULATION = (config, traffic, sensors)
 
 
-def _worker_episode(folder: str, episode: int, limit: int) -> tuple[int, list[np.ndarray], list[str]]:
+def _worker_episode(
+    folder: str, episode: int, limit: int
+) -> tuple[int, list[np.ndarray], list[str]]:
     """Write up to ``limit`` frames of ``episode`` into ``folder``, numbered from 0.
 
     Returns the frames written, their difficulty levels and their weather.

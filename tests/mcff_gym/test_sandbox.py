@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 import mcff.env_commands as cli
 import mcff_gym.sandbox as sandbox
 from detector.boxes.geometry import boxes_to_corners, points_in_boxes, project_corners
-from detector.errors import DataError
+from detector.errors import ConfigError, DataError
 from detector.io.kitti import KittiDataset, frame_paths, read_calib, read_labels, read_split
 from mcff_gym.sandbox import SandboxConfig, generate, iter_frames, split_episodes
 from mcff_gym.sensing.camera import CameraConfig
@@ -453,8 +453,8 @@ def test_a_folder_that_appears_during_the_run_is_never_replaced(tmp_path, monkey
     out = tmp_path / "data"
     real = sandbox._write_frames
 
-    def racing(root, config, progress):
-        result = real(root, config, progress)
+    def racing(root, config, progress, workers=1):
+        result = real(root, config, progress, workers)
         # A writer that ignores the lock finishes first (a dataset, even: still not replaced).
         (out / "training").mkdir(parents=True)
         (out / "training" / "theirs.txt").write_text("theirs")
@@ -542,12 +542,97 @@ def test_ctrl_c_removes_the_partial_folder_and_ends_with_one_line(tmp_path, caps
     out = tmp_path / "data"
     real = sandbox._write_frames
 
-    def interrupted(root, config, progress):
-        real(root, config, progress)
+    def interrupted(root, config, progress, workers=1):
+        real(root, config, progress, workers)
         assert list(tmp_path.glob(".data.partial-*"))
         raise KeyboardInterrupt
 
     monkeypatch.setattr(sandbox, "_write_frames", interrupted)
     code = main(["sandbox", "generate", "--out", str(out), "--frames", "1", "--no-progress"])
     assert code == 130 and capsys.readouterr().err.strip() == "mcff sandbox: interrupted"
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+# --- workers ---------------------------------------------------------------------------
+
+
+def test_two_workers_write_the_same_bytes_as_one(tmp_path):
+    # 2 frames per episode and 5 frames: three episodes or more, the budget cuts the last.
+    config = small(frames=5)
+    one = generate(tmp_path / "one", config, progress=False)
+    two = generate(tmp_path / "two", config, progress=False, workers=2)
+    assert one.episodes >= 3
+    hashes = folder_hashes(tmp_path / "one")
+    assert len(hashes) == 5 * 5 + 3  # five files per frame, three split lists
+    assert folder_hashes(tmp_path / "two") == hashes
+    drop = {"out_dir", "elapsed_s", "frames_per_s"}
+    assert {k: v for k, v in one.to_dict().items() if k not in drop} == {
+        k: v for k, v in two.to_dict().items() if k not in drop
+    }
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["one", "two"]
+
+
+@pytest.mark.parametrize("workers", [0, -1, 4, True, 1.5])
+def test_bad_workers_are_refused_before_any_work(tmp_path, monkeypatch, workers):
+    monkeypatch.setattr(sandbox, "Traffic", None)
+    with pytest.raises(ConfigError, match=r"workers must be an integer in \[1, 3\]"):
+        generate(tmp_path / "data", small(frames=3), progress=False, workers=workers)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "two"])
+def test_cli_bad_workers_exit_2_naming_the_argument(tmp_path, capsys, value):
+    with pytest.raises(SystemExit) as exc:
+        parse(
+            ["sandbox", "generate", "--out", str(tmp_path / "d"), "--frames", "2"]
+            + ["--workers", value]
+        )
+    assert exc.value.code == 2 and "--workers" in capsys.readouterr().err
+
+
+def test_cli_more_workers_than_frames_is_one_line_before_any_work(tmp_path, capsys, monkeypatch):
+    from mcff.cli import main
+
+    monkeypatch.setattr(sandbox, "Traffic", None)
+    code = main(
+        ["sandbox", "generate", "--out", str(tmp_path / "d"), "--frames", "2", "--workers", "3"]
+    )
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err == (
+        "mcff sandbox generate: error: argument --workers: at most --frames (2), got 3"
+    )
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sigterm_with_workers_stops_them_and_removes_the_partial_folder(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "data"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "mcff.cli", "sandbox", "generate", "--out", str(out)]
+        + ["--frames", "500", "--workers", "2", "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    try:
+        deadline = time.monotonic() + 60
+        # Wait until a worker has written a frame into the partial folder.
+        while not list(tmp_path.glob(".data.partial-*/.episodes/*/training/image_2/*.png")):
+            assert process.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 143
+    lines = [x for x in err.strip().splitlines() if not x.startswith("pybullet build time")]
+    assert lines == ["mcff sandbox: terminated (SIGTERM)"]
+    # A worker still running would write into (and so recreate) the partial folder.
+    time.sleep(1.0)
     assert sorted(p.name for p in tmp_path.iterdir()) == []
