@@ -686,10 +686,11 @@ def _write_frames(
 # and so are the global numbers of the frames after it. So a worker writes one whole
 # episode at a time, numbered from 0, into its own folder below the staging folder;
 # the parent, in episode order, renames the frames to their global numbers and cuts
-# the episode that crosses the frame budget. It only hands out episodes that are
-# surely needed (even if every episode before ran to ``frames_per_episode``, the
-# budget is not reached), so no episode is computed in vain, and what is written
-# does not depend on the number of workers nor on the order they finish in.
+# the episode that crosses the frame budget; between two placements it writes an
+# episode itself. Only episodes that are surely needed are handed out (even if every
+# episode before ran to ``frames_per_episode``, the budget is not reached), so none
+# is computed in vain, and what is written does not depend on the number of workers
+# nor on the order they finish in.
 
 _WORKER_SIMULATION: tuple[SandboxConfig, Traffic, SensorSuite] | None = None
 """A worker process's simulation, built once by ``_worker_start``."""
@@ -711,12 +712,24 @@ def _worker_start(config: SandboxConfig) -> None:
 def _worker_episode(
     folder: str, episode: int, limit: int
 ) -> tuple[int, list[np.ndarray], list[str]]:
+    """In a worker process: ``_write_episode`` with the process's simulation."""
+    assert _WORKER_SIMULATION is not None, "_worker_start runs first"
+    config, traffic, sensors = _WORKER_SIMULATION
+    return _write_episode(traffic, sensors, config, Path(folder), episode, limit)
+
+
+def _write_episode(
+    traffic: Traffic,
+    sensors: SensorSuite,
+    config: SandboxConfig,
+    folder: Path,
+    episode: int,
+    limit: int,
+) -> tuple[int, list[np.ndarray], list[str]]:
     """Write up to ``limit`` frames of ``episode`` into ``folder``, numbered from 0.
 
     Returns the frames written, their difficulty levels and their weather.
     """
-    assert _WORKER_SIMULATION is not None, "_worker_start runs first"
-    config, traffic, sensors = _WORKER_SIMULATION
     difficulties: list[np.ndarray] = []
     weather: list[str] = []
     for captured in _episode_frames(traffic, sensors, config, episode, 0, limit):
@@ -776,7 +789,12 @@ def _move_episode(source: Path, root: Path, first_frame: int, count: int) -> Non
 def _write_frames_in_workers(
     root: Path, config: SandboxConfig, progress: bool, workers: int
 ) -> tuple[np.ndarray, list[np.ndarray], list[str]]:
-    """``_write_frames`` with ``workers`` spawned processes, one episode per task."""
+    """``_write_frames`` with this process and ``workers - 1`` spawned ones, an episode a task.
+
+    This process writes episodes too (between placing the others' episodes),
+    which saves a worker's start (its imports and its simulation) over a pool
+    of ``workers`` processes beside an idle parent.
+    """
     scratch = root / ".episodes"
     fpe = config.frames_per_episode
     lengths: list[int] = []  # of the episodes handed out, in order; -1 while running
@@ -785,6 +803,13 @@ def _write_frames_in_workers(
     difficulties: list[np.ndarray] = []
     weather: list[str] = []
     placed = 0  # frames renamed into place, episodes 0 .. next_episode - 1
+
+    def next_limit() -> int:
+        """Frames the next episode may write; 0 if the budget may be reached without it."""
+        if sum(fpe if n < 0 else n for n in lengths) >= config.frames:
+            return 0
+        return min(fpe, config.frames - sum(1 if n < 0 else n for n in lengths))
+
     next_episode = 0
     context = multiprocessing.get_context("spawn")  # no pybullet state shared by fork
     with (
@@ -792,25 +817,35 @@ def _write_frames_in_workers(
         _single_thread_env(),
     ):
         executor = ProcessPoolExecutor(
-            workers, mp_context=context, initializer=_worker_start, initargs=(config,)
+            workers - 1, mp_context=context, initializer=_worker_start, initargs=(config,)
         )
+        traffic: Traffic | None = None
+        sensors: SensorSuite | None = None
         try:
             running: set[Future] = set()
             while placed < config.frames:
-                while True:
-                    # The most frames the episodes before the next one may write.
-                    most = sum(fpe if n < 0 else n for n in lengths)
-                    if most >= config.frames:
-                        break
-                    least = sum(1 if n < 0 else n for n in lengths)
-                    episode = len(lengths)
-                    folder = scratch / f"{episode:06d}"
-                    limit = min(fpe, config.frames - least)
-                    future = executor.submit(_worker_episode, str(folder), episode, limit)
+                # Keep every worker busy, and one episode queued so none waits for this process.
+                while len(running) < workers and next_limit() > 0:
+                    episode, limit = len(lengths), next_limit()
+                    future = executor.submit(
+                        _worker_episode, str(scratch / f"{episode:06d}"), episode, limit
+                    )
                     future.episode = episode  # type: ignore[attr-defined]
                     running.add(future)
                     lengths.append(-1)
-                finished, running = wait(running, return_when=FIRST_COMPLETED)
+                if next_limit() > 0:
+                    # This process's share: the next episode nobody has yet.
+                    if traffic is None or sensors is None:
+                        traffic, sensors = _simulation(config)
+                    episode, limit = len(lengths), next_limit()
+                    lengths.append(-1)
+                    done[episode] = _write_episode(
+                        traffic, sensors, config, scratch / f"{episode:06d}", episode, limit
+                    )
+                    lengths[episode] = done[episode][0]
+                    finished, running = wait(running, timeout=0)
+                else:
+                    finished, running = wait(running, return_when=FIRST_COMPLETED)
                 for future in finished:
                     episode = future.episode  # type: ignore[attr-defined]
                     try:
@@ -834,6 +869,11 @@ def _write_frames_in_workers(
         except BaseException:
             _stop_workers(executor)
             raise
+        finally:
+            if sensors is not None:
+                sensors.close()
+            if traffic is not None:
+                traffic.close()
         executor.shutdown(wait=True)
     shutil.rmtree(scratch, ignore_errors=True)
     return np.array(episodes, dtype=np.int64), difficulties, weather
