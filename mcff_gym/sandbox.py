@@ -22,7 +22,9 @@ partial folder is removed on failure, Ctrl-C and SIGTERM. A run holds an
 exclusive lock (``.OUT.lock`` beside ``out_dir``) from its checks to the move,
 so two runs aimed at one folder cannot replace each other: the second is
 refused; and the move never replaces a folder that someone else filled after
-the start.
+the start. ``generate(..., workers=N)`` writes whole episodes in N processes
+(the caller and N - 1 spawned ones) and renames them into global frame order:
+the same bytes as one worker (see "workers" below).
 """
 
 from __future__ import annotations
