@@ -824,7 +824,7 @@ def _write_frames_in_workers(
         traffic: Traffic | None = None
         sensors: SensorSuite | None = None
         try:
-            running: set[Future] = set()
+            running: dict[Future, int] = {}  # the workers' episodes
             while placed < config.frames:
                 # Keep every worker busy, and one episode queued so none waits for this process.
                 while len(running) < workers and next_limit() > 0:
@@ -832,8 +832,7 @@ def _write_frames_in_workers(
                     future = executor.submit(
                         _worker_episode, str(scratch / f"{episode:06d}"), episode, limit
                     )
-                    future.episode = episode  # type: ignore[attr-defined]
-                    running.add(future)
+                    running[future] = episode
                     lengths.append(-1)
                 if next_limit() > 0:
                     # This process's share: the next episode nobody has yet.
@@ -845,11 +844,11 @@ def _write_frames_in_workers(
                         traffic, sensors, config, scratch / f"{episode:06d}", episode, limit
                     )
                     lengths[episode] = done[episode][0]
-                    finished, running = wait(running, timeout=0)
+                    finished = wait(running, timeout=0).done
                 else:
-                    finished, running = wait(running, return_when=FIRST_COMPLETED)
+                    finished = wait(running, return_when=FIRST_COMPLETED).done
                 for future in finished:
-                    episode = future.episode  # type: ignore[attr-defined]
+                    episode = running.pop(future)
                     try:
                         done[episode] = future.result()
                     except BrokenProcessPool:
