@@ -30,10 +30,11 @@ def test_the_default_policy_ships_small_and_loads() -> None:
 
 def test_the_default_policy_drives_the_first_evaluation_episodes() -> None:
     # The first two of docs/agents.md's 50 weather-mix episodes (seed 0), with the
-    # detector shipped on 2026-12-22 (the policy was trained on the 2026-12-20 one):
-    # the agent finished both without a crash at returns 18.4 and 10.0 (20.1 and
-    # 16.4 m/s), where always-SLOWER averages 2.35. An untrained or wrongly loaded
-    # network does not drive 40 steps at that speed.
+    # detector recalibrated on 2026-12-24 (box-wise bounds at the clear range's
+    # threshold; the policy was trained on the 2026-12-20 detector): the agent
+    # finished both without a crash at returns 17.0 and 12.0 (19.9 and 18.4 m/s),
+    # where always-SLOWER averages 2.35. An untrained or wrongly loaded network
+    # does not drive 40 steps at that speed.
     policy = load_policy("default").policy
     env = gym.make(ENV_ID, perception="mcff", weather="mix")
     try:
