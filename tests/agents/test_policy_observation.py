@@ -33,6 +33,7 @@ def test_an_old_layout_policy_drives_the_current_env() -> None:
     env = gym.make("mcff_gym:MCFFDriveOracle-v0", vehicles_count=2, duration_s=2.0)
     try:
         full = env.observation_space
+        assert isinstance(full, spaces.Dict)
         assert {"clear_range", "sensor_condition"} <= set(full.spaces)
         old = spaces.Dict({key: full[key] for key in OLD_KEYS})
         policy = MultiInputActorCriticPolicy(
@@ -50,7 +51,7 @@ def test_an_old_layout_policy_drives_the_current_env() -> None:
         assert all(trimmed[key] is obs[key] for key in OLD_KEYS)
         policy.predict(trimmed, deterministic=True)
         assert set(policy_observation(_Wrapped(policy), obs)) == set(OLD_KEYS)
-        assert run_episode(env, _Wrapped(policy), seed=1).steps == 2
+        assert run_episode(env, _Wrapped(policy), seed=1).steps == 2  # type: ignore[arg-type]
     finally:
         env.close()
 

@@ -32,6 +32,11 @@ RANGES = np.array([11.0, 22.0, 33.0, 44.0, 55.0])
 CONDITION = np.linspace(0.05, 0.5, 11)
 
 
+def _inner(env: Any) -> Any:
+    """The MCFFDriveEnv under gym.make's wrappers (its attributes, untyped)."""
+    return env.unwrapped
+
+
 def _lanes_on_road(obs: dict[str, np.ndarray], lanes: int) -> np.ndarray:
     lane = round(float(obs["ego"][EGO_LANE]) * (lanes - 1))
     index = lane - np.asarray(CLEAR_LANE_OFFSETS)
@@ -48,10 +53,10 @@ def test_the_oracle_is_clear_to_the_horizon_on_the_road_and_renders_the_bands() 
         np.testing.assert_array_equal(on_road, [False, False, True, True, True])
         np.testing.assert_array_equal(obs["clear_range"], np.where(on_road, 1.0, 0.0))
         np.testing.assert_array_equal(obs["sensor_condition"], 0.0)
-        frame = env.render()
+        frame: Any = env.render()
         # The same step drawn with nothing certified: only the bands' pixels differ.
-        env.unwrapped._last_clear_range_m = np.zeros(len(CLEAR_LANE_OFFSETS))
-        bare = env.render()
+        _inner(env)._last_clear_range_m = np.zeros(len(CLEAR_LANE_OFFSETS))
+        bare: Any = env.render()
         assert frame is not None and bare is not None and frame.shape == bare.shape
         changed = np.any(frame != bare, axis=2)
         band = np.all(frame == CLEAR_RGB, axis=2)
@@ -74,11 +79,11 @@ def test_the_detectors_clear_range_reaches_the_observation(
         **SMALL,
     )
     try:
-        perceive = env.unwrapped.perception
+        perceive = _inner(env).perception
         obs, _ = env.reset(seed=3)
         # The checkpoint has no clear-range calibration: unknown, so nothing certified; the
         # detector still measures the sensors' condition on every frame (blind hides it).
-        assert len(env.unwrapped.last_perception.detections.clear_range_m) == 0
+        assert len(_inner(env).last_perception.detections.clear_range_m) == 0
         assert not obs["clear_range"].any()
         assert obs["sensor_condition"].any() == (perception == "mcff")
 
@@ -99,7 +104,7 @@ def test_the_detectors_clear_range_reaches_the_observation(
         if perception == "blind":
             assert not obs["clear_range"].any() and not obs["sensor_condition"].any()
             return
-        unwrapped = env.unwrapped
+        unwrapped = _inner(env)
         expected = lane_clear_range_m(
             unwrapped.last_perception.detections,
             unwrapped._last_ego,

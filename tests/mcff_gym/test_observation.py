@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from gymnasium import spaces
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -337,4 +338,6 @@ def test_the_space_declares_the_new_keys() -> None:
     assert space["clear_range"].shape == (CLEAR_LANES,) == (5,)
     assert space["sensor_condition"].shape == (11,)
     for key in ("clear_range", "sensor_condition"):
-        assert float(space[key].low.min()) == 0.0 and float(space[key].high.max()) == 1.0
+        box = space[key]
+        assert isinstance(box, spaces.Box)
+        assert float(box.low.min()) == 0.0 and float(box.high.max()) == 1.0

@@ -95,6 +95,7 @@ def test_make_vec_with_the_shipped_detector_resets_and_steps(mode: str) -> None:
 
 def load_bench() -> Any:
     spec = importlib.util.spec_from_file_location("vector_env", ROOT / "bench" / "vector_env.py")
+    assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules["vector_env"] = module
     spec.loader.exec_module(module)

@@ -13,6 +13,7 @@ import io
 import math
 import warnings
 from fractions import Fraction
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -267,7 +268,9 @@ def test_normalized_quantile_closed_form() -> None:
 
 
 @pytest.mark.parametrize("mode", ["boxwise", "coordinate"])
-def test_normalized_cqr_coverage_lies_in_the_finite_sample_band(mode: str) -> None:
+def test_normalized_cqr_coverage_lies_in_the_finite_sample_band(
+    mode: Literal["coordinate", "boxwise"],
+) -> None:
     rng = np.random.default_rng(31)
     reps, n, n_test = 600, 150, 20
     lower, upper, y = _width_predicts_error(rng, (reps, n + n_test, 24))
@@ -289,7 +292,7 @@ def test_normalized_cqr_is_narrower_than_fixed_scale_boxwise_at_equal_coverage()
     rng = np.random.default_rng(32)
     reps, n, n_test = 200, 200, 50
     lower, upper, y = _width_predicts_error(rng, (reps, n + n_test, 24))
-    figures = {"normalized": [], "boxwise": []}
+    figures: dict[str, list[list[float]]] = {"normalized": [], "boxwise": []}
     for r in range(reps):
         normalized = NormalizedCQR(ALPHA, scale_floor=0.01)
         for name, cal in (("normalized", normalized), ("boxwise", BoxwiseCQR(ALPHA))):
