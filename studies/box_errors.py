@@ -25,7 +25,7 @@ import numpy as np
 
 from detector.boxes.geometry import wrap_angle
 from detector.boxes.iou import iou_3d
-from detector.boxes.matching import greedy_match
+from detector.boxes.matching import bev_centre_distance, greedy_match
 from detector.frames import ObjectLabels
 from detector.metrics.kitti_eval import EvalConfig
 
@@ -42,14 +42,6 @@ FIXES: dict[str, tuple[int, ...]] = {
 
 DEFAULT_MAX_DISTANCE_M = 2.0
 """nuScenes' centre-distance threshold of a true positive for its error metrics."""
-
-
-def bev_centre_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 7), (M, 7) camera boxes -> (N, M) distance of their centres in ``x, z``, metres."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 7)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 7)
-    delta = a[:, None, [3, 5]] - b[None, :, [3, 5]]
-    return np.sqrt((delta**2).sum(axis=-1))
 
 
 def aligned_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:

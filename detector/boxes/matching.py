@@ -54,7 +54,39 @@ def bev_centre_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a_xz = np.asarray(a, dtype=np.float64).reshape(-1, 7)[:, [3, 5]]
     b_xz = np.asarray(b, dtype=np.float64).reshape(-1, 7)[:, [3, 5]]
+    return centre_distance_xz(a_xz, b_xz)
+
+
+def centre_distance_xz(a_xz: np.ndarray, b_xz: np.ndarray) -> np.ndarray:
+    """(K, 2), (G, 2) bird's-eye centres (camera ``x, z``) -> (K, G) distances, metres."""
+    a_xz = np.asarray(a_xz, dtype=np.float64).reshape(-1, 2)
+    b_xz = np.asarray(b_xz, dtype=np.float64).reshape(-1, 2)
     return np.linalg.norm(a_xz[:, None, :] - b_xz[None, :, :], axis=-1)
+
+
+def match_by_centre_xz(
+    det_xz: np.ndarray,
+    det_scores: np.ndarray,
+    gt_xz: np.ndarray,
+    max_distance_m: float = 2.0,
+) -> np.ndarray:
+    """(K,) gt row of each detection, -1 if none: the honest centre-distance rule.
+
+    Detections in descending score (stable on ties) each take the nearest
+    unmatched car (the lower row on a tie of distances) whose bird's-eye
+    centre distance is strictly below ``max_distance_m`` (metres, finite and
+    > 0). ``det_xz`` (K, 2), ``gt_xz`` (G, 2) centres in camera ``x, z``.
+    """
+    if not (np.isfinite(max_distance_m) and max_distance_m > 0):
+        raise ValueError(f"max_distance_m must be finite and > 0 (metres), got {max_distance_m}")
+    det_scores = np.asarray(det_scores, dtype=np.float64).reshape(-1)
+    distance = centre_distance_xz(det_xz, gt_xz)  # (K, G)
+    if distance.size == 0:
+        return np.full(len(det_scores), -1, dtype=np.int64)
+    # greedy_match accepts affinity >= threshold; the next float above
+    # -max_distance_m turns that into the strict distance < max_distance_m.
+    threshold = float(np.nextafter(-float(max_distance_m), 0.0))
+    return greedy_match(-distance, det_scores, threshold)
 
 
 def match_by_centre(
@@ -63,22 +95,11 @@ def match_by_centre(
     gt_boxes: np.ndarray,
     max_distance_m: float = 2.0,
 ) -> np.ndarray:
-    """(K,) gt row of each detection, -1 if none: the honest centre-distance rule.
-
-    Detections in descending score (stable on ties) each take the nearest
-    unmatched car (the lower row on a tie of distances) whose bird's-eye
-    centre distance is strictly below ``max_distance_m`` (metres, finite and
-    > 0). ``det_boxes`` (K, 7), ``gt_boxes`` (G, 7) camera boxes.
-    """
-    if not (np.isfinite(max_distance_m) and max_distance_m > 0):
-        raise ValueError(f"max_distance_m must be finite and > 0 (metres), got {max_distance_m}")
-    det_scores = np.asarray(det_scores, dtype=np.float64).reshape(-1)
-    if len(det_scores) == 0 or len(gt_boxes) == 0:
-        return np.full(len(det_scores), -1, dtype=np.int64)
-    # greedy_match accepts affinity >= threshold; the next float above
-    # -max_distance_m turns that into the strict distance < max_distance_m.
-    threshold = float(np.nextafter(-float(max_distance_m), 0.0))
-    return greedy_match(-bev_centre_distance(det_boxes, gt_boxes), det_scores, threshold)
+    """:func:`match_by_centre_xz` of (K, 7) detected and (G, 7) ground-truth camera boxes
+    (``h, w, l, x, y, z, ry``: a box's bottom-face ``x, z`` are its centre's)."""
+    det = np.asarray(det_boxes, dtype=np.float64).reshape(-1, 7)[:, [3, 5]]
+    gt = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7)[:, [3, 5]]
+    return match_by_centre_xz(det, det_scores, gt, max_distance_m)
 
 
 def match_detections(

@@ -78,9 +78,9 @@ episodes) for the assumption to be fair.
 
 Two objectives (``ClearRangeConfig.objective``). The guarantee above is the
 ``"frames"`` one: per (frame, corridor) cell. Most cells hold no car, so a
-cell-level 1 - alpha still leaves far more than alpha of the *cars*
-unaccounted (on the sandbox's validation mix, about 0.19 with box-wise
-bounds). The default ``"cars"`` instead controls the object-level risk by
+cell-level 1 - alpha still leaves more than alpha of the *cars*
+unaccounted (on the sandbox's validation mix with box-wise bounds, 0.117
+of them, 0.255 in fog: docs/notes/2026-12-24-clear-range.md). The default ``"cars"`` instead controls the object-level risk by
 conformal risk control (:func:`car_risk_factors`): ``t_c`` is the largest
 factor with ``(sum_i U_i(t) + B) / (n + 1) <= alpha N``, where ``U_i(t)`` counts
 the un-held visible cars of frame ``i`` inside the range, ``B`` bounds it and
@@ -132,7 +132,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 from detector.boxes.geometry import boxes_to_corners
-from detector.boxes.matching import greedy_match
+from detector.boxes.matching import match_by_centre_xz
 from detector.conformal.calibrators import NotFittedError, SmallCalibrationSetWarning
 from detector.errors import ConfigError
 from detector.frames import ObjectLabels
@@ -379,13 +379,12 @@ def match_cars(
     g = len(cars)
     detection = np.full(g, -1, dtype=np.int64)
     if k and g:
-        det_xz = corners.mean(axis=1)[:, [0, 2]]
-        car_xz = cars.mean(axis=1)[:, [0, 2]]
-        distance = np.linalg.norm(det_xz[:, None] - car_xz[None], axis=-1)  # (K, G)
-        # greedy_match keeps affinity >= threshold; the largest float below the limit
-        # turns that into the strict distance < limit of the rule.
-        limit = -float(np.nextafter(max_centre_distance_m, 0.0))
-        det_to_car = greedy_match(-distance, score, limit)
+        det_to_car = match_by_centre_xz(
+            corners.mean(axis=1)[:, [0, 2]],
+            score,
+            cars.mean(axis=1)[:, [0, 2]],
+            max_centre_distance_m,
+        )
         hit = det_to_car >= 0
         detection[det_to_car[hit]] = np.flatnonzero(hit)
     matched = detection >= 0
