@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from detector.boxes.iou import iou_2d
 from detector.errors import ConfigError
 
 __all__ = [
@@ -46,7 +47,6 @@ __all__ = [
     "EMPTY_AGREEMENT",
     "Condition",
     "ConditionConfig",
-    "box_iou_2d",
     "condition_features",
     "feature_names",
     "image_statistics",
@@ -224,22 +224,6 @@ def _boxes(name: str, boxes: np.ndarray) -> np.ndarray:
     return array
 
 
-def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 4), (M, 4) image boxes ``left, top, right, bottom`` -> (N, M) IoU (0 for empty boxes)."""
-    a = _boxes("a", a)
-    b = _boxes("b", b)
-    left = np.maximum(a[:, None, 0], b[None, :, 0])
-    top = np.maximum(a[:, None, 1], b[None, :, 1])
-    right = np.minimum(a[:, None, 2], b[None, :, 2])
-    bottom = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(right - left, 0.0, None) * np.clip(bottom - top, 0.0, None)
-    area_a = np.clip(a[:, 2] - a[:, 0], 0.0, None) * np.clip(a[:, 3] - a[:, 1], 0.0, None)
-    area_b = np.clip(b[:, 2] - b[:, 0], 0.0, None) * np.clip(b[:, 3] - b[:, 1], 0.0, None)
-    union = area_a[:, None] + area_b[None, :] - inter
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(union > 0.0, inter / union, 0.0)
-
-
 def proposal_agreement(
     rgb_boxes: np.ndarray, lidar_boxes: np.ndarray, iou_threshold: float = 0.3
 ) -> tuple[float, float]:
@@ -254,7 +238,7 @@ def proposal_agreement(
         lidar_share = EMPTY_AGREEMENT if len(lidar) == 0 else 0.0
         rgb_share = EMPTY_AGREEMENT if len(rgb) == 0 else 0.0
         return lidar_share, rgb_share
-    hit = box_iou_2d(lidar, rgb) >= iou_threshold  # (L, R)
+    hit = iou_2d(lidar, rgb) >= iou_threshold  # (L, R)
     return float(hit.any(axis=1).mean()), float(hit.any(axis=0).mean())
 
 

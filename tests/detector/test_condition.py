@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
+from detector.boxes.iou import iou_2d
 from detector.condition import (
     CONDITION_FEATURES,
     EMPTY_AGREEMENT,
     ConditionConfig,
-    box_iou_2d,
     condition_features,
     feature_names,
     image_statistics,
@@ -93,7 +93,7 @@ def test_tiny_image_has_zero_laplacian_energy() -> None:
 def test_box_iou_and_agreement_known_values() -> None:
     rgb = np.array([[0.0, 0.0, 10.0, 10.0], [100.0, 100.0, 110.0, 110.0]])
     lidar = np.array([[0.0, 0.0, 10.0, 12.0]])
-    iou = box_iou_2d(lidar, rgb)
+    iou = iou_2d(lidar, rgb)
     assert iou.shape == (1, 2)
     assert iou[0, 0] == pytest.approx(100.0 / 120.0)
     assert iou[0, 1] == 0.0
