@@ -72,7 +72,7 @@ import os
 import time
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -81,7 +81,9 @@ import torch
 from detector.boxes.nms import nms_bev
 from detector.condition import CONDITION_FEATURES, condition_features
 from detector.conformal.calibrators import (
+    CALIBRATION_KINDS,
     BoxwiseCQR,
+    CalibrationKind,
     CoordinateCQR,
     MondrianCQR,
     NormalizedCQR,
@@ -107,17 +109,6 @@ from detector.proposals.proposal_set import Proposals, merge_proposals, oracle_p
 
 ProposalSource = Literal["merged", "rgb", "lidar", "oracle"]
 PROPOSAL_SOURCES: tuple[str, ...] = ("merged", "rgb", "lidar", "oracle")
-CalibrationKind = Literal[
-    "coordinate", "boxwise", "normalized", "normalized_coordinate", "mondrian", "none"
-]
-CALIBRATION_KINDS: tuple[str, ...] = (
-    "coordinate",
-    "boxwise",
-    "normalized",
-    "normalized_coordinate",
-    "mondrian",
-    "none",
-)
 CALIBRATOR_CLASSES: dict[str, type[CoordinateCQR | BoxwiseCQR | NormalizedCQR | MondrianCQR]] = {
     "coordinate": CoordinateCQR,
     "boxwise": BoxwiseCQR,
@@ -674,6 +665,9 @@ class MCFFDetector:
         lower, upper = self.calibrate_bounds(
             raw.corners[keep], raw.q_lo[keep], raw.q_hi[keep], raw.nmi[keep]
         )
+        t7 = _timer()
+        per_frame = self._per_frame(frame, rgb, lidar, clear_range)
+        t8 = _timer()
         detections = Detections(
             boxes=raw.boxes[keep],
             corners=raw.corners[keep],
@@ -683,10 +677,8 @@ class MCFFDetector:
             score=score[keep],
             nmi=raw.nmi[keep],
             mau=box_uncertainty(lower, upper),
+            **per_frame,
         )
-        t7 = _timer()
-        per_frame = self._per_frame(frame, rgb, lidar, clear_range)
-        detections = replace(detections, **per_frame)
         end = _timer()
         timings = DetectorTimings(
             proposals_ms=t_rgb,
@@ -695,7 +687,7 @@ class MCFFDetector:
             network_ms=t5 - t4,
             nms_ms=t6 - t5,
             calibration_ms=t7 - t6,
-            condition_ms=end - t7,
+            condition_ms=t8 - t7,
             total_ms=end - start,
             num_proposals=len(proposals),
             dropped_nonfinite=int((~finite).sum()),

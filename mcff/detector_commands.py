@@ -52,6 +52,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from detector.conformal.calibrators import CALIBRATION_KINDS
 from detector.errors import DataError
 from mcff.arguments import (
     check_writable,
@@ -380,17 +381,10 @@ def _add_progress(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-# Spelled out rather than imported, so that building the parser does not load
-# torch (`mcff --help` stays fast); a test checks them against detector.detect/model.
+# Spelled out rather than imported from detector.detect / detector.model, so that
+# building the parser does not load torch (`mcff --help` stays fast); a test checks
+# them. The calibration kinds come from their light home.
 PROPOSAL_SOURCES = ("merged", "rgb", "lidar", "oracle")
-CALIBRATION_KINDS = (
-    "coordinate",
-    "boxwise",
-    "normalized",
-    "normalized_coordinate",
-    "mondrian",
-    "none",
-)
 MODALITIES = ("fusion", "camera", "lidar")
 
 

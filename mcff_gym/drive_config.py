@@ -15,6 +15,7 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
+from detector.conformal.calibrators import CALIBRATION_KINDS
 from detector.errors import ConfigError
 from mcff_gym import PERCEPTION_MODES
 from mcff_gym.reward import RewardConfig
@@ -33,15 +34,8 @@ from mcff_gym.tracking import TrackerConfig
 from mcff_gym.world.scene import SceneConfig
 from mcff_gym.world.traffic import TrafficConfig
 
-CALIBRATIONS: tuple[str, ...] = (
-    "coordinate",
-    "boxwise",
-    "normalized",
-    "normalized_coordinate",
-    "mondrian",
-    "none",
-)
-"""The detector's stored calibrators (``detector.detect.CALIBRATION_KINDS``)."""
+CALIBRATIONS: tuple[str, ...] = CALIBRATION_KINDS
+"""The detector's bound sources (``detector.conformal.calibrators.CALIBRATION_KINDS``)."""
 ACTION_TYPES: tuple[str, ...] = ("discrete", "continuous")
 
 

@@ -38,13 +38,14 @@ import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from detector.errors import MCFFError
 
 __all__ = [
+    "CALIBRATION_KINDS",
     "AdaptiveConformal",
     "BoxwiseCQR",
     "Calibrator",
@@ -63,6 +64,15 @@ __all__ = [
     "min_calibration_size",
     "nmi_bin_edges",
 ]
+
+CalibrationKind = Literal[
+    "coordinate", "boxwise", "normalized", "normalized_coordinate", "mondrian", "none"
+]
+"""Where a detector's bounds come from: a stored calibrator, or ``"none"`` (the raw
+quantile corners)."""
+CALIBRATION_KINDS: tuple[str, ...] = get_args(CalibrationKind)
+"""The values of :data:`CalibrationKind`, for argument parsers and config checks
+(light: importing them loads no torch)."""
 
 # (n + 1)(1 - alpha) is often an integer in exact arithmetic (n = 9,
 # alpha = 0.1) but lands a few ulps above it in floating point; without the

@@ -169,11 +169,3 @@ def test_detector_lidar_replaces_the_checkpoints_lidar_stage(untrained_checkpoin
     ):
         with pytest.raises(ValueError, match=named):
             DriveConfig(detector_lidar=bad)  # type: ignore[arg-type]
-
-
-def test_the_env_offers_exactly_the_detectors_calibrators():
-    # Written out in mcff_gym so that building a DriveConfig does not import torch.
-    from detector.detect import CALIBRATION_KINDS
-    from mcff_gym.drive_config import CALIBRATIONS
-
-    assert CALIBRATIONS == CALIBRATION_KINDS
