@@ -16,19 +16,6 @@ from mcff.detector_commands import CALIBRATION_KINDS, MODALITIES, PROPOSAL_SOURC
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    """Three sandbox frames, listed in every split (the split lists are rewritten)."""
-    from mcff_gym.sandbox import SandboxConfig, generate
-
-    root = tmp_path_factory.mktemp("sandbox") / "data"
-    generate(root, SandboxConfig(frames=3, seed=7, frames_per_episode=3), progress=False)
-    ids = sorted(p.stem for p in (root / "training" / "label_2").glob("*.txt"))
-    for split in kitti_io.SPLITS:
-        kitti_io.write_split(root, split, ids)
-    return root
-
-
-@pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory, write_untrained_checkpoint):
     path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
     write_untrained_checkpoint(path)
