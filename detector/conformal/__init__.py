@@ -9,6 +9,7 @@ are re-exported too.
 """
 
 from detector.conformal.calibrators import (
+    CALIBRATION_KINDS,
     AdaptiveConformal,
     BoxwiseCQR,
     Calibrator,
@@ -35,6 +36,7 @@ from detector.conformal.clear_range import (
 )
 
 __all__ = [
+    "CALIBRATION_KINDS",
     "DEFAULT_EDGES",
     "ClearRangeCalibrator",
     "ClearRangeConfig",

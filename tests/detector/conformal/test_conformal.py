@@ -721,3 +721,11 @@ def test_state_dict_errors() -> None:
 def test_conformal_quantile_rejects_empty_scores() -> None:
     with pytest.raises(ValueError, match="at least one sample"):
         conformal_quantile(np.zeros((0, 3)), 0.1)
+
+
+def test_the_package_re_exports_every_public_name_of_the_calibrators():
+    import detector.conformal as package
+    from detector.conformal import calibrators
+
+    assert set(calibrators.__all__) <= set(package.__all__)
+    assert all(getattr(package, name) is getattr(calibrators, name) for name in calibrators.__all__)
