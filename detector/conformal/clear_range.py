@@ -80,7 +80,8 @@ Two objectives (``ClearRangeConfig.objective``). The guarantee above is the
 ``"frames"`` one: per (frame, corridor) cell. Most cells hold no car, so a
 cell-level 1 - alpha still leaves more than alpha of the *cars*
 unaccounted (on the sandbox's validation mix with box-wise bounds, 0.117
-of them, 0.255 in fog: docs/notes/2026-12-24-clear-range.md). The default ``"cars"`` instead controls the object-level risk by
+of them, 0.255 in fog: docs/notes/2026-12-24-clear-range.md). The default
+``"cars"`` instead controls the object-level risk by
 conformal risk control (:func:`car_risk_factors`): ``t_c`` is the largest
 factor with ``(sum_i U_i(t) + B) / (n + 1) <= alpha N``, where ``U_i(t)`` counts
 the un-held visible cars of frame ``i`` inside the range, ``B`` bounds it and
