@@ -51,6 +51,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="degradation preset, or 'mix' for one drawn per episode (default clear)",
     )
     generate.add_argument(
+        "--weather-mix-weights",
+        type=float_list,
+        default=None,
+        metavar="W1,...,W6",
+        help="with --weather mix: the odds of clear, fog, night, rain, camera_failure, "
+        "lidar_dropout (default uniform)",
+    )
+    generate.add_argument(
         "--overwrite", action="store_true", help="replace a non-empty output folder"
     )
     generate.add_argument(
@@ -186,6 +194,11 @@ def run_generate(args: argparse.Namespace) -> int:
             frames=args.frames,
             seed=args.seed,
             weather=args.weather,
+            **(
+                {}
+                if args.weather_mix_weights is None
+                else {"weather_mix_weights": args.weather_mix_weights}
+            ),
             split_fractions=args.splits,
             lidar=LidarConfig.dense(caster=args.lidar_caster),
             scene=SceneConfig(road_renderer=args.road_renderer),

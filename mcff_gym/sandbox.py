@@ -55,7 +55,13 @@ from detector.errors import ConfigError, DataError
 from detector.frames import KITTI_IMAGE_HEIGHT_PX, Frame
 from detector.io.kitti import SPLITS, format_frame_id, frame_paths, write_frame, write_split
 from mcff_gym.sensing.camera import CameraConfig, CameraImage
-from mcff_gym.sensing.degradation import PRESET_NAMES, Degradation, DegradationConfig
+from mcff_gym.sensing.degradation import (
+    MIX,
+    PRESET_NAMES,
+    UNIFORM_MIX,
+    Degradation,
+    DegradationConfig,
+)
 from mcff_gym.sensing.lidar import LidarConfig, LidarScan
 from mcff_gym.sensing.rig import RigConfig
 from mcff_gym.sensing.sensors import SensorSuite
@@ -74,6 +80,9 @@ class SandboxConfig:
     - ``seed``: root seed, >= 0; the same seed gives the same bytes.
     - ``weather``: one of ``WEATHER_PRESETS`` or ``"mix"`` (one preset drawn
       per episode by the degradation's generator).
+    - ``weather_mix_weights``: the odds of each of ``WEATHER_PRESETS`` under
+      ``"mix"`` (finite, >= 0, not all 0; uniform by default, and only the
+      default with any other weather), as the env's option of that name.
     - ``severity_range``: ``(lo, hi)`` within [0, 1]; each episode's severity
       is drawn uniformly from it and held for the episode.
     - ``frames_per_episode``: saved frames per episode, >= 1 (an episode also
@@ -92,6 +101,7 @@ class SandboxConfig:
     frames: int = 100
     seed: int = 0
     weather: str = "clear"
+    weather_mix_weights: tuple[float, ...] = UNIFORM_MIX
     severity_range: tuple[float, float] = (0.0, 1.0)
     frames_per_episode: int = 10
     steps_between_frames: int = 2
@@ -118,6 +128,7 @@ class SandboxConfig:
             raise ConfigError(
                 f"SandboxConfig.weather must be one of {list(PRESET_NAMES)}, got {self.weather!r}"
             )
+        self._check_mix_weights()
         if self.policy not in POLICIES:
             raise ConfigError(
                 f"SandboxConfig.policy must be one of {list(POLICIES)}, got {self.policy!r}"
@@ -159,6 +170,18 @@ class SandboxConfig:
                 f"SandboxConfig.scene.lanes_count ({self.scene.lanes_count}) must equal "
                 f"traffic.lanes_count ({self.traffic.lanes_count})"
             )
+
+    def _check_mix_weights(self) -> None:
+        try:
+            weights = DegradationConfig(mix_weights=self.weather_mix_weights).mix_weights
+        except ValueError as error:
+            raise ConfigError(f"SandboxConfig.weather_mix_weights: {error}") from None
+        if self.weather != MIX and weights != UNIFORM_MIX:
+            raise ConfigError(
+                "SandboxConfig.weather_mix_weights applies only to weather='mix', "
+                f"got weather={self.weather!r}"
+            )
+        object.__setattr__(self, "weather_mix_weights", weights)
 
     @property
     def image_scale(self) -> float:
@@ -334,7 +357,11 @@ def _episode_frames(
     policy_rng = np.random.default_rng(policy_seq)
     lo, hi = config.severity_range
     severity = float(np.random.default_rng(severity_seq).uniform(lo, hi))
-    degradation = Degradation(DegradationConfig(preset=config.weather, severity=severity))
+    degradation = Degradation(
+        DegradationConfig(
+            preset=config.weather, severity=severity, mix_weights=config.weather_mix_weights
+        )
+    )
     degradation.reset(np.random.default_rng(degradation_seq))
     action_labels = traffic.action_labels
     for saved in range(limit):

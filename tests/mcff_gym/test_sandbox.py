@@ -19,6 +19,7 @@ from detector.errors import ConfigError, DataError
 from detector.io.kitti import KittiDataset, frame_paths, read_calib, read_labels, read_split
 from mcff_gym.sandbox import SandboxConfig, generate, iter_frames, split_episodes
 from mcff_gym.sensing.camera import CameraConfig
+from mcff_gym.sensing.degradation import WEATHER_PRESETS
 from mcff_gym.sensing.lidar import LidarConfig
 from mcff_gym.world.ground_truth import difficulty_level
 from mcff_gym.world.traffic import TrafficConfig
@@ -224,6 +225,16 @@ def test_fog_lowers_contrast_and_returns_monotonically_in_severity():
         np.testing.assert_array_equal(f.labels.bbox, clear.labels.bbox)
 
 
+@pytest.mark.parametrize("preset", ["fog", "lidar_dropout"])
+def test_mix_weights_steer_the_preset_drawn_per_episode(preset):
+    weights = tuple(1.0 if p == preset else 0.0 for p in WEATHER_PRESETS)
+    config = small(weather="mix", weather_mix_weights=weights, frames=4)
+    assert {c.frame.meta.weather for c in iter_frames(config)} == {preset}
+    # The uniform default draws more than one preset over the same episodes.
+    uniform = small(weather="mix", frames=12)
+    assert len({c.frame.meta.weather for c in iter_frames(uniform)}) > 1
+
+
 def test_empty_scene_writes_empty_label_files(tmp_path):
     out = tmp_path / "empty"
     summary = generate(
@@ -252,6 +263,10 @@ def test_empty_scene_writes_empty_label_files(tmp_path):
         ({"split_fractions": (0.5, 0.5, 0.5)}, "split_fractions"),
         ({"policy": "aggressive"}, "policy"),
         ({"camera": "big"}, "camera"),
+        ({"weather": "fog", "weather_mix_weights": (1, 2, 1, 1, 1, 2)}, "weather_mix_weights"),
+        ({"weather": "mix", "weather_mix_weights": (1, 2)}, "weather_mix_weights"),
+        ({"weather": "mix", "weather_mix_weights": (1, -1, 1, 1, 1, 1)}, "weather_mix_weights"),
+        ({"weather": "mix", "weather_mix_weights": (0,) * 6}, "weather_mix_weights"),
     ],
 )
 def test_bad_config_names_the_field(overrides, field):
@@ -334,6 +349,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
         (["--frames", "ten"], "--frames"),
         (["--frames", "2", "--weather", "snow"], "--weather"),
         (["--frames", "2", "--seed", "-1"], "--seed"),
+        (["--frames", "2", "--weather-mix-weights", "1,x"], "--weather-mix-weights"),
     ],
 )
 def test_cli_bad_arguments_exit_2_naming_the_argument(tmp_path, capsys, argv, field):
@@ -355,6 +371,18 @@ def test_cli_out_path_checks_exit_2(tmp_path, capsys):
     args = parse(["sandbox", "generate", "--out", str(full), "--frames", "1"])
     assert args.handler(args) == 2
     assert "--out" in capsys.readouterr().err and (full / "x").is_file()
+
+
+def test_cli_mix_weights_with_one_preset_is_one_line_before_any_work(tmp_path, capsys):
+    out = tmp_path / "d"
+    args = parse(
+        ["sandbox", "generate", "--out", str(out), "--frames", "1", "--weather", "fog"]
+        + ["--weather-mix-weights", "1,2,1,1,1,2"]
+    )
+    assert args.handler(args) == 2
+    err = capsys.readouterr().err
+    assert "weather_mix_weights" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
 
 
 def test_cli_generate_writes_a_dataset(tmp_path, capsys):
