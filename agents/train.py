@@ -32,9 +32,11 @@ import os
 import re
 import sys
 from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from stable_baselines3 import DQN, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -64,10 +66,20 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "dqn": DQN, "sac": SAC
 
 CHECKPOINT_PREFIX = "model"
 MANIFEST = "manifest.json"
+HIDEABLE_KEYS: tuple[str, ...] = ("clear_range", "sensor_condition")
+"""Observation entries a run may hide from its policy; the others carry the objects."""
 FINAL_MODEL = "final_model.zip"
 LAGRANGIAN_LOG = "lagrangian.csv"
 
-_RUN_KEYS = ("algo", "perception", "weather", "seed", "env_kwargs", "cost_constraint")
+_RUN_KEYS = (
+    "algo",
+    "perception",
+    "weather",
+    "seed",
+    "env_kwargs",
+    "cost_constraint",
+    "hidden_keys",
+)
 """Manifest fields a resumed run must share with the original."""
 
 
@@ -134,6 +146,11 @@ class TrainConfig:
     cost_constraint: CostConstraint | None = None
     """PPO only: train on ``info["cost"]`` as a constraint (``agents.lagrangian``); None
     trains on the reward alone. A dict is read as ``CostConstraint`` fields."""
+    hidden_keys: tuple[str, ...] = ()
+    """Observation entries the policy never sees, any of ``HIDEABLE_KEYS`` (e.g.
+    ``("clear_range", "sensor_condition")``: the bounds-only agent). They are removed
+    by Gymnasium's ``FilterObservation``, so the policy's space lacks them and
+    evaluation drops them too (``agents.evaluate.policy_observation``)."""
 
     def __post_init__(self) -> None:
         from mcff_gym.sensing.degradation import PRESET_NAMES
@@ -192,6 +209,13 @@ class TrainConfig:
                     f"cost_constraint needs algo 'ppo', got {self.algo!r}: a replay buffer would "
                     "keep each reward at the multiplier it was collected with"
                 )
+        hidden = tuple(self.hidden_keys)
+        unknown = [k for k in hidden if k not in HIDEABLE_KEYS]
+        if unknown or len(set(hidden)) != len(hidden):
+            raise ValueError(
+                f"hidden_keys must be distinct entries of {HIDEABLE_KEYS}, got {hidden!r}"
+            )
+        object.__setattr__(self, "hidden_keys", hidden)
         object.__setattr__(self, "out_dir", Path(self.out_dir))
 
     @property
@@ -209,6 +233,7 @@ class TrainConfig:
         """The JSON-ready arguments of the run."""
         out = asdict(self)
         out["out_dir"] = str(self.out_dir)
+        out["hidden_keys"] = list(self.hidden_keys)
         return out
 
 
@@ -289,8 +314,21 @@ def _make_envs(config: TrainConfig, n_envs: int, seed: int, vec: str) -> VecEnv:
         SubprocVecEnv if vec == "subproc" else DummyVecEnv
     )
     return make_vec_env(
-        ENV_ID, n_envs=n_envs, seed=seed, env_kwargs=config.env_make_kwargs, vec_env_cls=cls
+        ENV_ID,
+        n_envs=n_envs,
+        seed=seed,
+        env_kwargs=config.env_make_kwargs,
+        vec_env_cls=cls,
+        wrapper_class=partial(hide_keys, keys=config.hidden_keys) if config.hidden_keys else None,
     )
+
+
+def hide_keys(env: gym.Env, keys: tuple[str, ...]) -> gym.Env:
+    """``env`` with the Dict observation's entries ``keys`` removed (``FilterObservation``)."""
+    from gymnasium.wrappers import FilterObservation
+
+    kept = [k for k in env.observation_space.spaces if k not in keys]  # type: ignore[attr-defined]
+    return FilterObservation(env, kept)
 
 
 def _new_model(config: TrainConfig, env: VecEnv) -> BaseAlgorithm:
@@ -350,6 +388,7 @@ def _check_manifest(config: TrainConfig) -> None:
             previous["cost_constraint"] = asdict(CostConstraint(**previous["cost_constraint"]))
         except (TypeError, ValueError):
             pass  # not a constraint this version reads: the comparison below names it
+    previous.setdefault("hidden_keys", [])  # runs made before the field hid nothing
     for key in _RUN_KEYS:
         if previous.get(key) != ours[key]:
             raise ValueError(

@@ -106,6 +106,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="with --cost-limit: env steps before the multiplier starts to move (default: 0)",
     )
+    train.add_argument(
+        "--hide-obs",
+        type=lambda text: tuple(k for k in text.split(",") if k),
+        default=(),
+        metavar="KEY[,KEY]",
+        help="observation entries the policy never sees: clear_range, sensor_condition "
+        "(both: the bounds-only agent)",
+    )
     train.add_argument("--env-arg", type=key_value, action="append", help=env_arg_help)
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     train.set_defaults(handler=run_train)
@@ -258,6 +266,7 @@ def run_train(args: argparse.Namespace) -> int:
             progress_bar=not args.no_progress,
             env_kwargs=_env_kwargs(args.env_arg),
             cost_constraint=constraint,
+            hidden_keys=args.hide_obs,
         )
     except ValueError as exc:
         return usage_error("agent train", str(exc))

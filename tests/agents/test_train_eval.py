@@ -352,3 +352,52 @@ def test_train_cli_passes_gamma_and_rejects_a_bad_one(
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["gamma"] == 0.99
     assert PPO.load(out / "final_model.zip").gamma == 0.99
+
+
+def test_hidden_keys_train_a_policy_without_them_that_evaluates_on_the_full_env(
+    tmp_path: Path, run_dir: Path
+) -> None:
+    import gymnasium as gym
+
+    from agents.evaluate import policy_observation
+
+    out = tmp_path / "bounds_only"
+    hidden = ("clear_range", "sensor_condition")
+    train(_config(out, timesteps=32, eval_freq=32, hidden_keys=hidden))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["hidden_keys"] == list(hidden)
+    loaded = load_policy(str(out / "final_model.zip"))
+    space = loaded.policy.observation_space.spaces  # type: ignore[attr-defined]
+    assert not set(hidden) & set(space) and {"objects", "ego", "scene"} <= set(space)
+    # The full run's policy sees them: the wrapper is what removed them.
+    full = load_policy(str(run_dir / "final_model.zip")).policy.observation_space.spaces  # type: ignore[attr-defined]
+    assert set(hidden) <= set(full)
+    env = gym.make("mcff_gym:MCFFDrive-v0", perception="oracle", **ENV_KWARGS)
+    try:
+        obs, _ = env.reset(seed=0)
+        assert set(hidden) <= set(obs)
+        action, _ = loaded.policy.predict(
+            policy_observation(loaded.policy, obs), deterministic=True
+        )
+        assert env.action_space.contains(int(action))
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="hidden_keys"):
+        train(_config(out, timesteps=64, resume=True))
+
+
+def test_a_run_made_before_hidden_keys_resumes(tmp_path: Path, run_dir: Path) -> None:
+    import shutil
+
+    out = tmp_path / "old"
+    shutil.copytree(run_dir, out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["hidden_keys"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert train(_config(out, timesteps=96, resume=True)).num_timesteps >= 96
+
+
+@pytest.mark.parametrize("hidden", [("objects",), ("clear_range", "clear_range"), ("clear",)])
+def test_bad_hidden_keys_name_the_field(tmp_path: Path, hidden: tuple[str, ...]) -> None:
+    with pytest.raises(ValueError, match="hidden_keys"):
+        _config(tmp_path, hidden_keys=hidden)
