@@ -37,17 +37,15 @@ import numpy as np
 from sensitivity import (
     FEATURE_GROUPS,
     QUANTILE_GROUPS,
-    ActionProbs,
     Sensitivity,
     action_sensitivity,
     permutation_sensitivity,
     quantile_sensitivity,
-    sb3_action_probs,
-    stack_observations,
     variant_names,
 )
 
-from agents.evaluate import ENV_ID, episode_seeds, load_policy, run_episode
+from agents.evaluate import load_policy
+from agents.probe import ActionProbs, ProbeConfig, replay, sb3_action_probs
 from mcff_gym.observation import without_uncertainty
 
 
@@ -55,23 +53,9 @@ def collect(
     driver: str, weather: str, episodes: int, seed: int
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The observations (batched) the driver met, and the weather of each (B,)."""
-    import gymnasium as gym
-
-    policy = load_policy(driver).policy
-    env = gym.make(ENV_ID, perception="mcff", weather=weather)
-    observations: list[dict[str, np.ndarray]] = []
-    weathers: list[str] = []
-
-    def keep(observation: dict[str, Any], info: dict[str, Any], _action: Any) -> None:
-        observations.append({k: np.asarray(v) for k, v in observation.items()})
-        weathers.append(str(info["weather"]))
-
-    try:
-        for episode_seed in episode_seeds(seed, episodes):
-            run_episode(env, policy, episode_seed, observer=keep)
-    finally:
-        env.close()
-    return stack_observations(observations), np.array(weathers)
+    config = ProbeConfig(weather=weather, episodes=episodes, seed=seed, perception="mcff")
+    met = replay(load_policy(driver).policy, config, label=driver)
+    return met.observations, met.weathers
 
 
 def subset(observations: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:

@@ -3,7 +3,8 @@
 A probe of trained policies, not a training tool. The same observations are
 shown to a policy as observed, with every bound width multiplied by a factor
 (the objects' half-widths and MAU and the scene's mean MAU, clipped into their
-Box: what wider conformal bounds would read), and as ``perception="blind"``
+Box: what wider conformal bounds would read; ``agents.probe.widened``, the
+edit ``mcff agent probe`` makes), and as ``perception="blind"``
 shows them (``mcff_gym.observation.without_uncertainty``). A policy that
 ignores the uncertainty features gives the same action distribution for each;
 the mean total-variation distance from the observed distribution says how far
@@ -22,12 +23,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from agents.policies.constant import ACTION_INDEX
-from agents.policies.sampled import action_distribution, actor_critic_policy
+from agents.probe import ActionProbs, widened
 from mcff_gym.observation import (
     EGO_FEATURES,
     EGO_SPEED,
@@ -39,33 +39,13 @@ from mcff_gym.observation import (
     OBJ_VY,
     OBJECT_FEATURES,
     SCENE_FEATURES,
-    SCENE_MAU,
     SCENE_UNCERTAINTY,
     WIDTH_FEATURES,
     without_uncertainty,
 )
 
-ActionProbs = Callable[[dict[str, np.ndarray]], np.ndarray]
-"""Batched observation dict (B, ...) -> (B, A) action probabilities."""
-
 OBSERVED = "observed"
 BLIND_VIEW = "blind view"
-
-
-def widened(observations: dict[str, np.ndarray], factor: float) -> dict[str, np.ndarray]:
-    """A copy of a batched observation with every width feature times ``factor``, clipped to 1.
-
-    ``objects`` (B, K, 14) and ``scene`` (B, 3); invalid slots stay 0, since
-    they hold zeros. The other entries are shared, not copied.
-    """
-    if not (np.isfinite(factor) and factor >= 0.0):
-        raise ValueError(f"factor must be finite and >= 0, got {factor!r}")
-    objects = np.array(observations["objects"], copy=True)
-    scene = np.array(observations["scene"], copy=True)
-    widths = list(WIDTH_FEATURES)
-    objects[..., widths] = np.clip(objects[..., widths] * factor, 0.0, 1.0)
-    scene[..., SCENE_MAU] = np.clip(scene[..., SCENE_MAU] * factor, 0.0, 1.0)
-    return {**observations, "objects": objects, "scene": scene}
 
 
 @dataclass(frozen=True)
@@ -297,29 +277,3 @@ def _checked_probs(probs: np.ndarray, n: int) -> np.ndarray:
     if not (np.all(probs >= 0.0) and np.allclose(probs.sum(axis=1), 1.0, atol=1e-5)):
         raise ValueError("action_probs must return rows of probabilities summing to 1")
     return probs
-
-
-def sb3_action_probs(model: Any) -> ActionProbs:
-    """``ActionProbs`` of an SB3 model with a categorical policy (PPO, A2C on discrete actions).
-
-    DQN has no action distribution (its greedy action is a point mass) and
-    SAC acts continuously: both are refused with a ValueError.
-    """
-    import torch
-
-    policy = actor_critic_policy(model)
-
-    def probs(observations: dict[str, np.ndarray]) -> np.ndarray:
-        distribution = action_distribution(policy, observations)
-        if not isinstance(distribution, torch.distributions.Categorical):
-            raise ValueError(f"the policy's actions are not categorical: {type(distribution)}")
-        return distribution.probs.cpu().numpy()
-
-    return probs
-
-
-def stack_observations(observations: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """A list of unbatched observation dicts -> one batched dict (B, ...) per key."""
-    if not observations:
-        raise ValueError("no observations to stack")
-    return {key: np.stack([o[key] for o in observations]) for key in observations[0]}

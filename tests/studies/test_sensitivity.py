@@ -15,12 +15,10 @@ from sensitivity import (
     permutation_sensitivity,
     permuted,
     quantile_sensitivity,
-    sb3_action_probs,
-    stack_observations,
-    widened,
 )
 
 from agents.policies.constant import ACTION_INDEX
+from agents.probe import sb3_action_probs, stack_observations, widened
 from mcff_gym.observation import (
     EGO_SPEED,
     OBJ_DX,
