@@ -50,7 +50,8 @@ def _env_kwargs(pairs: list[tuple[str, Any]] | None) -> dict[str, Any]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``agent`` command group: ``train``, ``eval``, ``compare``, ``crashes``, ``sweep``."""
+    """Add the ``agent`` command group: ``train``, ``eval``, ``compare``, ``crashes``, ``probe``,
+    ``sweep``."""
     from mcff_gym.sensing.degradation import PRESET_NAMES
 
     group = subparsers.add_parser("agent", help="SB3 agents on uncertainty observations")
@@ -198,6 +199,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     crashes.add_argument("--json", type=Path, default=None, help="write the results here")
     crashes.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     crashes.set_defaults(handler=run_crashes)
+
+    probe = commands.add_parser(
+        "probe",
+        help="does a policy slow down when its bounds widen or its clear range shrinks?",
+        description="Replay episodes driven by the policy, then ask it about every frame as "
+        "observed, with the bound widths x2 and x4 and the clear range x0.5 and x0.25: mean "
+        "P(SLOWER) - P(FASTER), the commanded speed change, and whether caution rises with "
+        "each stronger edit (agents.probe).",
+    )
+    probe.add_argument("--policy", required=True, help="an SB3 PPO .zip, or default")
+    probe.add_argument(
+        "--algo", choices=("auto", "ppo", "dqn", "sac"), default="auto", help="for a .zip"
+    )
+    probe.add_argument("--seed", type=non_negative_int, default=0)
+    # A plain int: ProbeConfig refuses < 1 with a one-line ConfigError, as it does from Python.
+    probe.add_argument("--episodes", type=int, default=5)
+    probe.add_argument("--weather", choices=PRESET_NAMES, default="mix")
+    probe.add_argument(
+        "--perception",
+        choices=("mcff", "blind", "oracle"),
+        default=None,
+        help="default: the policy's training perception, else mcff",
+    )
+    probe.add_argument(
+        "--max-steps", type=positive_int, default=None, help="decisions per episode at most"
+    )
+    probe.add_argument("--env-arg", type=key_value, action="append", help=env_arg_help)
+    probe.add_argument("--json", type=Path, default=None, help="write the report here")
+    probe.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    probe.set_defaults(handler=run_probe)
 
     sweep = commands.add_parser(
         "sweep",
@@ -442,6 +473,58 @@ def run_crashes(args: argparse.Namespace) -> int:
     print(causes_table(results))
     if args.json is not None:
         write_json({"results": results}, args.json)
+    return 0
+
+
+def run_probe(args: argparse.Namespace) -> int:
+    """``mcff agent probe``: check the output and the policy, replay, ask, print and write."""
+    import torch
+
+    from agents.evaluate import write_json
+    from agents.probe import (
+        ProbeConfig,
+        load_probed_policy,
+        probe_report,
+        probe_table,
+        replay,
+    )
+    from detector.errors import DataError
+
+    torch.set_num_threads(1)
+    if args.json is not None:
+        if args.json.is_dir():
+            raise DataError(f"argument --json: {str(args.json)!r} is a folder")
+        check_writable(args.json, "--json")
+    config = ProbeConfig(  # ConfigError: one line, exit 2 (main)
+        weather=args.weather,
+        episodes=args.episodes,
+        seed=args.seed,
+        perception=args.perception or "mcff",
+        max_steps=args.max_steps,
+        env_kwargs=_env_kwargs(args.env_arg),
+    )
+    probed = load_probed_policy(args.policy, args.algo)  # PolicyError: one line, exit 2
+    if args.perception is None and probed.loaded.perception is not None:
+        config = dataclasses.replace(config, perception=probed.loaded.perception)
+    bar = None
+    if not args.no_progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=config.episodes, unit="episode", file=sys.stderr)
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.update(1)
+
+    try:
+        met = replay(probed.loaded.policy, config, label=probed.loaded.label, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    report = probe_report(probed, met, config)
+    print(probe_table(report))
+    if args.json is not None:
+        write_json(report, args.json)
     return 0
 
 
