@@ -332,7 +332,7 @@ def discrete_action_type(env: Any) -> Any:
     # The traffic's highway-env env holds the action type: the one source of both
     # the index -> name map and the target speeds the ego's MDPVehicle steps along.
     traffic = getattr(env.unwrapped, "traffic", None)
-    action_type = getattr(getattr(traffic, "_env", None), "action_type", None)
+    action_type = getattr(traffic, "action_type", None)
     if not isinstance(action_type, DiscreteMetaAction):
         raise ConfigError(
             f"the probe needs highway-env's DiscreteMetaAction, the env has {type(action_type)}"

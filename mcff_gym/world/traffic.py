@@ -328,6 +328,12 @@ class Traffic:
         return self._env.action_space
 
     @property
+    def action_type(self) -> Any:
+        """highway-env's action type (``DiscreteMetaAction`` or ``ContinuousAction``): the
+        index -> name map and, for meta-actions, the ``target_speeds`` (m/s) the ego steps along."""
+        return self._env.action_type
+
+    @property
     def action_labels(self) -> dict[int, str] | None:
         """Meta-action names by index (discrete), ``None`` for continuous actions."""
         actions = getattr(self._env.action_type, "actions", None)
