@@ -10,6 +10,7 @@ group alone, for tests.
 [--fixed-nmi X] [--batch-size B] [--proposal-epochs P] [--proposal-stride 4|8] [--resume]``,
 ``mcff detector calibrate --data DIR --checkpoint CKPT [--split calib] [--alpha 0.1]
 [--match centre|iou] [--no-clear-range] [--clear-range-bounds coordinate|boxwise|...]
+[--clear-range-mondrian range|condition] [--clear-range-bins N]
 [--out CKPT2] [--lidar-set FIELD=VALUE]``,
 ``mcff detector predict --data DIR --split test --checkpoint CKPT|default
 [--calibration coordinate|boxwise|normalized|...|none]
@@ -501,6 +502,21 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         help="bounds whose containment of a car's 8 corners makes it held; the clear range "
         "applies only when predicting with this --calibration (default boxwise, predict's)",
     )
+    ca.add_argument(
+        "--clear-range-mondrian",
+        choices=("range", "condition"),
+        default=None,
+        help="what the clear range's Mondrian bins split: each corridor's nominal range, or "
+        "groups of frames by their condition features (default: ClearRangeConfig's)",
+    )
+    ca.add_argument(
+        "--clear-range-bins",
+        type=int,
+        default=None,
+        metavar="N",
+        help="Mondrian bins (or condition groups) of the clear range, >= 1 "
+        "(default: ClearRangeConfig's)",
+    )
     _add_lidar_set(ca)
     _add_progress(ca)
     _add_json(ca)
@@ -736,6 +752,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                     "bins drawn from the calibration objects break the per-bin guarantee"
                 )
             _check_split(args.data, args.nmi_bins_split, need_labels=True)
+        clear_range_config = _clear_range_config(args)
     except (InputError, CheckpointError, ValueError) as exc:
         return usage_error("detector calibrate", exc)
 
@@ -759,6 +776,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 match=args.match,
                 clear_range=args.clear_range,
                 clear_range_bounds=args.clear_range_bounds,
+                clear_range_config=clear_range_config,
             )
         except ValueError as exc:
             return usage_error("detector calibrate", exc, status=1)
@@ -783,6 +801,29 @@ def run_calibrate(args: argparse.Namespace) -> int:
     print(f"wrote calibrators {names} into {summary.checkpoint}")
     _write_json(args.json, summary.to_dict())
     return 0
+
+
+def _clear_range_config(args: argparse.Namespace) -> Any:
+    """The ``ClearRangeConfig`` of the calibrate flags (None: the default at ``--alpha``)."""
+    from detector.conformal.clear_range import ClearRangeConfig
+
+    given = {
+        name: value
+        for name, value in (
+            ("mondrian_by", args.clear_range_mondrian),
+            ("mondrian_bins", args.clear_range_bins),
+        )
+        if value is not None
+    }
+    if not given:
+        return None
+    if not args.clear_range:
+        raise InputError("--clear-range-mondrian / --clear-range-bins need --clear-range")
+    try:
+        return ClearRangeConfig(alpha=args.alpha, **given)
+    except ValueError as exc:
+        flag = "--clear-range-bins" if "mondrian_bins" in str(exc) else "--clear-range-mondrian"
+        raise InputError(f"argument {flag}: {exc}") from None
 
 
 def _clear_range_line(fit: dict[str, Any]) -> str:

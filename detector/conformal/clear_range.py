@@ -680,6 +680,64 @@ def _fit_quantile_regression(
     return coef
 
 
+def nearest_centre(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """(n, F) points, (k, F) centres -> (n,) int index of each point's nearest centre
+    (Euclidean; the lower index on a tie)."""
+    distance = ((x[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)  # (n, k)
+    return np.argmin(distance, axis=1)
+
+
+def kmeans_centres(
+    x: np.ndarray, k: int, rng: np.random.Generator, restarts: int = 10, iterations: int = 100
+) -> np.ndarray:
+    """(n, F) points -> (k, F) k-means centres, the best (least within-group squared
+    distance) of ``restarts`` runs, each seeded by k-means++ from ``rng`` and iterated
+    (Lloyd) until no point changes group, at most ``iterations`` times. A centre left
+    without points keeps its place. Deterministic for a generator state; restarts,
+    as in scikit-learn's ``n_init``, because one seeding often settles in a local
+    optimum that splits a large group and merges two small ones."""
+    x = np.asarray(x, dtype=np.float64)
+    n = len(x)
+    if n == 0 or k < 1 or restarts < 1:
+        raise ValueError(
+            f"k-means needs n >= 1 points, k >= 1, restarts >= 1; got {n}, {k}, {restarts}"
+        )
+    best, best_inertia = None, np.inf
+    for _ in range(restarts):
+        centres = _lloyd(x, _kmeans_plus_plus(x, k, rng), iterations)
+        inertia = float(((x - centres[nearest_centre(x, centres)]) ** 2).sum())
+        if inertia < best_inertia:
+            best, best_inertia = centres, inertia
+    assert best is not None
+    return best
+
+
+def _kmeans_plus_plus(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    n = len(x)
+    centres = [x[int(rng.integers(n))]]
+    for _ in range(k - 1):
+        d2 = ((x[:, None, :] - np.asarray(centres)[None]) ** 2).sum(axis=2).min(axis=1)
+        total = d2.sum()
+        pick = int(rng.integers(n)) if total <= 0 else int(rng.choice(n, p=d2 / total))
+        centres.append(x[pick])
+    return np.asarray(centres)
+
+
+def _lloyd(x: np.ndarray, centres: np.ndarray, iterations: int) -> np.ndarray:
+    out = centres.copy()
+    label = nearest_centre(x, out)
+    for _ in range(iterations):
+        for j in range(len(out)):
+            members = label == j
+            if members.any():
+                out[j] = x[members].mean(axis=0)
+        new = nearest_centre(x, out)
+        if np.array_equal(new, label):
+            break
+        label = new
+    return out
+
+
 # --------------------------------------------------------------------------- #
 # The calibrator
 # --------------------------------------------------------------------------- #
@@ -712,7 +770,14 @@ class ClearRangeConfig:
     iterations: int = 100
     """Reweighting steps of the quantile regression, int >= 1."""
     mondrian_bins: int = 3
-    """Bins of the nominal range with their own conformal quantile, int >= 1 (1: none)."""
+    """Mondrian bins with their own conformal factor, int >= 1 (1: none)."""
+    mondrian_by: Literal["range", "condition"] = "range"
+    """What the bins split. ``"range"``: each corridor's nominal range at its quantiles
+    on the model part. ``"condition"``: groups of frames by their condition features,
+    the same for every corridor (k-means with k-means++ seeding on the model part's
+    standardised features, drawn from ``fit``'s generator), so that the factor of,
+    say, fog-like frames is fitted on fog-like frames alone and the guarantee holds
+    per group, not only over the mix."""
     objective: Literal["cars", "frames"] = "cars"
     """What step 3 controls per corridor: ``"cars"``, the expected number of un-held
     visible cars inside the range against ``alpha`` times the expected number of
@@ -762,6 +827,11 @@ class ClearRangeConfig:
             )
         if not (math.isfinite(self.ridge) and self.ridge >= 0):
             raise ConfigError(f"ClearRangeConfig.ridge must be finite and >= 0, got {self.ridge!r}")
+        if self.mondrian_by not in ("range", "condition"):
+            raise ConfigError(
+                "ClearRangeConfig.mondrian_by must be 'range' or 'condition', "
+                f"got {self.mondrian_by!r}"
+            )
         if self.objective not in ("cars", "frames"):
             raise ConfigError(
                 f"ClearRangeConfig.objective must be 'cars' or 'frames', got {self.objective!r}"
@@ -788,6 +858,7 @@ class ClearRangeConfig:
             "ridge": self.ridge,
             "iterations": self.iterations,
             "mondrian_bins": self.mondrian_bins,
+            "mondrian_by": self.mondrian_by,
             "objective": self.objective,
         }
 
@@ -806,6 +877,10 @@ class ClearRangeConfig:
             ridge=float(state["ridge"]),
             iterations=int(state["iterations"]),
             mondrian_bins=int(state["mondrian_bins"]),
+            # Fitted before condition groups existed: bins of the nominal range.
+            mondrian_by="condition"
+            if state.get("mondrian_by", "range") == "condition"
+            else "range",
             # Fitted before the object-level objective existed: the per-frame one.
             objective="cars" if state.get("objective", "frames") == "cars" else "frames",
         )
@@ -835,7 +910,9 @@ class ClearRangeCalibrator:
     Fitted attributes: ``score_threshold_`` (``-inf`` = every reported
     detection), ``feature_mean_``, ``feature_scale_`` (F,), ``coef_`` (C, F + 1)
     on ``[1, standardised phi]`` for ``log f``, ``bin_edges_`` (C, B - 1)
-    interior edges of ``f`` in metres, ``t_`` (C, B), ``counts_`` (C, B)
+    interior edges of ``f`` in metres (``mondrian_by="range"``; (C, 0) otherwise),
+    ``group_centres_`` (B, F) the condition groups' centres in standardised
+    features (``mondrian_by="condition"``; (0, F) otherwise), ``t_`` (C, B), ``counts_`` (C, B)
     conformal frames per bin, ``part_sizes_`` (threshold, model, conformal)
     frames, ``detected_share_`` of step 1's part, ``feature_names_``.
     """
@@ -854,6 +931,7 @@ class ClearRangeCalibrator:
         self.feature_scale_: np.ndarray | None = None
         self.coef_: np.ndarray | None = None
         self.bin_edges_: np.ndarray | None = None
+        self.group_centres_: np.ndarray | None = None
         self.t_: np.ndarray | None = None
         self.counts_: np.ndarray | None = None
         self.part_sizes_: tuple[int, int, int] = (0, 0, 0)
@@ -946,16 +1024,18 @@ class ClearRangeCalibrator:
         self.coef_ = coef
         nominal_b = self._nominal(features[part_b])  # (n_b, C)
         n_bins = cfg.mondrian_bins
-        if n_bins > 1:
+        self.bin_edges_ = np.zeros((cfg.n_corridors, 0))
+        self.group_centres_ = np.zeros((0, features.shape[1]))
+        if n_bins > 1 and cfg.mondrian_by == "range":
             levels = np.arange(1, n_bins) / n_bins
             self.bin_edges_ = np.quantile(nominal_b, levels, axis=0).T.copy()  # (C, B - 1)
-        else:
-            self.bin_edges_ = np.zeros((cfg.n_corridors, 0))
+        elif n_bins > 1:
+            self.group_centres_ = kmeans_centres(design_b[:, 1:], n_bins, rng)
 
         # Step 3: the conformal factors on part C.
         nominal_c = self._nominal(features[part_c])
         ratio = depth[part_c] / nominal_c
-        bins = self._bins(nominal_c)
+        bins = self._bins(nominal_c, features[part_c])
         t = np.zeros((cfg.n_corridors, n_bins))
         counts = np.zeros((cfg.n_corridors, n_bins), dtype=np.int64)
         if cfg.objective == "cars":
@@ -1011,7 +1091,7 @@ class ClearRangeCalibrator:
         t, _ = self._require_fitted()
         features = self._check_phi(phi, expected=self._n_features())
         nominal = self._nominal(features)
-        bins = self._bins(nominal)
+        bins = self._bins(nominal, features)
         factor = t[np.arange(self.n_corridors)[None, :], bins]
         out = np.minimum(self.config.horizon_m, factor * nominal)
         return out[0] if np.ndim(phi) == 1 else out
@@ -1024,10 +1104,11 @@ class ClearRangeCalibrator:
         return out[0] if np.ndim(phi) == 1 else out
 
     def mondrian_bin(self, phi: np.ndarray) -> np.ndarray:
-        """(F,) or (n, F) -> (C,) or (n, C) int Mondrian bin of each corridor's nominal range."""
+        """(F,) or (n, F) -> (C,) or (n, C) int Mondrian bin of each corridor (its nominal
+        range's bin, or the frame's condition group)."""
         self._require_fitted()
         features = self._check_phi(phi, expected=self._n_features())
-        out = self._bins(self._nominal(features))
+        out = self._bins(self._nominal(features), features)
         return out[0] if np.ndim(phi) == 1 else out
 
     def _n_features(self) -> int:
@@ -1067,9 +1148,12 @@ class ClearRangeCalibrator:
         cfg = self.config
         return np.clip(np.exp(np.minimum(log_f, 700.0)), cfg.min_nominal_m, cfg.horizon_m)
 
-    def _bins(self, nominal: np.ndarray) -> np.ndarray:
-        """(n, C) nominal ranges -> (n, C) Mondrian bin per corridor."""
+    def _bins(self, nominal: np.ndarray, features: np.ndarray) -> np.ndarray:
+        """(n, C) nominal ranges, (n, F) raw features -> (n, C) Mondrian bin per corridor."""
         assert self.bin_edges_ is not None
+        if self.group_centres_ is not None and len(self.group_centres_):
+            group = nearest_centre(self._design(features)[:, 1:], self.group_centres_)
+            return np.repeat(group[:, None], nominal.shape[1], axis=1)
         if self.bin_edges_.shape[1] == 0:
             return np.zeros(nominal.shape, dtype=np.int64)
         return np.stack(
@@ -1096,6 +1180,7 @@ class ClearRangeCalibrator:
             "feature_scale": self.feature_scale_.tolist(),
             "coef": coef.tolist(),
             "bin_edges": self.bin_edges_.tolist(),
+            "group_centres": [] if self.group_centres_ is None else self.group_centres_.tolist(),
             "t": t.tolist(),
             "counts": self.counts_.tolist(),
             "part_sizes": list(self.part_sizes_),
@@ -1135,7 +1220,12 @@ class ClearRangeCalibrator:
         out.feature_scale_ = np.asarray(state["feature_scale"], dtype=np.float64).reshape(-1)
         f = len(out.feature_mean_)
         out.coef_ = np.asarray(state["coef"], dtype=np.float64).reshape(c, f + 1)
-        out.bin_edges_ = np.asarray(state["bin_edges"], dtype=np.float64).reshape(c, bins - 1)
+        by_range = out.config.mondrian_by == "range"
+        out.bin_edges_ = np.asarray(state["bin_edges"], dtype=np.float64).reshape(
+            c, bins - 1 if by_range else 0
+        )
+        groups = np.asarray(state.get("group_centres", []), dtype=np.float64)
+        out.group_centres_ = groups.reshape(0 if by_range or bins == 1 else bins, f)
         out.t_ = np.asarray(state["t"], dtype=np.float64).reshape(c, bins)
         out.counts_ = np.asarray(state["counts"], dtype=np.int64).reshape(c, bins)
         sizes = [int(s) for s in state.get("part_sizes", (0, 0, 0))]

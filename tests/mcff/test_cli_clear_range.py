@@ -67,6 +67,30 @@ def test_calibrate_predict_eval_carry_the_clear_range(tmp_path, data, checkpoint
     assert CHECKPOINT_KEY not in payload["calibrators"] and CHECKPOINT_KEY not in payload["meta"]
 
 
+@pytest.mark.filterwarnings("ignore::detector.conformal.calibrators.SmallCalibrationSetWarning")
+@pytest.mark.filterwarnings("ignore:choose_score_threshold:UserWarning")
+def test_calibrate_fits_condition_groups_and_refuses_bad_ones_first(
+    tmp_path, data, checkpoint, capsys
+):
+    calibrate = ["detector", "calibrate", "--data", str(data), "--match-iou", "0", "--no-progress"]
+    out = tmp_path / "groups.pt"
+    args = [*calibrate, "--checkpoint", str(checkpoint), "--out", str(out)]
+    assert main([*args, "--clear-range-mondrian", "condition", "--clear-range-bins", "2"]) == 0
+    state = load_checkpoint(out)["calibrators"][CHECKPOINT_KEY]["calibrator"]
+    assert state["config"]["mondrian_by"] == "condition" and state["config"]["mondrian_bins"] == 2
+    assert np.shape(state["group_centres"]) == (2, len(CONDITION_FEATURES))
+    capsys.readouterr()
+    for bad, flag in (
+        (["--clear-range-bins", "0"], "--clear-range-bins"),
+        (["--no-clear-range", "--clear-range-mondrian", "condition"], "--clear-range"),
+    ):
+        never = tmp_path / "never.pt"
+        argv = [*calibrate, "--checkpoint", str(checkpoint), "--out", str(never), *bad]
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert flag in err and len(err.splitlines()) == 1 and not never.exists()
+
+
 def test_predictions_of_a_detector_without_clear_range_hold_empty_fields(tmp_path):
     condition = np.arange(len(CONDITION_FEATURES), dtype=np.float64)
     det = Detections.empty(condition=condition)

@@ -36,8 +36,10 @@ from detector.conformal.clear_range import (
     clear_events,
     corridor_index,
     ego_corridor,
+    kmeans_centres,
     lower_rank,
     match_cars,
+    nearest_centre,
 )
 
 ALPHA = 0.1
@@ -467,6 +469,7 @@ def test_not_fitted_and_shape_errors() -> None:
         ({"iterations": 0}, "iterations"),
         ({"mondrian_bins": 0}, "mondrian_bins"),
         ({"mondrian_bins": 2.0}, "mondrian_bins"),
+        ({"mondrian_by": "weather"}, "mondrian_by"),
     ],
 )
 def test_config_errors_name_the_field(kwargs: dict, field: str) -> None:
@@ -548,3 +551,109 @@ def test_mondrian_bins_of_the_car_objective_hold_it_in_the_worse_condition_bin()
     tol = 3.0 * float(np.std(shares, ddof=1)) / math.sqrt(len(shares))
     assert float(np.mean(shares)) <= ALPHA + tol, shares
     assert calibrator.t_ is not None and calibrator.t_.shape == (5, 2)
+
+
+# --------------------------------------------------------------------------- #
+# Mondrian groups of the condition features
+# --------------------------------------------------------------------------- #
+
+
+def _simulate_fog(
+    rng: np.random.Generator, n_frames: int, fog_share: float = 0.3
+) -> tuple[VisibleCars, np.ndarray, np.ndarray]:
+    """Two conditions: clear frames find cars to about 70 m, fog frames to about 25 m.
+
+    The condition shows in the features but not linearly: ``phi[0]`` is near 0
+    in clear frames and near -1.5 or +1.5 (at random) in fog, so a linear range
+    model cannot tell fog from its mean; ``phi[1]`` is noise. Returns the cars,
+    ``phi`` (n, 2) and the fog flag (n,).
+    """
+    fog = rng.uniform(size=n_frames) < fog_share
+    sign = np.where(rng.uniform(size=n_frames) < 0.5, -1.0, 1.0)
+    phi = np.column_stack(
+        [1.5 * fog * sign + 0.1 * rng.standard_normal(n_frames), rng.standard_normal(n_frames)]
+    )
+    counts = rng.poisson(6.0, n_frames)
+    frame = np.repeat(np.arange(n_frames), counts)
+    m = len(frame)
+    z = rng.uniform(3.0, 75.0, m)
+    reach = np.where(fog[frame], 25.0, 70.0)
+    p_detect = 1.0 / (1.0 + np.exp((z - reach) / 4.0))
+    detected = rng.uniform(size=m) < p_detect
+    score = np.clip(p_detect + 0.15 * rng.standard_normal(m), 0.01, 1.0)
+    cars = VisibleCars(
+        frame=frame,
+        x=rng.uniform(-11.0, 11.0, m),
+        z=z,
+        match_score=np.where(detected, score, -np.inf),
+        contained=detected & (rng.uniform(size=m) < 0.97),
+        n_frames=n_frames,
+    )
+    return cars, phi, fog
+
+
+def _unaccounted_share_in(
+    calibrator: ClearRangeCalibrator, test: VisibleCars, test_phi: np.ndarray, frames: np.ndarray
+) -> float:
+    ranges = calibrator.predict(test_phi)
+    corridor = corridor_index(test.x, calibrator.edges)
+    c = np.maximum(corridor, 0)
+    inside = (corridor >= 0) & frames[test.frame]
+    out = inside & ~test.held(calibrator.score_threshold_) & (test.z < ranges[test.frame, c])
+    return float(out.sum() / inside.sum())
+
+
+def test_kmeans_centres_are_the_means_of_separated_blobs() -> None:
+    rng = np.random.default_rng(3)
+    a = rng.normal(0.0, 0.3, (40, 2))
+    b = rng.normal(10.0, 0.3, (60, 2))
+    centres = kmeans_centres(np.concatenate([a, b]), 2, np.random.default_rng(4))
+    centres = centres[np.argsort(centres[:, 0])]
+    assert np.allclose(centres, [a.mean(axis=0), b.mean(axis=0)], atol=1e-12)
+    assert nearest_centre(np.array([[0.1, 0.0], [9.0, 11.0]]), centres).tolist() == [0, 1]
+
+
+def test_condition_groups_hold_the_car_objective_in_the_worse_condition() -> None:
+    """Over the mix the guarantee is marginal; grouped by condition it holds in fog too."""
+    rng = np.random.default_rng(24)
+    grouped = ClearRangeConfig(
+        alpha=ALPHA, target_detected_share=TARGET, mondrian_bins=4, mondrian_by="condition"
+    )
+    marginal = ClearRangeConfig(alpha=ALPHA, target_detected_share=TARGET, mondrian_bins=1)
+    fog_grouped, fog_marginal, clear_grouped = [], [], []
+    for _ in range(12):
+        cars, phi, _ = _simulate_fog(rng, 1500)
+        test, test_phi, fog = _simulate_fog(rng, 2000)
+        seed = int(rng.integers(2**31))
+        by_group = ClearRangeCalibrator(grouped).fit(cars, phi, np.random.default_rng(seed))
+        pooled = ClearRangeCalibrator(marginal).fit(cars, phi, np.random.default_rng(seed))
+        fog_grouped.append(_unaccounted_share_in(by_group, test, test_phi, fog))
+        clear_grouped.append(_unaccounted_share_in(by_group, test, test_phi, ~fog))
+        fog_marginal.append(_unaccounted_share_in(pooled, test, test_phi, fog))
+    tol = 3.0 * float(np.std(fog_grouped, ddof=1)) / math.sqrt(len(fog_grouped))
+    assert float(np.mean(fog_grouped)) <= ALPHA + tol, fog_grouped
+    assert float(np.mean(clear_grouped)) <= ALPHA + tol, clear_grouped
+    # The set-up needs the groups: pooled, the fog frames miss the level.
+    assert float(np.mean(fog_marginal)) > ALPHA + tol, fog_marginal
+    centres = by_group.group_centres_
+    assert centres is not None and centres.shape == (4, 2)
+
+
+def test_condition_groups_round_trip_and_old_states_read_as_range_bins() -> None:
+    cars, phi, _ = _simulate_fog(np.random.default_rng(7), 800)
+    config = ClearRangeConfig(mondrian_bins=3, mondrian_by="condition")
+    calibrator = ClearRangeCalibrator(config).fit(cars, phi, np.random.default_rng(8))
+    state = json.loads(json.dumps(calibrator.to_dict(), allow_nan=False))
+    restored = ClearRangeCalibrator.from_dict(state)
+    assert restored.config == config
+    probe = np.random.default_rng(9).normal(0.5, 0.5, (40, 2))
+    assert np.array_equal(restored.predict(probe), calibrator.predict(probe))
+    assert np.array_equal(restored.mondrian_bin(probe), calibrator.mondrian_bin(probe))
+    ranged = ClearRangeCalibrator(ClearRangeConfig(mondrian_bins=3)).fit(
+        cars, phi, np.random.default_rng(8)
+    )
+    old = ranged.to_dict()
+    del old["group_centres"], old["config"]["mondrian_by"]
+    again = ClearRangeCalibrator.from_dict(old)
+    assert again.config.mondrian_by == "range"
+    assert np.array_equal(again.predict(probe), ranged.predict(probe))
