@@ -32,7 +32,8 @@ def test_the_default_policy_drives_the_first_evaluation_episodes() -> None:
     # The first two of docs/agents.md's 50 weather-mix episodes (seed 0), with the
     # detector recalibrated on 2026-12-24 (box-wise bounds at the clear range's
     # threshold; the policy was trained on the 2026-12-20 detector): the agent
-    # finished both without a crash at returns 17.0 and 12.0 (19.9 and 18.4 m/s),
+    # finished both without a crash at returns 17.0 and 12.0 (19.9 and 18.4 m/s)
+    # with either of that day's two calibrations (cal_4100, then cal_4120),
     # where always-SLOWER averages 2.35. An untrained or wrongly loaded network
     # does not drive 40 steps at that speed.
     policy = load_policy("default").policy
