@@ -58,24 +58,23 @@ TTC_CAP_S = 60.0
 SUPPORT = {"cost_rate": (0.0, 1.0), "min_ttc_s": (0.0, TTC_CAP_S)}
 """The values a per-episode metric can take; its t interval is cut to them."""
 
-DEFAULT_POLICY_PATH = Path(__file__).resolve().parent / "checkpoints" / "ppo_default.zip"
-"""The shipped default policy."""
+CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+"""Where the shipped policies live, each ``NAME.zip`` with its manifest ``NAME.json``."""
 
-DEFAULT_POLICY_COMMAND = (
-    "OMP_NUM_THREADS=1 mcff agent train --algo ppo --perception mcff --weather mix "
-    "--timesteps 25000 --seed 0 --gamma 0.99 --n-envs 1 --dummy-vec-env --eval-freq 5000 "
-    "--checkpoint-freq 2500 --out runs/ppo_default && cp runs/ppo_default/final_model.zip "
-    "agents/checkpoints/ppo_default.zip"
-)
-"""The command that made the shipped default policy (docs/agents.md, with the shipped detector)."""
+SHIPPED_POLICIES: dict[str, Path] = {
+    "default": CHECKPOINTS / "ppo_default.zip",
+    "blind-twin": CHECKPOINTS / "ppo_blind_twin.zip",
+}
+"""The shipped policies by ``--policy`` name: the default (MCFF perception with the
+certified clear range) and its blind twin (same recipe and seed, uncertainty hidden)."""
+
+DEFAULT_POLICY_PATH = SHIPPED_POLICIES["default"]
+"""The shipped default policy (``mcff demo`` drives it)."""
 
 DEFAULT_POLICY_PERCEPTION = "mcff"
 """The perception the shipped default policy was trained with."""
 
-_DEFAULT_POLICY_MANIFEST = {"algo": "ppo", "perception": DEFAULT_POLICY_PERCEPTION}
-"""Stands in for the run manifest, which the shipped policy does not carry."""
-
-BUILTIN_POLICIES = ("default", "cautious-rule", "idle", "slower")
+BUILTIN_POLICIES = (*SHIPPED_POLICIES, "cautious-rule", "idle", "slower")
 """Names ``load_policy`` accepts besides a path to an SB3 ``.zip``."""
 
 METRICS = ("collision_rate", "cost_rate", "mean_speed_mps", "return", "min_ttc_s", "progress_m")
@@ -501,6 +500,20 @@ def _find_manifest(path: Path) -> dict[str, Any] | None:
     return None
 
 
+def shipped_manifest(path: Path) -> dict[str, Any]:
+    """The manifest ``<stem>.json`` beside a shipped policy's zip: how it was made (algo,
+    perception, hidden keys, weather mix, detector checkpoint hash, command) and the
+    regression episodes recorded when it was shipped. PolicyError when missing or bad."""
+    manifest_path = path.with_suffix(".json")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise PolicyError(f"shipped policy manifest {manifest_path}: {_first_line(exc)}") from None
+    if not isinstance(manifest, dict) or "perception" not in manifest or "algo" not in manifest:
+        raise PolicyError(f"shipped policy manifest {manifest_path} lacks algo or perception")
+    return manifest
+
+
 def load_policy(
     spec: str, algo: str = "auto", rule: CautiousRuleConfig | None = None
 ) -> LoadedPolicy:
@@ -525,22 +538,24 @@ def load_policy(
         return LoadedPolicy(CautiousRulePolicy(rule), spec, None, False)
     if spec in ("idle", "slower"):
         return LoadedPolicy(ConstantPolicy(spec.upper()), spec, None, False)
-    if spec == "default":
-        path = DEFAULT_POLICY_PATH
+    if spec in SHIPPED_POLICIES:
+        path = SHIPPED_POLICIES[spec]
         if not path.is_file():
             raise FileNotFoundError(
-                f"the shipped default policy {path} is not there; train it with: "
-                f"{DEFAULT_POLICY_COMMAND}"
+                f"the shipped policy {spec!r} ({path}) is not there; train it with "
+                "`mcff agent train` and ship it with `python studies/ship_policy.py` "
+                '(docs/agents.md, "The shipped policies")'
             )
+        manifest: dict[str, Any] | None = shipped_manifest(path)
     else:
         path = Path(spec)
         if not path.is_file():
             raise FileNotFoundError(
                 f"policy {spec!r} is neither one of {BUILTIN_POLICIES} nor an existing file"
             )
+        manifest = _find_manifest(path)
     from agents.train import ALGORITHMS
 
-    manifest = _DEFAULT_POLICY_MANIFEST if spec == "default" else _find_manifest(path)
     if algo == "auto":
         algo = str(manifest.get("algo", "ppo")) if manifest else "ppo"
     if algo not in ALGORITHMS:
@@ -561,7 +576,7 @@ def load_policy(
         ) from exc
     return LoadedPolicy(
         policy=model,
-        label=str(path) if spec != "default" else "default",
+        label=spec if spec in SHIPPED_POLICIES else str(path),
         perception=str(manifest["perception"]) if manifest and "perception" in manifest else None,
         continuous=isinstance(model.action_space, spaces.Box),
     )

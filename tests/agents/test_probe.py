@@ -239,16 +239,49 @@ def test_cli_probes_the_shipped_policy_end_to_end(
     report = json.loads(out.read_text())
     assert report["actions"] == [ACTIONS[i] for i in range(5)]
     assert report["target_speeds_mps"] == list(SPEEDS)
-    assert report["observes"] == {"widths": True, "clear_range": False}  # predates it
+    assert report["observes"] == {"widths": True, "clear_range": True}
     frames = report["all"]["frames"]
     assert 1 <= frames <= 6 and set(report["by_weather"]) <= set(WEATHER_PRESETS)
     assert sum(e["frames"] for e in report["by_weather"].values()) == frames
+    assert "| clear x0.5 |" in table and "| widths x2 < x4 |" in table
+    assert not list(tmp_path.glob(".*.tmp"))  # the atomic write left no temp file
+
+
+def test_cli_marks_the_clear_range_edits_of_a_policy_that_does_not_see_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from agents.train import TrainConfig, train
+
+    run = tmp_path / "bounds_only"
+    config = TrainConfig(
+        perception="oracle",
+        timesteps=32,
+        out_dir=run,
+        n_envs=1,
+        vec_env="dummy",
+        n_steps=32,
+        batch_size=32,
+        eval_freq=32,
+        eval_episodes=1,
+        checkpoint_freq=32,
+        progress_bar=False,
+        tensorboard=False,
+        env_kwargs={"vehicles_count": 4, "duration_s": 6.0},
+        hidden_keys=("clear_range", "sensor_condition"),
+    )
+    train(config)
+    out = tmp_path / "probe.json"
+    policy = str(run / "final_model.zip")
+    argv = ["agent", "probe", "--policy", policy, "--episodes", "1", "--seed", "3", *QUICK]
+    assert main([*argv, "--json", str(out)]) == 0
+    table = capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report["observes"] == {"widths": True, "clear_range": False}
     rows = report["all"]["edits"]
     for name in ("clear x0.5", "clear x0.25"):  # not observed: cannot move
         assert rows[name]["caution_change"] == 0.0
     assert report["all"]["verdicts"]["clear x0.5 < x0.25"] is False
-    assert "| clear x0.5 (not observed) |" in table and "| widths x2 < x4 |" in table
-    assert not list(tmp_path.glob(".*.tmp"))  # the atomic write left no temp file
+    assert "| clear x0.5 (not observed) |" in table
 
 
 def test_cli_bad_input_exits_2_with_one_line(

@@ -1,7 +1,9 @@
-"""The shipped PPO agent loads, drives with the shipped detector, and the demo uses it."""
+"""The shipped PPO agents (the default and its blind twin) load and replay their recorded
+episodes, and the demo drives the default."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -10,42 +12,60 @@ import pytest
 
 from agents import evaluate as evaluate_module
 from agents.evaluate import (
-    DEFAULT_POLICY_PATH,
     DEFAULT_POLICY_PERCEPTION,
     ENV_ID,
-    episode_seeds,
+    SHIPPED_POLICIES,
     load_policy,
     run_episode,
+    shipped_manifest,
 )
+from detector.io.checkpoint import default_checkpoint_path
 from mcff.cli import main
 
 
-def test_the_default_policy_ships_small_and_loads() -> None:
-    assert DEFAULT_POLICY_PATH.is_file(), f"no shipped policy at {DEFAULT_POLICY_PATH}"
-    assert DEFAULT_POLICY_PATH.stat().st_size < 10 * 2**20
-    loaded = load_policy("default")
-    assert loaded.label == "default" and loaded.perception == DEFAULT_POLICY_PERCEPTION == "mcff"
+@pytest.mark.parametrize("name", SHIPPED_POLICIES)
+def test_the_shipped_policies_ship_small_with_their_manifests(name: str) -> None:
+    path = SHIPPED_POLICIES[name]
+    assert path.is_file(), f"no shipped policy {name!r} at {path}"
+    assert path.stat().st_size < 10 * 2**20
+    manifest = shipped_manifest(path)
+    loaded = load_policy(name)
+    assert loaded.label == name and loaded.perception == manifest["perception"]
     assert not loaded.continuous
+    for key in ("algo", "weather", "env_kwargs", "train_command", "regression_episodes"):
+        assert key in manifest, key
+    # Trained and recorded with the detector shipped beside it: a new detector
+    # must come with retrained (or re-recorded) policies.
+    shipped = hashlib.sha256(default_checkpoint_path().read_bytes()).hexdigest()
+    assert manifest["detector_checkpoint_sha256"] == shipped
 
 
-def test_the_default_policy_drives_the_first_evaluation_episodes() -> None:
-    # The first two of docs/agents.md's 50 weather-mix episodes (seed 0), with the
-    # detector recalibrated on 2026-12-24 (box-wise bounds at the clear range's
-    # threshold; the policy was trained on the 2026-12-20 detector): the agent
-    # finished both without a crash at returns 17.0 and 12.0 (19.9 and 18.4 m/s)
-    # with either of that day's two calibrations (cal_4100, then cal_4120),
-    # where always-SLOWER averages 2.35. An untrained or wrongly loaded network
-    # does not drive 40 steps at that speed.
-    policy = load_policy("default").policy
-    env = gym.make(ENV_ID, perception="mcff", weather="mix")
+def test_the_default_and_its_blind_twin_share_the_recipe() -> None:
+    default = shipped_manifest(SHIPPED_POLICIES["default"])
+    twin = shipped_manifest(SHIPPED_POLICIES["blind-twin"])
+    assert DEFAULT_POLICY_PERCEPTION == default["perception"] == "mcff"
+    assert twin["perception"] == "blind" and not default["hidden_keys"]
+    same = ("algo", "weather", "env_kwargs", "timesteps", "seed", "gamma")
+    assert {k: default[k] for k in same} == {k: twin[k] for k in same}
+
+
+@pytest.mark.parametrize("name", SHIPPED_POLICIES)
+def test_regression_check_the_shipped_policy_replays_its_recorded_episodes(name: str) -> None:
+    # A regression check, not a benchmark: the episodes recorded when the policy was
+    # shipped (studies/ship_policy.py), replayed with the shipped detector. The
+    # tolerance admits another machine's float rounding, not a different policy.
+    manifest = shipped_manifest(SHIPPED_POLICIES[name])
+    policy = load_policy(name).policy
+    env = gym.make(ENV_ID, perception=manifest["perception"], weather="mix")
     try:
-        stats = [run_episode(env, policy, seed) for seed in episode_seeds(0, 50)[:2]]
+        for recorded in manifest["regression_episodes"]:
+            episode = run_episode(env, policy, recorded["seed"])
+            assert episode.crashed == recorded["crashed"], (name, recorded, episode)
+            assert episode.steps == recorded["steps"], (name, recorded, episode)
+            assert episode.episode_return == pytest.approx(recorded["return"], abs=0.5)
+            assert episode.mean_speed_mps == pytest.approx(recorded["mean_speed_mps"], abs=0.5)
     finally:
         env.close()
-    for episode in stats:
-        assert not episode.crashed and episode.steps == 40, episode
-        assert episode.episode_return > 8.0, episode
-        assert episode.mean_speed_mps > 15.0, episode
 
 
 def test_a_corrupt_policy_file_is_named(tmp_path: Path) -> None:
@@ -86,7 +106,7 @@ def test_demo_defaults_to_the_shipped_policy(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     missing = tmp_path / "ppo_default.zip"
-    monkeypatch.setattr(evaluate_module, "DEFAULT_POLICY_PATH", missing)
+    monkeypatch.setitem(evaluate_module.SHIPPED_POLICIES, "default", missing)
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--perception", "oracle", "--no-progress"]) == 1
     err = capsys.readouterr().err

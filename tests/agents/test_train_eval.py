@@ -258,7 +258,7 @@ def test_evaluate_rule_and_constant_policies_and_compare(tmp_path: Path) -> None
 def test_default_policy_missing_exits_1(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setattr(evaluate_module, "DEFAULT_POLICY_PATH", tmp_path / "ppo_default.zip")
+    monkeypatch.setitem(evaluate_module.SHIPPED_POLICIES, "default", tmp_path / "ppo_default.zip")
     assert main(["agent", "eval", "--policy", "default", "--episodes", "1"]) == 1
     err = capsys.readouterr().err
     assert "ppo_default.zip" in err and "mcff agent train" in err
