@@ -128,7 +128,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument(
         "--policy",
         required=True,
-        help="an SB3 .zip, or default (the shipped PPO), cautious-rule, idle, slower",
+        help="an SB3 .zip, or default or blind-twin (the shipped PPO pair), cautious-rule, "
+        "idle, slower",
     )
     evaluate.add_argument(
         "--algo", choices=("auto", "ppo", "dqn", "sac"), default="auto", help="for a .zip"
@@ -216,7 +217,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "P(SLOWER) - P(FASTER), the commanded speed change, and whether caution rises with "
         "each stronger edit (agents.probe).",
     )
-    probe.add_argument("--policy", required=True, help="an SB3 PPO .zip, or default")
+    probe.add_argument("--policy", required=True, help="an SB3 PPO .zip, or default or blind-twin")
     probe.add_argument(
         "--algo", choices=("auto", "ppo", "dqn", "sac"), default="auto", help="for a .zip"
     )
@@ -616,7 +617,8 @@ def register_demo(subparsers: argparse._SubParsersAction) -> None:
         "--policy",
         default="default",
         metavar="POLICY",
-        help="an SB3 .zip, or default (the shipped PPO agent), cautious-rule, idle, slower",
+        help="an SB3 .zip, or default (the shipped PPO agent) or blind-twin, cautious-rule, "
+        "idle, slower",
     )
     demo.add_argument(
         "--vehicles",
