@@ -774,8 +774,9 @@ class ClearRangeConfig:
     mondrian_by: Literal["range", "condition"] = "range"
     """What the bins split. ``"range"``: each corridor's nominal range at its quantiles
     on the model part. ``"condition"``: groups of frames by their condition features,
-    the same for every corridor (k-means with k-means++ seeding on the model part's
-    standardised features, drawn from ``fit``'s generator), so that the factor of,
+    the same for every corridor (:func:`kmeans_centres`, the best of 10 k-means++
+    seedings drawn from ``fit``'s generator, on the model part's standardised
+    features), so that the factor of,
     say, fog-like frames is fitted on fog-like frames alone and the guarantee holds
     per group, not only over the mix."""
     objective: Literal["cars", "frames"] = "cars"
