@@ -21,11 +21,11 @@ from mcff_gym import PERCEPTION_MODES
 from mcff_gym.reward import RewardConfig
 from mcff_gym.sensing.camera import CameraConfig
 from mcff_gym.sensing.degradation import (
-    MIX,
     PRESET_NAMES,
     UNIFORM_MIX,
     DegradationConfig,
     SeveritySchedule,
+    checked_mix_weights,
 )
 from mcff_gym.sensing.lidar import LidarConfig
 from mcff_gym.sensing.rig import RigConfig
@@ -206,7 +206,11 @@ class DriveConfig:
                 raise ConfigError(
                     f"DriveConfig.{name} must be one of {list(allowed)}, got {value!r}"
                 )
-        self._check_mix_weights()
+        object.__setattr__(
+            self,
+            "weather_mix_weights",
+            checked_mix_weights(self.weather_mix_weights, self.weather, "DriveConfig"),
+        )
         if self.severity is not None and not (
             _is_real(self.severity) and 0.0 <= self.severity <= 1.0
         ):
@@ -254,18 +258,6 @@ class DriveConfig:
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"DriveConfig.detector_lidar: {exc}") from exc
         object.__setattr__(self, "detector_lidar", dict(self.detector_lidar))
-
-    def _check_mix_weights(self) -> None:
-        try:
-            weights = DegradationConfig(mix_weights=self.weather_mix_weights).mix_weights
-        except ValueError as error:
-            raise ConfigError(f"DriveConfig.weather_mix_weights: {error}") from None
-        if self.weather != MIX and weights != UNIFORM_MIX:
-            raise ConfigError(
-                "DriveConfig.weather_mix_weights applies only to weather='mix', "
-                f"got weather={self.weather!r}"
-            )
-        object.__setattr__(self, "weather_mix_weights", weights)
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> DriveConfig:

@@ -56,11 +56,11 @@ from detector.frames import KITTI_IMAGE_HEIGHT_PX, Frame
 from detector.io.kitti import SPLITS, format_frame_id, frame_paths, write_frame, write_split
 from mcff_gym.sensing.camera import CameraConfig, CameraImage
 from mcff_gym.sensing.degradation import (
-    MIX,
     PRESET_NAMES,
     UNIFORM_MIX,
     Degradation,
     DegradationConfig,
+    checked_mix_weights,
 )
 from mcff_gym.sensing.lidar import LidarConfig, LidarScan
 from mcff_gym.sensing.rig import RigConfig
@@ -128,7 +128,11 @@ class SandboxConfig:
             raise ConfigError(
                 f"SandboxConfig.weather must be one of {list(PRESET_NAMES)}, got {self.weather!r}"
             )
-        self._check_mix_weights()
+        object.__setattr__(
+            self,
+            "weather_mix_weights",
+            checked_mix_weights(self.weather_mix_weights, self.weather, "SandboxConfig"),
+        )
         if self.policy not in POLICIES:
             raise ConfigError(
                 f"SandboxConfig.policy must be one of {list(POLICIES)}, got {self.policy!r}"
@@ -170,18 +174,6 @@ class SandboxConfig:
                 f"SandboxConfig.scene.lanes_count ({self.scene.lanes_count}) must equal "
                 f"traffic.lanes_count ({self.traffic.lanes_count})"
             )
-
-    def _check_mix_weights(self) -> None:
-        try:
-            weights = DegradationConfig(mix_weights=self.weather_mix_weights).mix_weights
-        except ValueError as error:
-            raise ConfigError(f"SandboxConfig.weather_mix_weights: {error}") from None
-        if self.weather != MIX and weights != UNIFORM_MIX:
-            raise ConfigError(
-                "SandboxConfig.weather_mix_weights applies only to weather='mix', "
-                f"got weather={self.weather!r}"
-            )
-        object.__setattr__(self, "weather_mix_weights", weights)
 
     @property
     def image_scale(self) -> float:

@@ -700,6 +700,26 @@ class DegradationConfig:
         return self.schedule.severity_at(t_s)
 
 
+def checked_mix_weights(weights: object, weather: str, owner: str) -> tuple[float, ...]:
+    """``weights`` as :class:`DegradationConfig` reads ``mix_weights``, for a config of
+    ``owner`` (a class name, for the message) whose weather is ``weather``.
+
+    Raises ``ConfigError`` naming ``<owner>.weather_mix_weights`` for weights that are
+    not 6 finite numbers >= 0 (not all 0), or that are not uniform while the weather is
+    a single preset rather than ``"mix"``.
+    """
+    from detector.errors import ConfigError
+
+    field = f"{owner}.weather_mix_weights"
+    try:
+        checked = DegradationConfig(mix_weights=weights).mix_weights  # type: ignore[arg-type]
+    except ValueError as error:
+        raise ConfigError(f"{field}: {error}") from None
+    if weather != MIX and checked != UNIFORM_MIX:
+        raise ConfigError(f"{field} applies only to weather='mix', got weather={weather!r}")
+    return checked
+
+
 def draw_mix_preset(rng: np.random.Generator, weights: tuple[float, ...] = UNIFORM_MIX) -> str:
     """One of ``WEATHER_PRESETS`` with probability proportional to ``weights``."""
     p = np.asarray(weights, dtype=np.float64)
