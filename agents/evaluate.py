@@ -45,6 +45,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from detector.errors import ConfigError, PolicyError
+from mcff_gym import PERCEPTION_MODES
 
 if TYPE_CHECKING:
     from agents.policies.rule import CautiousRuleConfig
@@ -240,8 +241,6 @@ def policy_observation(policy: Any, observation: Any) -> Any:
         return observation
     missing = [key for key in space.spaces if key not in observation]
     if missing:
-        from detector.errors import PolicyError
-
         raise PolicyError(
             f"the policy needs the observation keys {missing}, which the environment "
             f"does not give (it gives {sorted(observation)})"
@@ -411,9 +410,9 @@ class EvalConfig:
             raise ConfigError(f"episodes must be an integer >= 1, got {self.episodes}")
         if self.seed < 0:
             raise ConfigError(f"seed must be an integer >= 0, got {self.seed}")
-        if self.perception not in ("mcff", "blind", "oracle"):
+        if self.perception not in PERCEPTION_MODES:
             raise ConfigError(
-                f"perception must be one of ('mcff', 'blind', 'oracle'), got {self.perception!r}"
+                f"perception must be one of {PERCEPTION_MODES}, got {self.perception!r}"
             )
         _check_confidence(self.confidence)
         for key in ("weather", "perception"):

@@ -48,7 +48,9 @@ from agents.evaluate import (
 )
 from agents.policies.sampled import action_distribution, actor_critic_policy
 from detector.errors import ConfigError, PolicyError
+from mcff_gym import PERCEPTION_MODES
 from mcff_gym.observation import EGO_SPEED, MAX_SPEED_MPS, SCENE_MAU, WIDTH_FEATURES
+from mcff_gym.world.vector_traffic import speed_index
 
 ActionProbs = Callable[[dict[str, np.ndarray]], np.ndarray]
 """Batched observation dict (B, ...) -> (B, A) action probabilities."""
@@ -161,8 +163,7 @@ def speed_steps(
     n = len(speeds)
     if n < 2 or np.any(np.diff(speeds) <= 0):
         raise ValueError(f"target_speeds must be >= 2 increasing speeds, got {speeds.tolist()}")
-    x = (v - speeds[0]) / (speeds[-1] - speeds[0])
-    at = np.clip(np.round(x * (n - 1)), 0, n - 1).astype(np.int64)
+    at = speed_index(v, speeds)
     steps = np.zeros((len(v), len(actions)))
     for i, name in actions.items():
         if name == "FASTER":
@@ -295,9 +296,9 @@ class ProbeConfig:
             raise ConfigError(f"episodes must be an integer >= 1, got {self.episodes!r}")
         if type(self.seed) is not int or self.seed < 0:
             raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
-        if self.perception not in ("mcff", "blind", "oracle"):
+        if self.perception not in PERCEPTION_MODES:
             raise ConfigError(
-                f"perception must be one of ('mcff', 'blind', 'oracle'), got {self.perception!r}"
+                f"perception must be one of {PERCEPTION_MODES}, got {self.perception!r}"
             )
         if self.max_steps is not None and (type(self.max_steps) is not int or self.max_steps < 1):
             raise ConfigError(f"max_steps must be None or an integer >= 1, got {self.max_steps!r}")
@@ -456,8 +457,11 @@ def probe_report(probed: ProbedPolicy, data: Replay, config: ProbeConfig) -> dic
     }
 
 
-def _edit_key(name: str) -> str | None:
-    return next(e.key for e in EDITS if e.name == name)
+def _label(text: str, edit: str, observes: Mapping[str, bool]) -> str:
+    """``text`` as a table row's label, marked when the policy does not observe what
+    the edit ``edit`` (an ``EDITS`` name) changes."""
+    key = next(e.key for e in EDITS if e.name == edit)
+    return text if key is None or observes.get(key, True) else f"{text} (not observed)"
 
 
 def probe_table(report: dict[str, Any]) -> str:
@@ -473,10 +477,8 @@ def probe_table(report: dict[str, Any]) -> str:
     ]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, row in entry["edits"].items():
-        key = _edit_key(name)
-        label = name if key is None or observes.get(key, True) else f"{name} (not observed)"
         cells = [
-            label,
+            _label(name, name, observes),
             f"{row['caution']:.4f}",
             f"{row['caution_change']:+.4f}",
             f"{row['speed_change_mps']:+.3f}",
@@ -487,9 +489,10 @@ def probe_table(report: dict[str, Any]) -> str:
     verdict_header = ["caution rises", *(f"{g} ({e['frames']})" for g, e in groups)]
     lines += ["", "| " + " | ".join(verdict_header) + " |", "|" + "---|" * len(verdict_header)]
     for name, (weaker, _) in ORDERED_PAIRS.items():
-        key = _edit_key(weaker)
-        label = name if key is None or observes.get(key, True) else f"{name} (not observed)"
-        cells = [label, *("yes" if e["verdicts"][name] else "no" for _, e in groups)]
+        cells = [
+            _label(name, weaker, observes),
+            *("yes" if e["verdicts"][name] else "no" for _, e in groups),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     note = (
         f"{entry['frames']} frames of {report['episodes']} episodes (policy {report['policy']}, "

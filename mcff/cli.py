@@ -49,9 +49,29 @@ def _env_kwargs(pairs: list[tuple[str, Any]] | None) -> dict[str, Any]:
     return kwargs
 
 
+def _add_policy_algo(parser: argparse.ArgumentParser) -> None:
+    """``--algo`` of a command that loads a policy (``agents.evaluate.load_policy``)."""
+    parser.add_argument(
+        "--algo", choices=("auto", "ppo", "dqn", "sac"), default="auto", help="for a .zip"
+    )
+
+
+def _add_eval_perception(parser: argparse.ArgumentParser) -> None:
+    """``--perception`` of a command that drives a trained policy."""
+    from mcff_gym import PERCEPTION_MODES
+
+    parser.add_argument(
+        "--perception",
+        choices=PERCEPTION_MODES,
+        default=None,
+        help="default: the policy's training perception, else mcff",
+    )
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``agent`` command group: ``train``, ``eval``, ``compare``, ``crashes``, ``probe``,
     ``sweep``."""
+    from mcff_gym import PERCEPTION_MODES
     from mcff_gym.sensing.degradation import PRESET_NAMES
 
     group = subparsers.add_parser("agent", help="SB3 agents on uncertainty observations")
@@ -67,7 +87,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train PPO/DQN/SAC with the object-set features extractor on MCFFDrive-v0.",
     )
     train.add_argument("--algo", choices=("ppo", "dqn", "sac"), default="ppo")
-    train.add_argument("--perception", choices=("mcff", "blind", "oracle"), default="mcff")
+    train.add_argument("--perception", choices=PERCEPTION_MODES, default="mcff")
     train.add_argument("--weather", choices=PRESET_NAMES, default="clear")
     train.add_argument("--timesteps", type=positive_int, required=True, help="total env steps")
     train.add_argument("--seed", type=non_negative_int, default=0)
@@ -131,15 +151,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="an SB3 .zip, or default or blind-twin (the shipped PPO pair), cautious-rule, "
         "idle, slower",
     )
-    evaluate.add_argument(
-        "--algo", choices=("auto", "ppo", "dqn", "sac"), default="auto", help="for a .zip"
-    )
-    evaluate.add_argument(
-        "--perception",
-        choices=("mcff", "blind", "oracle"),
-        default=None,
-        help="default: the policy's training perception, else mcff",
-    )
+    _add_policy_algo(evaluate)
+    _add_eval_perception(evaluate)
     evaluate.add_argument(
         "--weather", choices=PRESET_NAMES, nargs="+", default=["clear"], help="one or more presets"
     )
@@ -189,9 +202,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         required=True,
         help="the policy of each eval JSON, in the same order (as for mcff agent eval)",
     )
-    crashes.add_argument(
-        "--algo", choices=("auto", "ppo", "dqn", "sac"), default="auto", help="for a .zip"
-    )
+    _add_policy_algo(crashes)
     crashes.add_argument(
         "--lookback", type=positive_int, default=3, help="decisions before the crash checked"
     )
@@ -218,19 +229,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "each stronger edit (agents.probe).",
     )
     probe.add_argument("--policy", required=True, help="an SB3 PPO .zip, or default or blind-twin")
-    probe.add_argument(
-        "--algo", choices=("auto", "ppo", "dqn", "sac"), default="auto", help="for a .zip"
-    )
+    _add_policy_algo(probe)
     probe.add_argument("--seed", type=non_negative_int, default=0)
     # A plain int: ProbeConfig refuses < 1 with a one-line ConfigError, as it does from Python.
     probe.add_argument("--episodes", type=int, default=5)
     probe.add_argument("--weather", choices=PRESET_NAMES, default="mix")
-    probe.add_argument(
-        "--perception",
-        choices=("mcff", "blind", "oracle"),
-        default=None,
-        help="default: the policy's training perception, else mcff",
-    )
+    _add_eval_perception(probe)
     probe.add_argument(
         "--max-steps", type=positive_int, default=None, help="decisions per episode at most"
     )

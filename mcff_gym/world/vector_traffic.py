@@ -89,7 +89,16 @@ import numpy as np
 
 from detector.errors import ConfigError
 
-__all__ = ["VectorTraffic"]
+__all__ = ["VectorTraffic", "speed_index"]
+
+
+def speed_index(speed_mps: np.ndarray | float, target_speeds: np.ndarray) -> np.ndarray:
+    """Index of the entry of ``target_speeds`` (m/s, increasing, evenly spaced) nearest
+    each speed, clipped to the list: highway-env's ``MDPVehicle.speed_to_index``,
+    vectorised (any shape of ``speed_mps``; an int64 array of that shape)."""
+    speeds = np.asarray(target_speeds, dtype=np.float64)
+    x = (np.asarray(speed_mps, dtype=np.float64) - speeds[0]) / (speeds[-1] - speeds[0])
+    return np.clip(np.round(x * (speeds.size - 1)), 0, speeds.size - 1).astype(np.int64)
 
 
 def _not_zero(x: np.ndarray, eps: float = 1e-2) -> np.ndarray:
@@ -514,8 +523,7 @@ class VectorTraffic:
         """``MDPVehicle.act`` / ``ControlledVehicle.act``: the target speed or lane."""
         if label in ("FASTER", "SLOWER"):
             speeds = self._target_speeds
-            x = (self.speed[0] - speeds[0]) / (speeds[-1] - speeds[0])
-            index = np.int64(np.clip(np.round(x * (speeds.size - 1)), 0, speeds.size - 1))
+            index = int(speed_index(self.speed[0], speeds))
             index += 1 if label == "FASTER" else -1
             self._speed_index = int(np.clip(index, 0, speeds.size - 1))
             self.target_speed[0] = speeds[self._speed_index]
