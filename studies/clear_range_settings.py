@@ -33,7 +33,6 @@ from detector.conformal.clear_range import (
     ClearRangeConfig,
     VisibleCars,
     accounted_share,
-    frame_cars,
     stack_frames,
 )
 
@@ -114,24 +113,24 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def collect(
     checkpoint: str, data: Path, split: str, cache: Path | None
 ) -> tuple[list[Any], np.ndarray, np.ndarray]:
-    """Per-frame cars, condition features (n, F) and weathers (n,) of a split."""
-    from detector.detect import DetectorConfig, MCFFDetector
+    """Per-frame cars, condition features (n, F) and weathers (n,) of a split, as
+    ``mcff detector calibrate`` collects them for the clear range."""
+    from detector.conformal.calibrate import clear_range_inputs, without_clear_range
+    from detector.detect import MCFFDetector
     from detector.io.kitti import KittiDataset, read_split
 
     path = None if cache is None else cache / f"{Path(checkpoint).stem}_{data.name}_{split}.pkl"
     if path is not None and path.is_file():
         return pickle.loads(path.read_bytes())  # type: ignore[no-any-return]
-    detector = MCFFDetector.from_checkpoint(checkpoint, DetectorConfig(calibration="boxwise"))
-    detector.clear_range = None  # every detection at the configured threshold
+    loaded = MCFFDetector.from_checkpoint(checkpoint)
+    detector = without_clear_range(loaded, loaded.calibrators, "boxwise")
     dataset = KittiDataset(data)
     per, phi, weather = [], [], []
     for frame_id in read_split(data, split):
         frame = dataset.frame(frame_id)
-        assert frame.labels is not None
-        out = detector.detect(frame)
-        scale = frame.meta.image_scale if frame.meta is not None else 1.0
-        per.append(frame_cars(frame.labels, scale, out.corners, out.lower, out.upper, out.score))
-        phi.append(out.condition)
+        cars, condition = clear_range_inputs(detector, frame)
+        per.append(cars)
+        phi.append(condition)
         weather.append(frame.meta.weather if frame.meta is not None else "?")
     result = (per, np.stack(phi), np.array(weather))
     if path is not None:

@@ -32,17 +32,16 @@ import numpy as np
 
 from detector.boxes.iou import iou_2d
 from detector.boxes.matching import bev_centre_distance, match_by_centre
+from detector.conformal.clear_range import visible_cars
 from detector.detect import MCFFDetector
 from detector.frames import Frame
 from detector.io.kitti import KittiDataset
-from detector.metrics.kitti_eval import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT_PX
 from detector.proposals.proposal_set import merge_proposals
 
 CAUSES = ("found", "no proposal", "box off", "below threshold", "other")
 DEPTH_BINS_M = (0.0, 20.0, 45.0, np.inf)
 MATCH_M = 2.0
 PROPOSAL_IOU = 0.5
-MODERATE = 1
 
 
 def depth_label(z: float) -> str:
@@ -59,13 +58,7 @@ def frame_causes(detector: MCFFDetector, frame: Frame, threshold: float) -> list
     cars = frame.labels.select(frame.labels.type == "Car")
     if not len(cars):
         return []
-    scale = frame.meta.image_scale if frame.meta is not None else 1.0
-    height = cars.bbox[:, 3] - cars.bbox[:, 1]
-    visible = (
-        (cars.occluded <= MAX_OCCLUSION[MODERATE])
-        & (cars.truncated <= MAX_TRUNCATION[MODERATE])
-        & (height >= MIN_HEIGHT_PX[MODERATE] * scale)
-    )
+    visible = visible_cars(cars, frame.meta.image_scale if frame.meta is not None else 1.0)
     reported = detector.detect(frame)
     rows = match_by_centre(reported.boxes, reported.score, cars.boxes, MATCH_M)
     found = np.zeros(len(cars), dtype=bool)

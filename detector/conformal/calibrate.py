@@ -296,6 +296,31 @@ def fit_calibrators(
     return states, messages
 
 
+def without_clear_range(
+    detector: MCFFDetector, bounds_states: Mapping[str, Mapping[str, Any]], bounds: str
+) -> MCFFDetector:
+    """``detector`` with the bounds calibrators ``bounds_states``, ``bounds`` as its
+    calibration kind and no clear range: every detection at its configured threshold is
+    reported, with the bounds a clear range fitted on them will be used with."""
+    return detector.with_calibrators(
+        {k: v for k, v in bounds_states.items() if k != CHECKPOINT_KEY},
+        replace(detector.config, calibration=bounds),  # type: ignore[arg-type]
+    )
+
+
+def clear_range_inputs(detector: MCFFDetector, frame: Frame) -> tuple[FrameCars, np.ndarray]:
+    """One labelled frame's inputs to the clear range: its visible cars with their honest
+    matches among ``detector``'s detections (:func:`frame_cars`), and its (F,) condition
+    features. A frame's image scale is ``meta.image_scale`` (1.0 without meta, as
+    ``mcff detector eval`` reads it)."""
+    if frame.labels is None:
+        raise ValueError(f"frame {frame.frame_id} has no labels to calibrate on")
+    det = detector.detect(frame)
+    scale = frame.meta.image_scale if frame.meta is not None else 1.0
+    cars = frame_cars(frame.labels, scale, det.corners, det.lower, det.upper, det.score)
+    return cars, det.condition
+
+
 def fit_clear_range(
     detector: MCFFDetector,
     frames: Sequence[Frame] | Any,
@@ -317,21 +342,13 @@ def fit_clear_range(
     re-raised in their own categories).
     """
     config = ClearRangeConfig() if config is None else config
-    run = detector.with_calibrators(
-        {k: v for k, v in bounds_states.items() if k != CHECKPOINT_KEY},
-        replace(detector.config, calibration=bounds),  # type: ignore[arg-type]
-    )
+    run = without_clear_range(detector, bounds_states, bounds)
     per_frame: list[FrameCars] = []
     phi: list[np.ndarray] = []
     for frame in frames:
-        if frame.labels is None:
-            raise ValueError(f"frame {frame.frame_id} has no labels to calibrate on")
-        det = run.detect(frame)
-        scale = frame.meta.image_scale if frame.meta is not None else 1.0
-        per_frame.append(
-            frame_cars(frame.labels, scale, det.corners, det.lower, det.upper, det.score)
-        )
-        phi.append(det.condition)
+        visible, condition = clear_range_inputs(run, frame)
+        per_frame.append(visible)
+        phi.append(condition)
     if not per_frame:
         raise ValueError("no calibration frames to fit the clear range on")
     cars = stack_frames(per_frame)
