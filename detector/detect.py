@@ -36,7 +36,7 @@ that is the population the guarantee was fitted for) and fills
 ``Detections.clear_range_m`` / ``corridor_edges_m``. The shipped defaults
 (``DetectorConfig()``, what ``mcff detector predict`` and the environment use
 without flags) are those ``mcff detector calibrate`` fits with by default
-(coordinate bounds, merged proposals, threshold 0.05), so they report at the
+(box-wise bounds, merged proposals, threshold 0.05), so they report at the
 fitted threshold. Otherwise (an old checkpoint, another bounds kind or
 proposal source, a higher threshold) the clear-range fields are empty and the
 configured threshold stands. ``Detections.condition`` is filled on every frame.
