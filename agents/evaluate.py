@@ -69,12 +69,6 @@ SHIPPED_POLICIES: dict[str, Path] = {
 """The shipped policies by ``--policy`` name: the default (MCFF perception with the
 certified clear range) and its blind twin (same recipe and seed, uncertainty hidden)."""
 
-DEFAULT_POLICY_PATH = SHIPPED_POLICIES["default"]
-"""The shipped default policy (``mcff demo`` drives it)."""
-
-DEFAULT_POLICY_PERCEPTION = "mcff"
-"""The perception the shipped default policy was trained with."""
-
 BUILTIN_POLICIES = (*SHIPPED_POLICIES, "cautious-rule", "idle", "slower")
 """Names ``load_policy`` accepts besides a path to an SB3 ``.zip``."""
 

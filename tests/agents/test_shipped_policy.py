@@ -12,7 +12,6 @@ import pytest
 
 from agents import evaluate as evaluate_module
 from agents.evaluate import (
-    DEFAULT_POLICY_PERCEPTION,
     ENV_ID,
     SHIPPED_POLICIES,
     load_policy,
@@ -43,7 +42,7 @@ def test_the_shipped_policies_ship_small_with_their_manifests(name: str) -> None
 def test_the_default_and_its_blind_twin_share_the_recipe() -> None:
     default = shipped_manifest(SHIPPED_POLICIES["default"])
     twin = shipped_manifest(SHIPPED_POLICIES["blind-twin"])
-    assert DEFAULT_POLICY_PERCEPTION == default["perception"] == "mcff"
+    assert default["perception"] == "mcff"
     assert twin["perception"] == "blind" and not default["hidden_keys"]
     same = ("algo", "weather", "env_kwargs", "timesteps", "seed", "gamma")
     assert {k: default[k] for k in same} == {k: twin[k] for k in same}
