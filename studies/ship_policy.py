@@ -56,13 +56,14 @@ def train_command(manifest: dict[str, Any], out: str) -> str:
     return shlex.join([*args, "--out", out])
 
 
-def regression_episodes(name: str, perception: str, episodes: int) -> list[dict[str, Any]]:
-    """The first ``episodes`` regression episodes of the shipped policy ``name``."""
+def regression_episodes(policy_spec: str, perception: str, episodes: int) -> list[dict[str, Any]]:
+    """The first ``episodes`` regression episodes of a policy (an ``mcff agent eval
+    --policy`` name or zip)."""
     import gymnasium as gym
 
     from agents.evaluate import ENV_ID, episode_seeds, load_policy, run_episode
 
-    policy = load_policy(name).policy
+    policy = load_policy(policy_spec).policy
     env = gym.make(ENV_ID, perception=perception, weather="mix")
     try:
         out = []
@@ -113,12 +114,11 @@ def main() -> None:
         "detector_checkpoint_sha256": sha256(default_checkpoint_path()),
         "train_command": train_command(trained, f"runs/{target.stem}"),
         "made_by": args.made_by,
+        # The run's own zip (its manifest names the algorithm): the bytes just shipped.
+        "regression_episodes": regression_episodes(
+            str(model), str(trained["perception"]), args.episodes
+        ),
     }
-    # load_policy reads the manifest: write it, then add the episodes it replays.
-    target.with_suffix(".json").write_text(json.dumps(manifest, indent=1) + "\n")
-    manifest["regression_episodes"] = regression_episodes(
-        args.name, str(trained["perception"]), args.episodes
-    )
     target.with_suffix(".json").write_text(json.dumps(manifest, indent=1) + "\n")
     print(json.dumps(manifest, indent=1))
 
