@@ -1,12 +1,19 @@
-# The agents that drive by what perception certifies: four variants, same recipe, five seeds.
-#
-#   mcff agent sweep --config studies/sweeps/clear_range_agents.yaml --out ROOT/clear_range_agents --resume
+# The agents that drive by what perception certifies (docs/agents.md, the protocol
+# declared before any test run): four variants, one recipe, five seeds, each run trained
+# and then evaluated once on the declared test episodes (150 uniform-mix episodes of
+# evaluation seed 2031) with its final_model.zip.
 #
 # The recipe is the one docs/agents.md's oversampled-mix note chose on its evaluation
 # episodes (PPO, gamma 0.99, 25,000 steps, a training mix with fog twice and LiDAR dropout
-# three times as often), evaluated on the uniform mix. The evaluation here is on
-# validation episodes (seed 1); the test episodes are declared in docs/agents.md before
-# they are run, with `mcff agent eval` on each run's final_model.zip.
+# three times as often).
+#
+#   mcff agent sweep --config studies/sweeps/clear_range_agents.yaml \
+#       --out ROOT/clear_range_agents_test --resume
+#
+# Its evaluation step is the declared `mcff agent eval --weather mix --episodes 150
+# --seed 2031` of each run's final policy; the runs' validation evaluation (seed 1) is not
+# repeated, since no choice is left that it would inform (the validation runs were
+# made with this file at seed 1, before any test run).
 
 seeds: [0, 1, 2, 3, 4]
 
@@ -22,7 +29,7 @@ train:
 eval:
   presets: [mix]
   episodes: 150
-  seed: 1
+  seed: 2031
   env_kwargs: {}           # the uniform mix
 
 variants:
