@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike
@@ -344,7 +345,7 @@ class Traffic:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"Traffic.reset needs a numpy Generator, got {type(rng).__name__}")
         self._rng = rng
-        self._env.reset(seed=int(rng.integers(0, 2**63 - 1)))
+        self._reset_highway_env(int(rng.integers(0, 2**63 - 1)))
         self._extras = {}
         self._next_id = 0
         state = self._state()
@@ -356,6 +357,26 @@ class Traffic:
             )
             return TrafficState(**self._vector.state())
         return state
+
+    def _reset_highway_env(self, seed: int) -> None:
+        """``AbstractEnv.reset`` minus the observation and info it would compute and we
+        discard (a pandas frame, about 20 ms a reset): the same seeding and scene.
+
+        Neither draws from the env's generator (the Kinematics observation is sorted,
+        and the info's action is sampled from the action space's own generator).
+        """
+        env = self._env
+        gym.Env.reset(env, seed=seed)
+        env.update_metadata()
+        env.define_spaces()  # first, to set the controlled vehicle class
+        env.time = env.steps = 0
+        env.done = False
+        env._reset()
+        if env.road is not None:
+            env.road.neighbour_vehicles_connected_lanes = env.config[
+                "neighbour_vehicles_connected_lanes"
+            ]
+        env.define_spaces()  # again, to link the action type to the new vehicles
 
     def step(self, action: Any) -> TrafficState:
         """Apply one decision and advance ``1 / policy_frequency_hz`` seconds."""

@@ -329,6 +329,9 @@ class VectorTraffic:
         pi, pj = np.triu_indices(n, k=1)
         keep = check[pi] | check[pj]
         self._pair_i, self._pair_j = pi[keep], pj[keep]
+        # The spherical pre-check's fixed part, (diagonal_i + diagonal_j) / 2 per pair.
+        self._pair_reach = (self.diagonal[self._pair_i] + self.diagonal[self._pair_j]) / 2
+        self._ego_index = np.zeros(1, dtype=np.int64)
         self._s, self._r = self._coords(self.position)
 
         self.ids = np.asarray(ids, dtype=np.int64).copy()
@@ -339,6 +342,7 @@ class VectorTraffic:
         self._arange = np.arange(n)
         self._minus_index = -self._arange
         self._next_buffer = np.full((n_lanes, n + 1), n, dtype=np.int64)
+        self._order_buffer = np.full(n + 1, -1, dtype=np.int64)
         self._prev_buffer = np.full((n_lanes, n + 1), -1, dtype=np.int64)
         self._on_lane_half_width = self._lanes.width / 2 + 1
         self._corner_l = np.array([-1.0, -1.0, 1.0, 1.0])
@@ -442,13 +446,14 @@ class VectorTraffic:
         order = np.argsort(s, kind="stable")
         sorted_s = s[order]
         ties = sorted_s[1:] == sorted_s[:-1]
-        if ties.any():
+        any_ties = bool(ties.any())
+        if any_ties:
             # Equal s in descending list index, so that the first leader found is
             # the last in the list and the last follower found is the first.
             order = np.lexsort((self._minus_index, s))
         rank = np.empty(n, dtype=np.int64)
         rank[order] = self._arange
-        if ties.any():
+        if any_ties:
             # First rank of each vehicle's group of equal s: those there or beyond lead.
             new_group = np.ones(n, dtype=bool)
             new_group[1:] = ~ties
@@ -465,7 +470,8 @@ class VectorTraffic:
         prev_on[:, 1:] = np.maximum.accumulate(np.where(on_sorted, self._arange, -1), axis=1)
         lead = next_on[:, first]
         lead = np.where(lead == rank, next_on[:, rank + 1], lead)
-        order_ext = np.append(order, -1)  # rank n, or -1, -> no vehicle
+        order_ext = self._order_buffer  # rank n, or -1, -> no vehicle (its last entry)
+        order_ext[:n] = order
         return order_ext[lead].T, order_ext[prev_on[:, first]].T
 
     # --- decisions -----------------------------------------------------------------
@@ -649,7 +655,8 @@ class VectorTraffic:
         # One IDM call for the sub-step: every acting vehicle behind its leader
         # on every lane (its own IDM, and MOBIL's self_a / self_pred_a), then
         # MOBIL's follower terms.
-        decider, ego, lead = np.repeat(who, n_lanes), np.repeat(who, n_lanes), front[who].ravel()
+        decider = ego = np.repeat(who, n_lanes)
+        lead = front[who].ravel()
         if deciding:
             deciders = np.flatnonzero(deciders_mask)
             who_c, own_c, cand_c, possible, d_f, e_f, l_f = self._mobil_candidates(
@@ -683,7 +690,7 @@ class VectorTraffic:
             limit = self._idm.acc_max
             self.acc_held[who] = np.minimum(np.maximum(acc, -limit), limit)
         if self._discrete:
-            who = np.concatenate([[0], who])
+            who = np.concatenate((self._ego_index, who))
             self.acc_held[0] = self._ctrl.kp_a * (self.target_speed[0] - self.speed[0])
         if len(who):
             self.steer_held[who] = self._steering(who, target_after[who])
@@ -705,7 +712,7 @@ class VectorTraffic:
             acc = np.where(fast, np.minimum(acc, 1.0 * (self.max_speed - speed)), acc)
             acc = np.where(slow & ~fast, np.maximum(acc, 1.0 * (self.min_speed - speed)), acc)
         self.steer_held, self.acc_held = steer, acc
-        self.timer[self.is_idm] += dt
+        self.timer[1:] += dt  # every vehicle but the ego is an IDMVehicle (is_idm)
         beta = np.arctan(1 / 2 * np.tan(steer))
         course = self.heading + beta
         position = np.empty_like(self.position)
@@ -749,19 +756,16 @@ class VectorTraffic:
             return
         dt = self._dt
         gap = self.position[j] - self.position[i]
-        near = np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) <= (
-            (self.diagonal[i] + self.diagonal[j]) / 2 + self.speed[i] * dt
-        )
+        near = np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) <= self._pair_reach + self.speed[i] * dt
         if not near.any():
             return
         i, j = i[near], j[near]
-        intersecting, will_intersect, translation = self._separating_axes(i, j, dt)
+        intersecting, will_intersect, t = self._separating_axes(i, j, dt)
         self.crashed[i[intersecting]] = True
         self.crashed[j[intersecting]] = True
-        if will_intersect.any():
+        if len(t):
             # Pairs run in (i, j) order and each overwrites both impacts: the
             # last pair a vehicle is in wins.
-            t = translation[will_intersect]
             rows = np.stack([i[will_intersect], j[will_intersect]], axis=1).ravel()
             values = np.stack([t / 2, -t / 2], axis=1).reshape(-1, 2)
             vehicles, first_from_end = np.unique(rows[::-1], return_index=True)
@@ -773,8 +777,8 @@ class VectorTraffic:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``utils.are_polygons_intersecting`` of pairs ``(i, j)`` moving ``velocity * dt``.
 
-        Returns (P,) intersecting, (P,) will intersect and (P, 2) the
-        translation (meaningful where they will intersect).
+        Returns (P,) intersecting, (P,) will intersect and the (W, 2)
+        translations of the W pairs that will intersect, in pair order.
         """
         m = len(i)
         x, y = self._polygons(np.concatenate([i, j]))
@@ -806,8 +810,13 @@ class VectorTraffic:
         max_a = np.where(projection < 0, max_a, max_a + projection)
         distance = interval_distance(min_a, max_a)
         will_intersect = ~np.any(distance > 0, axis=1)
+        if not will_intersect.any():  # the common case: near, but apart along some axis
+            return intersecting, will_intersect, np.zeros((0, 2))
+        w = np.flatnonzero(will_intersect)
+        distance, nx, ny = distance[w], nx[w], ny[w]
+        ax, ay, bx, by = ax[w], ay[w], bx[w], by[w]
         best = np.argmin(np.abs(distance), axis=1)
-        rows = np.arange(m)
+        rows = np.arange(len(w))
         axis_x, axis_y = nx[rows, best], ny[rows, best]
         centre_x = ax.sum(axis=1) / 4 - bx.sum(axis=1) / 4
         centre_y = ay.sum(axis=1) / 4 - by.sum(axis=1) / 4

@@ -198,3 +198,22 @@ def test_placed_state_keeps_the_given_layout_and_rejects_bad_sizes() -> None:
         TrafficState.placed(poses, [[4.5, 1.8, 1.5]])
     with pytest.raises(ValueError, match="positive"):
         TrafficState.placed(poses, [[4.5, 1.8, 1.5], [4.0, 0.0, 1.4]])
+
+
+@pytest.mark.parametrize("backend", ["vector", "highway-env"])
+def test_reset_without_highway_envs_observation_is_its_own_reset(backend):
+    """The wrapper skips the observation highway-env computes at reset; the scene, the
+    generator and every later step are those of highway-env's own ``env.reset``."""
+    cfg = TrafficConfig(traffic_backend=backend, vehicles_count=12)
+    ours, reference = Traffic(cfg), Traffic(cfg)
+    reference._reset_highway_env = lambda seed: reference._env.reset(seed=seed)
+    try:
+        for seed in range(3):
+            rng_a, rng_b = np.random.default_rng(seed), np.random.default_rng(seed)
+            assert states_equal(ours.reset(rng_a), reference.reset(rng_b))
+            for action in [1, 3, 0, 1, 4, 2, 1, 1]:
+                assert states_equal(ours.step(action), reference.step(action))
+            assert rng_a.integers(1 << 30) == rng_b.integers(1 << 30)
+    finally:
+        ours.close()
+        reference.close()

@@ -154,6 +154,8 @@ def test_separating_axes_match_highway_env(reset_traffic):
             v.speed = rng.uniform(0.0, 30.0)
         vector = vector_of(traffic, state)
         intersecting, will, translation = vector._separating_axes(i, j, dt)
+        assert translation.shape == (int(will.sum()), 2)  # one row per pair that will intersect
+        rows = np.cumsum(will) - 1
         for k, other in enumerate(vehicles[1:]):
             a, b = vehicles[0], other
             want = utils.are_polygons_intersecting(
@@ -161,7 +163,7 @@ def test_separating_axes_match_highway_env(reset_traffic):
             )
             assert (intersecting[k], will[k]) == want[:2]
             if want[1]:
-                np.testing.assert_allclose(translation[k], want[2], atol=1e-12)
+                np.testing.assert_allclose(translation[rows[k]], want[2], atol=1e-12)
 
 
 def test_unsupported_roads_are_refused(reset_traffic):
