@@ -263,6 +263,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sweep.add_argument(
         "--resume", action="store_true", help="skip finished runs, continue interrupted ones"
     )
+    sweep.add_argument(
+        "--tables-only",
+        action="store_true",
+        help="run nothing: gather the reports the folder holds into its tables and list the "
+        "runs without one (e.g. while the sweep runs elsewhere)",
+    )
     sweep.set_defaults(handler=run_sweep)
 
 
@@ -549,6 +555,8 @@ def run_sweep(args: argparse.Namespace) -> int:
     command = "agent sweep"
     if args.address is not None and args.num_cpus is not None:
         return usage_error(command, "argument --num-cpus: a cluster (--address) has its own")
+    if args.tables_only and (args.address is not None or args.num_cpus is not None):
+        return usage_error(command, "argument --tables-only: runs nothing, so takes no cores")
     try:
         spec = sweep.load_sweep(args.config)
     except ImportError as exc:
@@ -560,6 +568,15 @@ def run_sweep(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         return usage_error(command, f"the sweep folder {str(out)!r} is a file")
     runs = sweep.plan_runs(spec, out)  # ConfigError / DataError: one line, exit 2 (main)
+    if args.tables_only:
+        if not out.is_dir():
+            return usage_error(command, f"the sweep folder {str(out)!r} does not exist")
+        csv_path, md_path, missing = sweep.write_tables(runs, out)
+        print(f"table of {len(runs) - len(missing)} runs: {csv_path}, {md_path}")
+        state = {"evaluate": "trained, not evaluated", "resume": "part-trained"}
+        for run in missing:
+            print(f"  {run.name}: {state.get(sweep.run_status(run), 'not started')}")
+        return 0
     sweep.check_out_dir(runs, args.resume)
     todo = [run for run in runs if sweep.run_status(run) != "done"]
     print(f"{len(runs)} runs, {len(runs) - len(todo)} finished (skipped), {len(todo)} to run")

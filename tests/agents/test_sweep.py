@@ -295,6 +295,30 @@ def test_cli_without_ray_says_how_to_install_it(
     assert err.count("\n") == 1 and "needs ray; install it with: pip install" in err
 
 
+def test_cli_tables_only_gathers_what_is_there_and_runs_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # nothing may start Ray
+    out = tmp_path / "out"
+    config = _write(tmp_path / "s.yaml", _data(seeds=[0, 1]))
+    args = ["agent", "sweep", "--config", str(config), "--out", str(out), "--tables-only"]
+    assert main(args) == 2
+    assert "does not exist" in capsys.readouterr().err
+    runs = _runs(tmp_path, seeds=[0, 1])
+    _trained(runs[0], 32)
+    write_json(_report(runs[0], _episodes([True, False], [20.0, 24.0]), 32), runs[0].report_path)
+    _trained(runs[1], 32)
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "table of 1 runs" in printed
+    assert "fast/seed1: trained, not evaluated" in printed and "slow/seed0: not started" in printed
+    rows = list(csv.DictReader(io.StringIO((out / sweep.TABLE_CSV).read_text())))
+    assert [(r["variant"], r["seed"], r["collision_rate"]) for r in rows] == [("fast", "0", "0.5")]
+    assert not (runs[1].report_path).exists()  # not evaluated either
+    assert main([*args, "--num-cpus", "2"]) == 2
+    assert "--tables-only: runs nothing" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_local_sweep_on_two_workers_then_resume_skips_the_finished_runs(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
