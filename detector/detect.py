@@ -78,7 +78,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 import torch
 
-from detector.boxes.nms import nms_bev
+from detector.boxes.nms import PROPOSAL_BOX_NMS_IOU, nms_bev
 from detector.condition import CONDITION_FEATURES, condition_features
 from detector.conformal.calibrators import (
     CALIBRATION_KINDS,
@@ -130,6 +130,13 @@ class DetectorConfig:
     """RGB heatmap peaks below this are no proposals, in [0, 1]."""
     max_proposals: int = 20
     """Most RGB proposals per frame, >= 1."""
+    proposal_box_nms_iou: float | None = PROPOSAL_BOX_NMS_IOU
+    """How the RGB heatmap's cells become proposals: a value in [0, 1], every cell over
+    the threshold with greedy 2D NMS of the decoded boxes at that IoU, which keeps a
+    near car whose centre cell neighbours a far car's (the car ahead in the ego's
+    lane, below the cars further on); ``None``, the 3 x 3 local maxima of CenterNet,
+    which drop it (``ProposalNet.decode``; docs/detector.md, Pipeline). A checkpoint's
+    calibration holds for the setting it was calibrated with."""
     merge_iou: float = 0.5
     """2D IoU above which a LiDAR proposal confirms an RGB one, in [0, 1]."""
     score_threshold: float = 0.05
@@ -173,6 +180,13 @@ class DetectorConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ConfigError(f"DetectorConfig.{name} must lie in [0, 1], got {value}")
+        iou = self.proposal_box_nms_iou
+        if iou is not None and not (
+            isinstance(iou, float | int) and not isinstance(iou, bool) and 0.0 <= iou <= 1.0
+        ):
+            raise ConfigError(
+                f"DetectorConfig.proposal_box_nms_iou must be None or lie in [0, 1], got {iou!r}"
+            )
         if isinstance(self.max_proposals, bool) or self.max_proposals < 1:
             raise ConfigError(
                 f"DetectorConfig.max_proposals must be an int >= 1, got {self.max_proposals}"
@@ -480,7 +494,11 @@ class MCFFDetector:
         """The proposal network's boxes on ``frame.image`` (none for a blank image)."""
         cfg = self.config
         return self.proposal_net.propose(
-            frame.image, cfg.proposal_score_threshold, cfg.max_proposals, self._proposal_heads
+            frame.image,
+            cfg.proposal_score_threshold,
+            cfg.max_proposals,
+            self._proposal_heads,
+            box_nms_iou=cfg.proposal_box_nms_iou,
         )[0]
 
     def lidar_proposals(

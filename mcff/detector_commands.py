@@ -53,6 +53,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from detector.boxes.nms import PROPOSAL_BOX_NMS_IOU
 from detector.conformal.calibrators import CALIBRATION_KINDS
 from detector.errors import DataError
 from mcff.arguments import (
@@ -358,6 +359,32 @@ def _add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
 
 
+def _box_nms_iou(text: str) -> float | None:
+    """``--proposal-box-nms-iou``: an IoU in [0, 1], or ``peaks`` (CenterNet's 3 x 3 maxima)."""
+    if text == "peaks":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"an IoU in [0, 1] or 'peaks', got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"an IoU in [0, 1] or 'peaks', got {text!r}")
+    return value
+
+
+def _add_proposal_box_nms(parser: argparse.ArgumentParser) -> None:
+    default = PROPOSAL_BOX_NMS_IOU
+    parser.add_argument(
+        "--proposal-box-nms-iou",
+        type=_box_nms_iou,
+        default=default,
+        metavar="IOU|peaks",
+        help="how the RGB heatmap becomes proposals: greedy 2D NMS of every cell's box at "
+        f"this IoU (default {default}), or 'peaks', its 3 x 3 maxima (checkpoints "
+        "calibrated before 2026-12-24's third round); calibrate and predict alike",
+    )
+
+
 def _add_lidar_set(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--lidar-set",
@@ -468,6 +495,7 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         default="merged",
         help="proposal source (use the test-time one)",
     )
+    _add_proposal_box_nms(ca)
     ca.add_argument(
         "--nmi-edges",
         type=_edges,
@@ -517,6 +545,14 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         help="Mondrian bins (or condition groups) of the clear range, >= 1 "
         "(default: ClearRangeConfig's)",
     )
+    ca.add_argument(
+        "--clear-range-detected-share",
+        type=float,
+        default=None,
+        metavar="SHARE",
+        help="the share of visible cars the score threshold keeps detected (conformal risk "
+        "control), in (0, 1) (default: ClearRangeConfig's 0.93)",
+    )
     _add_lidar_set(ca)
     _add_progress(ca)
     _add_json(ca)
@@ -538,6 +574,7 @@ def _register_lifecycle(commands: argparse._SubParsersAction) -> None:
         help="bounds to write (default boxwise: all 8 corners at once, what the clear range uses)",
     )
     pr.add_argument("--proposals", choices=PROPOSAL_SOURCES, default="merged")
+    _add_proposal_box_nms(pr)
     pr.add_argument("--out", required=True, type=Path, metavar="PRED", help="prediction folder")
     pr.add_argument("--overwrite", action="store_true", help="allow a non-empty PRED")
     _add_lidar_set(pr)
@@ -769,7 +806,11 @@ def run_calibrate(args: argparse.Namespace) -> int:
                 progress=not args.no_progress,
                 match_iou=args.match_iou,
                 nmi_edges=args.nmi_edges or DEFAULT_NMI_EDGES,
-                detector_config=DetectorConfig(proposals=args.proposals, calibration="none"),
+                detector_config=DetectorConfig(
+                    proposals=args.proposals,
+                    calibration="none",
+                    proposal_box_nms_iou=args.proposal_box_nms_iou,
+                ),
                 nmi_bins=args.nmi_bins,
                 nmi_bins_split=args.nmi_bins_split,
                 lidar_overrides=lidar_overrides,
@@ -812,17 +853,25 @@ def _clear_range_config(args: argparse.Namespace) -> Any:
         for name, value in (
             ("mondrian_by", args.clear_range_mondrian),
             ("mondrian_bins", args.clear_range_bins),
+            ("target_detected_share", args.clear_range_detected_share),
         )
         if value is not None
     }
     if not given:
         return None
     if not args.clear_range:
-        raise InputError("--clear-range-mondrian / --clear-range-bins need --clear-range")
+        raise InputError(
+            "--clear-range-mondrian / --clear-range-bins / --clear-range-detected-share "
+            "need --clear-range"
+        )
     try:
         return ClearRangeConfig(alpha=args.alpha, **given)
     except ValueError as exc:
-        flag = "--clear-range-bins" if "mondrian_bins" in str(exc) else "--clear-range-mondrian"
+        flags = {
+            "mondrian_bins": "--clear-range-bins",
+            "target_detected_share": "--clear-range-detected-share",
+        }
+        flag = next((f for k, f in flags.items() if k in str(exc)), "--clear-range-mondrian")
         raise InputError(f"argument {flag}: {exc}") from None
 
 
@@ -864,7 +913,11 @@ def run_predict(args: argparse.Namespace) -> int:
         lidar_overrides = _lidar_overrides(args.lidar_set)
         detector = MCFFDetector.from_checkpoint(
             args.checkpoint,
-            DetectorConfig(proposals=args.proposals, calibration=args.calibration),
+            DetectorConfig(
+                proposals=args.proposals,
+                calibration=args.calibration,
+                proposal_box_nms_iou=args.proposal_box_nms_iou,
+            ),
             lidar_overrides,
         )
     except (InputError, CheckpointError, ValueError) as exc:

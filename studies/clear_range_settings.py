@@ -9,7 +9,7 @@ data). The detector runs once per frame with box-wise bounds and its clear
 range off, so every detection it reports at its configured threshold is
 seen (cached per folder in ``--cache``). Each setting (``BY:BINS``, the
 clear range's ``mondrian_by`` and ``mondrian_bins``; the other fields are
-``ClearRangeConfig``'s defaults) is fitted on the calibration frames with
+``ClearRangeConfig``'s defaults, but ``--detected-share``) is fitted on the calibration frames with
 seed 0, as ``mcff detector calibrate`` fits it, and judged on all validation
 frames together, per weather: the accounted and detected shares of the
 visible cars and the median clear range of the ego's corridor. A validation
@@ -52,17 +52,22 @@ def compare_settings(
     val: tuple[VisibleCars, np.ndarray, np.ndarray],
     settings: Sequence[tuple[str, int]],
     seed: int = 0,
+    target_detected_share: float | None = None,
 ) -> list[dict[str, Any]]:
     """One row per setting: ``lambda`` and, for ``"all"`` and each weather present, the
     accounted share, detected share, median ego range (m) and visible cars.
 
-    ``cal`` (cars, phi (n, F)); ``val`` (cars, phi (m, F), weather (m,)).
+    ``cal`` (cars, phi (n, F)); ``val`` (cars, phi (m, F), weather (m,));
+    ``target_detected_share`` step 1's target (None: ``ClearRangeConfig``'s).
     """
+    shared = (
+        {} if target_detected_share is None else {"target_detected_share": target_detected_share}
+    )
     cal_cars, cal_phi = cal
     val_cars, val_phi, weather = val
     rows = []
     for by, bins in settings:
-        config = ClearRangeConfig(mondrian_by=by, mondrian_bins=bins)  # type: ignore[arg-type]
+        config = ClearRangeConfig(mondrian_by=by, mondrian_bins=bins, **shared)  # type: ignore[arg-type]
         fitted = ClearRangeCalibrator(config).fit(
             cal_cars, cal_phi, np.random.default_rng(seed), feature_names=CONDITION_FEATURES
         )
@@ -158,6 +163,13 @@ def main() -> None:
         default=None,
         help="BY:BINS, repeatable (default range:3 condition:2 condition:3 condition:4)",
     )
+    parser.add_argument(
+        "--detected-share",
+        type=float,
+        default=None,
+        help="step 1's target detected share (ClearRangeConfig.target_detected_share; "
+        "default its 0.93)",
+    )
     parser.add_argument("--cache", type=Path, default=None, help="folder for the detections")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
@@ -170,7 +182,7 @@ def main() -> None:
         np.concatenate([p[1] for p in parts]),
         np.concatenate([p[2] for p in parts]),
     )
-    rows = compare_settings((stack_frames(per), cal_phi), val, settings)
+    rows = compare_settings((stack_frames(per), cal_phi), val, settings, 0, args.detected_share)
     print(markdown(rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -8,6 +8,10 @@ import numpy as np
 
 from detector.boxes.iou import iou_2d, iou_bev
 
+PROPOSAL_BOX_NMS_IOU = 0.5
+"""The 2D IoU of the RGB proposals' box NMS (``DetectorConfig.proposal_box_nms_iou``),
+chosen on validation: 0.5 kept more of the cars than 0.3 (docs/detector.md)."""
+
 
 def check_iou_threshold(iou_threshold: float) -> None:
     """Raise ValueError unless ``iou_threshold`` lies in [0, 1]."""

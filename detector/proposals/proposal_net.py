@@ -45,6 +45,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 from tqdm.auto import tqdm
 
+from detector.boxes.nms import check_iou_threshold, nms_2d
 from detector.errors import ConfigError
 from detector.frames import Frame
 from detector.proposals.proposal_set import SOURCE_RGB, Proposals
@@ -412,23 +413,33 @@ class ProposalNet(nn.Module):
         score_threshold: float = 0.3,
         max_proposals: int = 20,
         image_hw: tuple[int, int] | None = None,
+        box_nms_iou: float | None = None,
     ) -> list[Proposals]:
         """Heads -> per-image ``Proposals`` (``SOURCE_RGB``), best score first.
 
         Peaks are the cells equal to the 3 x 3 maximum of the heatmap
-        probabilities; the ``max_proposals`` best above ``score_threshold``
-        are kept. With ``image_hw`` the boxes are clipped to ``[0, W] x [0, H]``.
+        probabilities (CenterNet's), or, with ``box_nms_iou`` in [0, 1], every
+        cell, its decoded box kept unless a higher-scored kept box overlaps it
+        at 2D IoU above ``box_nms_iou``: at stride 8 the centres of a near car
+        and of a far one just above it in the image are often one cell apart,
+        and the 3 x 3 maximum keeps only one of them. The ``max_proposals``
+        best above ``score_threshold`` are kept. With ``image_hw`` the boxes
+        are clipped to ``[0, W] x [0, H]``.
         """
         if not 0.0 <= score_threshold <= 1.0:
             raise ValueError(f"score_threshold must lie in [0, 1], got {score_threshold}")
         if max_proposals < 1:
             raise ValueError(f"max_proposals must be >= 1, got {max_proposals}")
+        if box_nms_iou is not None:
+            check_iou_threshold(box_nms_iou)
         stride = self.config.stride
         with torch.inference_mode():
             prob = torch.sigmoid(heads.heatmap[:, 0])  # (B, h, w)
-            peak = F.max_pool2d(prob[:, None], 3, stride=1, padding=1)[:, 0] == prob
+            keep = prob > score_threshold
+            if box_nms_iou is None:
+                keep &= F.max_pool2d(prob[:, None], 3, stride=1, padding=1)[:, 0] == prob
             # Few cells pass: gather and decode those only (this runs per frame).
-            b_idx, cy, cx = torch.nonzero(peak & (prob > score_threshold), as_tuple=True)
+            b_idx, cy, cx = torch.nonzero(keep, as_tuple=True)
             score = prob[b_idx, cy, cx].double().numpy()
             size = heads.size[b_idx, :, cy, cx].double().numpy()  # (P, 2)
             offset = heads.offset[b_idx, :, cy, cx].double().numpy()
@@ -442,7 +453,11 @@ class ProposalNet(nn.Module):
         out = []
         for b in range(prob.shape[0]):
             rows = np.flatnonzero(b_np == b)
-            rows = rows[np.argsort(-score[rows], kind="stable")[:max_proposals]]
+            if box_nms_iou is None:
+                rows = rows[np.argsort(-score[rows], kind="stable")]
+            else:
+                rows = rows[nms_2d(boxes[rows], score[rows], box_nms_iou)]
+            rows = rows[:max_proposals]
             out.append(
                 Proposals(
                     boxes=boxes[rows],
@@ -458,13 +473,15 @@ class ProposalNet(nn.Module):
         score_threshold: float = 0.3,
         max_proposals: int = 20,
         network: Callable[[torch.Tensor], ProposalHeads] | None = None,
+        box_nms_iou: float | None = None,
     ) -> list[Proposals]:
         """(B, H, W, 3) or (H, W, 3) uint8 RGB images -> per-image RGB proposals (eval mode).
 
         Images whose pixel standard deviation is below ``config.blank_std``
         (a blacked-out or frozen-grey camera) get none. ``network`` runs in place
         of this net's forward (the detector passes its frozen graphs of it,
-        :class:`~detector.model.frozen.FrozenProposalHeads`).
+        :class:`~detector.model.frozen.FrozenProposalHeads`); ``box_nms_iou`` as
+        for :meth:`decode`.
         """
         array = np.asarray(images)
         if array.ndim == 3:
@@ -484,7 +501,8 @@ class ProposalNet(nn.Module):
             std = ((flat * flat).mean(dim=1) - mean * mean).clamp_min(0.0).sqrt()
         if was_training:
             self.train()
-        out = self.decode(heads, score_threshold, max_proposals, image_hw=array.shape[1:3])
+        hw = (int(array.shape[1]), int(array.shape[2]))
+        out = self.decode(heads, score_threshold, max_proposals, hw, box_nms_iou)
         blank = std.numpy() < self.config.blank_std
         return [Proposals.empty() if blank[b] else p for b, p in enumerate(out)]
 

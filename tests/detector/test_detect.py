@@ -125,6 +125,8 @@ def test_finalise_bounds_contains_the_mean_and_caps_infinities():
         ("score_threshold", 1.5),
         ("nms_iou_bev", -0.1),
         ("max_proposals", 0),
+        ("proposal_box_nms_iou", 1.5),
+        ("proposal_box_nms_iou", "0.5"),
         ("num_threads", 0),
         ("max_half_width_m", float("inf")),
     ],

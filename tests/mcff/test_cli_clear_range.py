@@ -79,9 +79,16 @@ def test_calibrate_fits_condition_groups_and_refuses_bad_ones_first(
     state = load_checkpoint(out)["calibrators"][CHECKPOINT_KEY]["calibrator"]
     assert state["config"]["mondrian_by"] == "condition" and state["config"]["mondrian_bins"] == 2
     assert np.shape(state["group_centres"]) == (2, len(CONDITION_FEATURES))
+    share = tmp_path / "share.pt"
+    args = [*calibrate, "--checkpoint", str(checkpoint), "--out", str(share)]
+    assert main([*args, "--clear-range-detected-share", "0.6"]) == 0
+    state = load_checkpoint(share)["calibrators"][CHECKPOINT_KEY]["calibrator"]
+    assert state["config"]["target_detected_share"] == 0.6
     capsys.readouterr()
     for bad, flag in (
         (["--clear-range-bins", "0"], "--clear-range-bins"),
+        (["--clear-range-detected-share", "1.5"], "--clear-range-detected-share"),
+        (["--no-clear-range", "--clear-range-detected-share", "0.9"], "--clear-range"),
         (["--no-clear-range", "--clear-range-mondrian", "condition"], "--clear-range"),
     ):
         never = tmp_path / "never.pt"

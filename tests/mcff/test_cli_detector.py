@@ -162,6 +162,17 @@ def test_bad_choices_exit_2(tmp_path, checkpoint):
     assert exc.value.code == 2
 
 
+@pytest.mark.parametrize("value", ["1.5", "box", "-0.1"])
+@pytest.mark.parametrize("command", ["predict", "calibrate"])
+def test_a_bad_proposal_box_nms_iou_exits_2_naming_the_choices(tmp_path, capsys, command, value):
+    argv = ["detector", command, "--data", ".", "--checkpoint", "default", "--out", "x"]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--proposal-box-nms-iou", value])
+    assert exc.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--proposal-box-nms-iou: an IoU in [0, 1] or 'peaks'" in last
+
+
 def test_train_and_plot_check_their_input(tmp_path, capsys):
     out = tmp_path / "model.pt"
     assert main(["detector", "train", "--data", str(tmp_path / "nowhere"), "--out", str(out)]) == 2

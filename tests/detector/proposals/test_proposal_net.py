@@ -117,6 +117,50 @@ def test_decode_respects_threshold_and_max_proposals() -> None:
         model.decode(heads, max_proposals=0)
 
 
+def stacked_cars_heads(stride: int = 8) -> tuple[ProposalHeads, np.ndarray]:
+    """The heads of a near car and a far one just above it, centres one cell apart
+    (the far car's score the higher), and a second, weaker cell of the near car's
+    box: what the shipped net gives for a car ahead in the ego's lane."""
+    grid = output_shape((128, 416), stride)
+    heatmap = torch.full((1, 1, *grid), -20.0, dtype=torch.float64)
+    size = torch.zeros((1, 2, *grid), dtype=torch.float64)
+    offset = torch.full((1, 2, *grid), 0.5, dtype=torch.float64)
+    boxes = np.array([[196.0, 64.0, 216.0, 82.0], [210.0, 64.0, 214.0, 68.0]])  # near, far
+    cells = [(9, 25), (8, 26)]  # (row, col) of each centre at stride 8: diagonal neighbours
+    for (row, col), box, logit in zip(cells, boxes, (0.5, 2.0), strict=True):
+        w, h = box[2] - box[0], box[3] - box[1]
+        heatmap[0, 0, row, col] = logit
+        size[0, :, row, col] = torch.tensor([np.log(w / stride), np.log(h / stride)])
+        offset[0, :, row, col] = torch.tensor(
+            [(box[0] + box[2]) / 2 / stride - col, (box[1] + box[3]) / 2 / stride - row]
+        )
+    # The near car's box again from the neighbouring cell, a little shifted and weaker.
+    heatmap[0, 0, 9, 24] = 0.0
+    size[0, :, 9, 24] = size[0, :, 9, 25]
+    offset[0, :, 9, 24] = offset[0, :, 9, 25] + torch.tensor([0.9, 0.0], dtype=torch.float64)
+    return ProposalHeads(heatmap, size, offset), boxes
+
+
+def test_box_nms_keeps_a_near_car_whose_centre_cell_neighbours_a_far_cars() -> None:
+    model = ProposalNet(ProposalNetConfig(stride=8))
+    heads, boxes = stacked_cars_heads()
+    # CenterNet's 3 x 3 maximum: the far car's peak suppresses the near car's cell.
+    (peaks,) = model.decode(heads, score_threshold=0.3)
+    np.testing.assert_allclose(peaks.boxes, boxes[1:], atol=1e-9)
+    # Box NMS: both cars, best score first; the near car's weaker duplicate cell
+    # (its box 0.8 px to the left: IoU 0.92) is suppressed.
+    (kept,) = model.decode(heads, score_threshold=0.3, box_nms_iou=0.5)
+    np.testing.assert_allclose(kept.boxes, boxes[::-1], atol=1e-9)
+    assert kept.scores[0] > kept.scores[1] > 0.3
+    # An IoU threshold above the duplicate's overlap keeps it too.
+    (loose,) = model.decode(heads, score_threshold=0.3, box_nms_iou=0.95)
+    assert len(loose) == 3
+    duplicate = loose.boxes[2:]
+    assert iou_2d(duplicate, boxes[:1])[0, 0] == pytest.approx(19.2 / 20.8, rel=1e-9)
+    with pytest.raises(ValueError, match="iou_threshold"):
+        model.decode(heads, box_nms_iou=1.5)
+
+
 @pytest.mark.parametrize(("stride", "hw"), [(8, (128, 416)), (4, (61, 99)), (8, (61, 99))])
 def test_heads_live_on_the_output_grid(stride: int, hw: tuple[int, int]) -> None:
     model = ProposalNet(ProposalNetConfig(stride=stride)).eval()
