@@ -509,6 +509,9 @@ def calibrate(
         "n": n,
         "mondrian_bins": [int(c) for c in counts],
         "proposals": config.proposals,
+        # How the RGB heatmap became proposals (None: its 3 x 3 maxima): the bounds and
+        # the clear range hold for that decoding.
+        "proposal_box_nms_iou": config.proposal_box_nms_iou,
         "lidar_overrides": dict(lidar_overrides or {}),
     }
     configs = dict(payload.get("configs", {}))
