@@ -4,7 +4,8 @@
         [--made-by "the command that trained it"] [--episodes 2]
 
 Copies ``RUN_DIR/final_model.zip`` to ``agents/checkpoints/`` under the
-name's file (``agents.evaluate.SHIPPED_POLICIES``) and writes its manifest
+name's file (without its TensorBoard folder, an absolute path of the machine
+that trained it) (``agents.evaluate.SHIPPED_POLICIES``) and writes its manifest
 beside it: the run's training fields (``RUN_DIR/manifest.json``), the
 equivalent ``mcff agent train`` command, the SHA-256 of the shipped detector
 checkpoint it was trained and replayed with, and the regression episodes:
@@ -20,7 +21,7 @@ import argparse
 import hashlib
 import json
 import shlex
-import shutil
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,22 @@ def train_command(manifest: dict[str, Any], out: str) -> str:
     if manifest.get("hidden_keys"):
         args += ["--hide-obs", ",".join(manifest["hidden_keys"])]
     return shlex.join([*args, "--out", out])
+
+
+def copy_without_log_path(model: Path, target: Path) -> None:
+    """Copy an SB3 zip with its ``tensorboard_log`` (the training machine's absolute
+    folder) cleared; every other member, the weights included, is copied byte for byte."""
+    with zipfile.ZipFile(model) as source:
+        members = [(info, source.read(info)) for info in source.infolist()]
+    tmp = target.with_name(f".{target.name}.tmp")
+    with zipfile.ZipFile(tmp, "w") as out:
+        for info, payload in members:
+            if info.filename == "data":
+                data = json.loads(payload)
+                data["tensorboard_log"] = None
+                payload = json.dumps(data, indent=4).encode()
+            out.writestr(info, payload)
+    tmp.replace(target)
 
 
 def regression_episodes(policy_spec: str, perception: str, episodes: int) -> list[dict[str, Any]]:
@@ -105,7 +122,7 @@ def main() -> None:
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
     target = SHIPPED_POLICIES[args.name]
-    shutil.copyfile(model, target)
+    copy_without_log_path(model, target)
     keys = ("algo", "perception", "hidden_keys", "weather", "env_kwargs", "timesteps", "seed")
     manifest: dict[str, Any] = {"name": args.name, **{k: trained.get(k) for k in keys}}
     manifest |= {

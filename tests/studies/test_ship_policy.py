@@ -1,11 +1,13 @@
-"""studies/ship_policy.py: the equivalent train command of a run's manifest."""
+"""studies/ship_policy.py: the equivalent train command of a run's manifest, the shipped zip."""
 
 from __future__ import annotations
 
+import json
 import shlex
+import zipfile
 from pathlib import Path
 
-from ship_policy import sha256, train_command
+from ship_policy import copy_without_log_path, sha256, train_command
 
 from agents.train import TrainConfig
 
@@ -44,3 +46,18 @@ def test_sha256_known_value(tmp_path: Path) -> None:
     path = tmp_path / "f"
     path.write_bytes(b"abc")
     assert sha256(path) == "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+
+
+def test_the_shipped_zip_drops_the_tensorboard_folder_and_keeps_the_rest(tmp_path: Path) -> None:
+    model = tmp_path / "final_model.zip"
+    data = {"tensorboard_log": "/somewhere/runs/x/tb", "gamma": 0.99, "n_steps": 256}
+    with zipfile.ZipFile(model, "w") as zf:
+        zf.writestr("data", json.dumps(data))
+        zf.writestr("policy.pth", b"\x00\x01weights")
+    target = tmp_path / "shipped.zip"
+    copy_without_log_path(model, target)
+    with zipfile.ZipFile(target) as zf:
+        assert zf.namelist() == ["data", "policy.pth"]
+        assert json.loads(zf.read("data")) == {**data, "tensorboard_log": None}
+        assert zf.read("policy.pth") == b"\x00\x01weights"
+    assert not list(tmp_path.glob(".*.tmp"))
