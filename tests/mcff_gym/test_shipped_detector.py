@@ -39,7 +39,8 @@ def test_the_default_checkpoint_detects_cars_in_generated_frames():
 
 
 # Measured when shipping (2026-12-24, the second and the third round's files alike) on the
-# frames below: accounted 0.972 of 36 visible cars (35 held). The floor leaves room for platform float drift, not for a worse calibration.
+# frames below: accounted 0.972 of 36 visible cars (35 held). The floor leaves room for
+# platform float drift, not for a worse calibration.
 ACCOUNTED_FLOOR = 0.85
 
 
