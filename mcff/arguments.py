@@ -59,6 +59,20 @@ def unit_interval(text: str) -> float:
     return value
 
 
+def box_nms_iou(text: str) -> float | None:
+    """``--proposal-box-nms-iou``: an IoU in [0, 1], or ``peaks`` (None: CenterNet's 3 x 3
+    maxima of the RGB heatmap)."""
+    if text == "peaks":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"an IoU in [0, 1] or 'peaks', got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"an IoU in [0, 1] or 'peaks', got {text!r}")
+    return value
+
+
 def positive_int_list(text: str) -> tuple[int, ...]:
     """Comma-separated integers >= 1, e.g. ``1,5,10``."""
     try:

@@ -57,6 +57,7 @@ from detector.boxes.nms import PROPOSAL_BOX_NMS_IOU
 from detector.conformal.calibrators import CALIBRATION_KINDS
 from detector.errors import DataError
 from mcff.arguments import (
+    box_nms_iou,
     check_writable,
     float_list,
     key_value,
@@ -359,24 +360,11 @@ def _add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write figures here")
 
 
-def _box_nms_iou(text: str) -> float | None:
-    """``--proposal-box-nms-iou``: an IoU in [0, 1], or ``peaks`` (CenterNet's 3 x 3 maxima)."""
-    if text == "peaks":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"an IoU in [0, 1] or 'peaks', got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"an IoU in [0, 1] or 'peaks', got {text!r}")
-    return value
-
-
 def _add_proposal_box_nms(parser: argparse.ArgumentParser) -> None:
     default = PROPOSAL_BOX_NMS_IOU
     parser.add_argument(
         "--proposal-box-nms-iou",
-        type=_box_nms_iou,
+        type=box_nms_iou,
         default=default,
         metavar="IOU|peaks",
         help="how the RGB heatmap becomes proposals: greedy 2D NMS of every cell's box at "

@@ -30,6 +30,7 @@ from detector.boxes.iou import iou_2d
 from detector.boxes.nms import PROPOSAL_BOX_NMS_IOU
 from detector.detect import DetectorConfig, MCFFDetector
 from detector.io.kitti import KittiDataset
+from mcff.arguments import box_nms_iou
 
 BINS_M = (0.0, 15.0, 30.0, 45.0, np.inf)
 """Depth bins of the table (m)."""
@@ -114,7 +115,8 @@ def main() -> None:
     )
     parser.add_argument(
         "--proposal-box-nms-iou",
-        default=str(PROPOSAL_BOX_NMS_IOU),
+        type=box_nms_iou,
+        default=PROPOSAL_BOX_NMS_IOU,
         help="IoU of the RGB proposals' box NMS, or 'peaks'",
     )
     parser.add_argument("--json", type=Path, default=None)
@@ -123,9 +125,8 @@ def main() -> None:
         parser.error(f"--iou must lie in (0, 1], got {args.iou}")
     if not (args.data / "ImageSets" / f"{args.split}.txt").is_file():
         parser.error(f"--data {args.data}: no split list ImageSets/{args.split}.txt")
-    nms = None if args.proposal_box_nms_iou == "peaks" else float(args.proposal_box_nms_iou)
     # Proposals need no calibrator: an uncalibrated training checkpoint works too.
-    config = DetectorConfig(calibration="none", proposal_box_nms_iou=nms)
+    config = DetectorConfig(calibration="none", proposal_box_nms_iou=args.proposal_box_nms_iou)
     detector = MCFFDetector.from_checkpoint(args.checkpoint, config)
     counts = recall_by_distance(
         detector, args.data, args.split, args.iou, args.min_height, args.lane_split
