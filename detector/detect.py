@@ -107,6 +107,10 @@ from detector.proposals.lidar import LidarProposalConfig, estimate_ground, lidar
 from detector.proposals.proposal_net import ProposalHeads, ProposalNet, ProposalNetConfig
 from detector.proposals.proposal_set import Proposals, merge_proposals, oracle_proposals
 
+UNRECORDED = "unrecorded"
+"""``MCFFDetector.calibrated_box_nms_iou`` of a detector whose checkpoint records no
+calibration (or that was built in memory): its decoding is not checked."""
+
 ProposalSource = Literal["merged", "rgb", "lidar", "oracle"]
 PROPOSAL_SOURCES: tuple[str, ...] = ("merged", "rgb", "lidar", "oracle")
 CALIBRATOR_CLASSES: dict[str, type[CoordinateCQR | BoxwiseCQR | NormalizedCQR | MondrianCQR]] = {
@@ -136,7 +140,8 @@ class DetectorConfig:
     near car whose centre cell neighbours a far car's (the car ahead in the ego's
     lane, below the cars further on); ``None``, the 3 x 3 local maxima of CenterNet,
     which drop it (``ProposalNet.decode``; docs/detector.md, Pipeline). A checkpoint's
-    calibration holds for the setting it was calibrated with."""
+    calibration holds for the setting it was calibrated with; loading a calibrated
+    checkpoint under another warns (``MCFFDetector._check_decoding``)."""
     merge_iou: float = 0.5
     """2D IoU above which a LiDAR proposal confirms an RGB one, in [0, 1]."""
     score_threshold: float = 0.05
@@ -308,6 +313,7 @@ class MCFFDetector:
         self.calibrators = dict(calibrators or {})
         self.calibrator = self._pick_calibrator(self.config.calibration)
         self.clear_range = self._load_clear_range()
+        self.calibrated_box_nms_iou: float | None | str = UNRECORDED
         with torch_threads(self.config.num_threads):
             # Batch norms folded once: the same outputs as eval mode, faster per frame.
             self.proposal_net = proposal_net.fused()
@@ -468,7 +474,7 @@ class MCFFDetector:
             raise CheckpointError(
                 f"checkpoint {where}: weights do not fit the stored configs: {exc}"
             ) from exc
-        return cls(
+        detector = cls(
             model,
             proposal_net,
             lidar_config,
@@ -476,6 +482,36 @@ class MCFFDetector:
             config=config,
             source=where,
         )
+        record = payload.get("meta", {}).get("calibration")
+        if isinstance(record, Mapping):
+            # Calibrations from before the box NMS existed ran the 3 x 3 peaks.
+            detector.calibrated_box_nms_iou = record.get("proposal_box_nms_iou")
+        detector._check_decoding()
+        return detector
+
+    def _check_decoding(self) -> None:
+        """Warn when the RGB decoding differs from the one the bounds were calibrated with.
+
+        The bounds and the clear range are fitted on the proposals one decoding makes;
+        under another their level is not the one calibrated. Ablations may want that,
+        so it is a warning, not an error; uncalibrated runs (``calibration="none"``, as
+        ``calibrate`` itself loads) are not checked."""
+        recorded = self.calibrated_box_nms_iou
+        if recorded is UNRECORDED or self.config.calibration == "none":
+            return
+        wanted = self.config.proposal_box_nms_iou
+        if (recorded is None) != (wanted is None) or (
+            recorded is not None and wanted is not None and float(recorded) != float(wanted)
+        ):
+            name = {None: "3 x 3 peaks"}
+            warnings.warn(
+                f"checkpoint {self.source} was calibrated with RGB decoding "
+                f"{name.get(recorded, f'box NMS {recorded}')} (proposal_box_nms_iou), but "
+                f"runs with {name.get(wanted, f'box NMS {wanted}')}: its bounds and clear "
+                "range do not hold at their calibrated level; recalibrate, or set "
+                f"DetectorConfig(proposal_box_nms_iou={recorded!r})",
+                stacklevel=3,
+            )
 
     def with_config(self, config: DetectorConfig) -> MCFFDetector:
         """The same networks and calibrators under another :class:`DetectorConfig`."""
@@ -483,6 +519,7 @@ class MCFFDetector:
         out.__dict__.update(self.__dict__)
         out.config = config
         out.calibrator = self._pick_calibrator(config.calibration)
+        out._check_decoding()
         if config.frozen_graphs != self.config.frozen_graphs:
             out._set_networks()
         out.last_timings = DetectorTimings()

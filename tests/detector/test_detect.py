@@ -146,3 +146,66 @@ def test_num_threads_is_restored(detector, frame):
     one = detector.with_config(DetectorConfig(calibration="none", num_threads=1))
     one.detect(frame)
     assert torch.get_num_threads() == before
+
+
+def _with_recorded_decoding(source, path, recorded) -> None:
+    """``source`` rewritten with a calibration record of RGB decoding ``recorded``."""
+    from detector.io.checkpoint import load_checkpoint, save_checkpoint
+
+    payload = load_checkpoint(source)
+    meta = dict(payload.get("meta", {}))
+    meta["calibration"] = {"split": "val"}
+    if recorded != "absent":
+        meta["calibration"]["proposal_box_nms_iou"] = recorded
+    save_checkpoint(
+        path,
+        configs=payload["configs"],
+        models=payload["models"],
+        calibrators=payload.get("calibrators", {}),
+        meta=meta,
+    )
+
+
+@pytest.mark.parametrize(
+    ("recorded", "wanted", "warns"),
+    [
+        (0.5, 0.5, False),
+        (0.5, 0.7, True),
+        (0.5, None, True),
+        (None, None, False),
+        (None, 0.5, True),
+        ("absent", 0.5, True),  # calibrated before the box NMS: the 3 x 3 peaks
+        ("absent", None, False),
+    ],
+)
+def test_a_decoding_other_than_the_calibrated_one_warns(
+    untrained_checkpoint, tmp_path, recwarn, recorded, wanted, warns
+):
+    path = tmp_path / "recorded.pt"
+    _with_recorded_decoding(untrained_checkpoint, path, recorded)
+    config = DetectorConfig(calibration="coordinate", proposal_box_nms_iou=wanted)
+    detector = MCFFDetector.from_checkpoint(path, config)
+    hits = [w for w in recwarn if "calibrated with RGB decoding" in str(w.message)]
+    assert len(hits) == int(warns)
+    if warns:
+        assert str(path) in str(hits[0].message)
+    # Uncalibrated runs (as `calibrate` loads) and a switch back are not warned about.
+    recwarn.clear()
+    detector.with_config(DetectorConfig(calibration="none", proposal_box_nms_iou=wanted))
+    assert not [w for w in recwarn if "calibrated with RGB decoding" in str(w.message)]
+
+
+def test_a_checkpoint_without_a_calibration_record_is_not_checked(untrained_checkpoint, recwarn):
+    MCFFDetector.from_checkpoint(
+        untrained_checkpoint, DetectorConfig(calibration="coordinate", proposal_box_nms_iou=None)
+    )
+    assert not [w for w in recwarn if "calibrated with RGB decoding" in str(w.message)]
+
+
+def test_the_shipped_checkpoint_runs_with_the_decoding_it_was_calibrated_with(recwarn):
+    from detector.io.checkpoint import load_checkpoint
+
+    record = load_checkpoint("default")["meta"]["calibration"]
+    assert record["proposal_box_nms_iou"] == DetectorConfig().proposal_box_nms_iou
+    MCFFDetector.from_checkpoint("default")
+    assert not [w for w in recwarn if "calibrated with RGB decoding" in str(w.message)]
