@@ -503,11 +503,13 @@ class MCFFDetector:
         if (recorded is None) != (wanted is None) or (
             recorded is not None and wanted is not None and float(recorded) != float(wanted)
         ):
-            name = {None: "3 x 3 peaks"}
+
+            def name(iou: object) -> str:
+                return "3 x 3 peaks" if iou is None else f"box NMS {iou}"
+
             warnings.warn(
-                f"checkpoint {self.source} was calibrated with RGB decoding "
-                f"{name.get(recorded, f'box NMS {recorded}')} (proposal_box_nms_iou), but "
-                f"runs with {name.get(wanted, f'box NMS {wanted}')}: its bounds and clear "
+                f"checkpoint {self.source} was calibrated with RGB decoding {name(recorded)} "
+                f"(proposal_box_nms_iou), but runs with {name(wanted)}: its bounds and clear "
                 "range do not hold at their calibrated level; recalibrate, or set "
                 f"DetectorConfig(proposal_box_nms_iou={recorded!r})",
                 stacklevel=3,
