@@ -73,6 +73,7 @@ def collect(
 def fit_lines(result: TradeoffResult, speeds: list[float]) -> list[str]:
     b0, b1, b2 = result.coef
     low, high = result.odds_ratio_ci
+    (pl, ph), (ql, qh) = result.odds_ratio_profile_ci, result.odds_ratio_quasi_ci
     flip = "exact" if result.sign_flip_exact else "random"
     rows = [
         [
@@ -88,7 +89,9 @@ def fit_lines(result: TradeoffResult, speeds: list[float]) -> list[str]:
         f" {result.se[2]:.2f})",
         "",
         f"- odds ratio {result.a} / {result.b} at equal mean speed: **{result.odds_ratio:.2f}**"
-        f" (Wald 95 % [{low:.2f}, {high:.2f}])",
+        f" (Wald 95 % [{low:.2f}, {high:.2f}]; profile likelihood [{pl:.2f}, {ph:.2f}],"
+        f" quasi-binomial [{ql:.2f}, {qh:.2f}])"
+        + (f"; separated: no run of {result.separated} crashed" if result.separated else ""),
         f"- likelihood-ratio test of no offset: chi2 = {result.lr_statistic:.2f},"
         f" p = {result.lr_p:.3g}",
         f"- the same, quasi-binomial (dispersion {result.dispersion:.2f}):"

@@ -158,10 +158,14 @@ def fit_logistic(
     episodes: np.ndarray,
     max_iter: int = 200,
     tol: float = 1e-10,
+    offset: np.ndarray | None = None,
+    start: np.ndarray | None = None,
 ) -> LogisticFit:
-    """Maximum-likelihood ``logit p = design @ coef`` for ``crashes ~ Binomial(episodes, p)``.
+    """Maximum-likelihood ``logit p = offset + design @ coef``, ``crashes ~ Binomial(episodes, p)``.
 
-    ``design`` (n, n_coef); ``crashes`` and ``episodes`` (n,). Newton's method
+    ``design`` (n, n_coef); ``crashes``, ``episodes`` and ``offset`` (n,; default 0),
+    the offset a fixed part of the linear predictor; ``start`` (n_coef,) the first
+    iterate (default 0; a nearby fit's keeps Newton in range under a large offset). Newton's method
     with step halving, so the log-likelihood never falls. Where the data are
     separated (e.g. a group with no crash) the maximum lies at infinity: the
     iterations then stop once a step gains less than ``tol``, with a large
@@ -176,17 +180,20 @@ def fit_logistic(
         )
     if np.any(n < 1) or np.any(k < 0) or np.any(k > n):
         raise ValueError("counts must satisfy 0 <= crashes <= episodes, episodes >= 1")
-    beta = np.zeros(x.shape[1])
-    ll = _log_likelihood(x @ beta, k, n)
+    o = np.zeros_like(k) if offset is None else np.asarray(offset, dtype=np.float64)
+    if o.shape != k.shape:
+        raise ValueError(f"offset must be (n,) like the counts, got {o.shape}")
+    beta = np.zeros(x.shape[1]) if start is None else np.array(start, dtype=np.float64)
+    ll = _log_likelihood(o + x @ beta, k, n)
     for _ in range(max_iter):
-        p = _sigmoid(x @ beta)
+        p = _sigmoid(o + x @ beta)
         gradient = x.T @ (k - n * p)
         information = x.T @ ((n * p * (1.0 - p))[:, None] * x)
         step = np.linalg.lstsq(information, gradient, rcond=None)[0]
         t = 1.0
         while t > 1e-10:
             candidate = beta + t * step
-            ll_new = _log_likelihood(x @ candidate, k, n)
+            ll_new = _log_likelihood(o + x @ candidate, k, n)
             if ll_new >= ll - 1e-12:
                 break
             t *= 0.5
@@ -195,7 +202,7 @@ def fit_logistic(
         beta, gain, ll = candidate, ll_new - ll, ll_new
         if gain < tol:
             break
-    p = _sigmoid(x @ beta)
+    p = _sigmoid(o + x @ beta)
     information = x.T @ ((n * p * (1.0 - p))[:, None] * x)
     try:
         covariance = np.linalg.inv(information)
@@ -207,6 +214,91 @@ def fit_logistic(
 def chi2_1_sf(statistic: float) -> float:
     """P(X >= statistic) for a chi-squared variable with one degree of freedom."""
     return math.erfc(math.sqrt(max(statistic, 0.0) / 2.0))
+
+
+CHI2_1_95 = 1.959963984540054**2
+"""The 0.95 quantile of a chi-squared variable with one degree of freedom."""
+
+
+def profile_interval(
+    design: np.ndarray,
+    crashes: np.ndarray,
+    episodes: np.ndarray,
+    column: int,
+    fit: LogisticFit,
+    threshold: float = CHI2_1_95,
+    span: float = 30.0,
+    step: float = 0.25,
+) -> tuple[float, float]:
+    """Profile-likelihood interval of ``coef[column]``: the values ``c`` whose deviance
+    ``2 (fit.log_likelihood - max ll with coef[column] = c)`` is at most ``threshold``.
+
+    Walked out from the estimate in steps of ``step`` (log odds), each edge refined by
+    bisection; an interval that reaches ``span`` from 0 is open there (+-inf). Unlike
+    the Wald interval it stays finite on the side the data inform when a group never
+    crashed (a separated fit, whose maximum lies at infinity and which ``fit``
+    approaches). ``threshold``: ``CHI2_1_95`` for 95 %, times the dispersion for the
+    quasi-binomial. Returns (-inf, inf) if no value of the span is inside.
+    """
+    x = np.asarray(design, dtype=np.float64)
+    rest = [c for c in range(x.shape[1]) if c != column]
+    warm: dict[float, np.ndarray] = {float(fit.coef[column]): np.asarray(fit.coef)[rest]}
+
+    def inside(value: float) -> bool:
+        # Newton started from 0 can leave the range of a large offset (predicted rates of
+        # exactly 0 or 1), and one started from a separated fit can stall there: both
+        # starts are tried (the nearest value's fit as the second), the better kept.
+        near = min(warm, key=lambda c: abs(c - value))
+        offset = value * x[:, column]
+        sub = max(
+            (
+                fit_logistic(x[:, rest], crashes, episodes, offset=offset, start=begin)
+                for begin in (None, warm[near])
+            ),
+            key=lambda f: f.log_likelihood,
+        )
+        warm[value] = sub.coef
+        # The full fit of a separated model only approaches its supremum: never below 0.
+        best = max(fit.log_likelihood, sub.log_likelihood)
+        return 2.0 * (best - sub.log_likelihood) <= threshold
+
+    # The deviance is convex in c, so the values inside form one interval around the
+    # estimate (clipped to the span: a separated fit's estimate runs off to infinity).
+    start = min(max(float(fit.coef[column]), -span), span)
+    if not inside(start):
+        grid = [float(c) for c in np.arange(-span, span + step / 2, step)]
+        hits = [c for c in grid if inside(c)]
+        if not hits:
+            return -math.inf, math.inf
+        start = hits[0]
+
+    def edge(good: float, bad: float) -> float:
+        for _ in range(40):
+            middle = 0.5 * (good + bad)
+            good, bad = (middle, bad) if inside(middle) else (good, middle)
+        return 0.5 * (good + bad)
+
+    ends = []
+    for direction in (-1.0, 1.0):
+        good = start
+        while True:
+            candidate = good + direction * step
+            if abs(candidate) > span:
+                ends.append(direction * math.inf)
+                break
+            if not inside(candidate):
+                ends.append(edge(good, candidate))
+                break
+            good = candidate
+    return ends[0], ends[1]
+
+
+def _exp(x: float) -> float:
+    """exp with +-inf kept and overflow as inf."""
+    try:
+        return math.exp(x)
+    except OverflowError:
+        return math.inf
 
 
 # --- the trade-off ----------------------------------------------------------------
@@ -223,9 +315,16 @@ class TradeoffResult:
     """(b0, b1 per m/s, b2)."""
     se: tuple[float, float, float]
     odds_ratio: float
-    """exp(b2)."""
+    """exp(b2); inf (or 0) when only A's (or only B's) runs crashed, NaN when none did."""
     odds_ratio_ci: tuple[float, float]
-    """Wald 95 % interval of exp(b2) (0 or inf where the fit is separated)."""
+    """Wald 95 % interval of exp(b2) ((0, inf) where the fit is separated)."""
+    odds_ratio_profile_ci: tuple[float, float]
+    """Profile-likelihood 95 % interval of exp(b2) (:func:`profile_interval`): finite on the
+    side the data inform when the fit is separated."""
+    odds_ratio_quasi_ci: tuple[float, float]
+    """The same with the deviance divided by ``dispersion`` (quasi-binomial), wider by it."""
+    separated: str
+    """``""``, or which perceptions' runs have no crash at all (the MLE of b2 is infinite)."""
     lr_statistic: float
     lr_p: float
     dispersion: float
@@ -326,19 +425,42 @@ def fit_tradeoff(
     dispersion = max(1.0, pearson / (len(chosen) - 3)) if len(chosen) > 3 else math.inf
     se = np.sqrt(np.clip(np.diag(full.covariance), 0.0, np.inf))
     b2, se2 = float(full.coef[2]), float(se[2])
-    low, high = (
-        (math.exp(b2 - 1.96 * se2), math.exp(b2 + 1.96 * se2))
-        if math.isfinite(se2)
-        else (0.0, math.inf)
-    )
+    # Newton stops a separated fit at a large b2 with a huge variance: its point and
+    # Wald interval say nothing, the profile likelihood still bounds one side.
+    no_crash = [side for side in (a, b) if not k[is_a == (side == a)].any()]
+    separated = " and ".join(no_crash)
+    if separated:
+        odds_ratio = math.nan if len(no_crash) == 2 else (0.0 if no_crash == [a] else math.inf)
+        low, high = 0.0, math.inf
+    else:
+        odds_ratio = _exp(b2)
+        low, high = (
+            (_exp(b2 - 1.96 * se2), _exp(b2 + 1.96 * se2))
+            if math.isfinite(se2)
+            else (0.0, math.inf)
+        )
+    if len(no_crash) == 2:
+        profile = quasi = (0.0, math.inf)
+    else:
+        profile_b2 = profile_interval(design, k, n, 2, full)
+        quasi_b2 = (
+            profile_interval(design, k, n, 2, full, threshold=CHI2_1_95 * dispersion)
+            if math.isfinite(dispersion)
+            else (-math.inf, math.inf)
+        )
+        profile = (_exp(profile_b2[0]), _exp(profile_b2[1]))
+        quasi = (_exp(quasi_b2[0]), _exp(quasi_b2[1]))
     return TradeoffResult(
         a=a,
         b=b,
         reference_speed_mps=reference,
         coef=(float(full.coef[0]), float(full.coef[1]), b2),
         se=(float(se[0]), float(se[1]), se2),
-        odds_ratio=math.exp(b2),
+        odds_ratio=odds_ratio,
         odds_ratio_ci=(low, high),
+        odds_ratio_profile_ci=profile,
+        odds_ratio_quasi_ci=quasi,
+        separated=separated,
         lr_statistic=lr,
         lr_p=chi2_1_sf(lr),
         dispersion=dispersion,

@@ -12,6 +12,7 @@ from tradeoff import (
     chi2_1_sf,
     fit_logistic,
     fit_tradeoff,
+    profile_interval,
     read_runs,
     speed_bands,
     write_runs,
@@ -301,3 +302,65 @@ def test_dispersion_is_the_pearson_statistic_per_residual_degree_of_freedom() ->
         ]
     )
     assert tidy.dispersion == 1.0 and tidy.quasi_p == pytest.approx(tidy.lr_p)
+
+
+def _brute_profile_deviance(theta: float, k_a: int, n_a: int, n_b: int, best: float) -> float:
+    """2 (best - max over the B logit of the two-group log-likelihood at log OR theta), B
+    with no crash, by a dense grid over the B logit (independent of the Newton fit)."""
+    beta = np.linspace(-40.0, 5.0, 400_001)
+    ll = k_a * (beta + theta) - n_a * np.logaddexp(0, beta + theta) - n_b * np.logaddexp(0, beta)
+    return 2.0 * (best - float(ll.max()))
+
+
+def test_profile_interval_of_a_group_that_never_crashed_is_open_on_one_side() -> None:
+    # A: 6 of 150 crash, B: 0 of 300. The log odds ratio's MLE is +inf; the profile
+    # likelihood still bounds it below, where the deviance from the supremum is 3.84.
+    design = np.array([[1.0, 1.0], [1.0, 0.0]])
+    k, n = np.array([6.0, 0.0]), np.array([150.0, 300.0])
+    fit = fit_logistic(design, k, n)
+    low, high = profile_interval(design, k, n, 1, fit)
+    assert high == math.inf
+    supremum = 6 * math.log(6 / 150) + 144 * math.log(144 / 150)
+    assert fit.log_likelihood == pytest.approx(supremum, abs=1e-6)
+    assert _brute_profile_deviance(low, 6, 150, 300, supremum) == pytest.approx(3.8415, abs=2e-3)
+    assert 0.5 < low < 3.0  # a few crashes against none: clearly above 0, not by much
+
+
+def test_profile_interval_matches_wald_with_many_episodes_and_agrees_with_the_lr_test() -> None:
+    design = np.array([[1.0, 0.0], [1.0, 1.0]])
+    k, n = np.array([3000.0, 1200.0]), np.array([10_000.0, 8_000.0])
+    fit = fit_logistic(design, k, n)
+    low, high = profile_interval(design, k, n, 1, fit)
+    se = math.sqrt(fit.covariance[1, 1])
+    assert low == pytest.approx(fit.coef[1] - 1.96 * se, abs=0.01)
+    assert high == pytest.approx(fit.coef[1] + 1.96 * se, abs=0.01)
+    # 0 lies outside the interval exactly when the likelihood-ratio test rejects at 0.05.
+    small_k = np.array([30.0, 18.0])
+    small_n = np.array([100.0, 80.0])
+    for k2 in (small_k, np.array([30.0, 12.0]), np.array([30.0, 15.0])):
+        fit2 = fit_logistic(design, k2, small_n)
+        null = fit_logistic(design[:, :1], k2, small_n)
+        p = chi2_1_sf(2 * (fit2.log_likelihood - null.log_likelihood))
+        lo2, hi2 = profile_interval(design, k2, small_n, 1, fit2)
+        assert (lo2 <= 0.0 <= hi2) == (p >= 0.05)
+
+
+def test_a_blind_group_that_never_crashed_is_reported_separated_without_overflow() -> None:
+    # Once an overflow in the Wald interval: a separated fit has a huge standard error.
+    speeds = [19.1, 19.0, 19.3, 19.2, 19.4]
+    a = [run("mcff", s, c, v) for s, (c, v) in enumerate(zip([6, 0, 2, 1, 0], speeds, strict=True))]
+    b = [run("blind", s, 0, v + 0.2) for s, v in enumerate(speeds)]
+    result = fit_tradeoff(a + b)
+    assert result.separated == "blind"
+    assert result.odds_ratio == math.inf
+    assert result.odds_ratio_ci == (0.0, math.inf)
+    low, high = result.odds_ratio_profile_ci
+    assert high == math.inf and 1.0 < low < math.inf
+    assert result.odds_ratio_quasi_ci[0] <= low
+    swapped = fit_tradeoff(a + b, a="blind", b="mcff")
+    assert swapped.odds_ratio == 0.0
+    assert swapped.odds_ratio_profile_ci[0] == 0.0
+    assert swapped.odds_ratio_profile_ci[1] == pytest.approx(1 / low, rel=1e-3)
+    nobody = fit_tradeoff([run("mcff", 0, 0, 19.0), run("blind", 0, 0, 19.2)])
+    assert nobody.separated == "mcff and blind" and math.isnan(nobody.odds_ratio)
+    assert nobody.odds_ratio_profile_ci == (0.0, math.inf)
