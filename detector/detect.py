@@ -285,6 +285,10 @@ def finalise_bounds(
     return lo, hi
 
 
+def _decoding_name(box_nms_iou: object) -> str:
+    return "3 x 3 peaks" if box_nms_iou is None else f"box NMS {box_nms_iou}"
+
+
 def _timer() -> float:
     return time.perf_counter() * 1e3
 
@@ -500,16 +504,11 @@ class MCFFDetector:
         if recorded is UNRECORDED or self.config.calibration == "none":
             return
         wanted = self.config.proposal_box_nms_iou
-        if (recorded is None) != (wanted is None) or (
-            recorded is not None and wanted is not None and float(recorded) != float(wanted)
-        ):
-
-            def name(iou: object) -> str:
-                return "3 x 3 peaks" if iou is None else f"box NMS {iou}"
-
+        if recorded != wanted:  # None (the peaks) equals only None; 0.5 == 0.5
             warnings.warn(
-                f"checkpoint {self.source} was calibrated with RGB decoding {name(recorded)} "
-                f"(proposal_box_nms_iou), but runs with {name(wanted)}: its bounds and clear "
+                f"checkpoint {self.source} was calibrated with RGB decoding "
+                f"{_decoding_name(recorded)} (proposal_box_nms_iou), but runs with "
+                f"{_decoding_name(wanted)}: its bounds and clear "
                 "range do not hold at their calibrated level; recalibrate, or set "
                 f"DetectorConfig(proposal_box_nms_iou={recorded!r})",
                 stacklevel=3,
