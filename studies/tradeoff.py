@@ -18,6 +18,11 @@ odds of a crash relative to B's at equal mean speed. Three tests of ``b2 = 0``:
   and constraint): under the null, swapping the two labels within a pair is as
   likely as not, so it needs no assumption that runs of one perception share a
   crash rate at a given speed (the seed-to-seed spread is large).
+
+``exp(b2)`` gets three 95 % intervals: Wald's, the profile likelihood's, and the
+profile widened by the dispersion (quasi-binomial). When one perception's runs never
+crash the fit is separated (``b2`` is infinite) and only the profile intervals say
+anything: finite on the side the data inform.
 """
 
 from __future__ import annotations
