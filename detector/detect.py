@@ -107,10 +107,6 @@ from detector.proposals.lidar import LidarProposalConfig, estimate_ground, lidar
 from detector.proposals.proposal_net import ProposalHeads, ProposalNet, ProposalNetConfig
 from detector.proposals.proposal_set import Proposals, merge_proposals, oracle_proposals
 
-UNRECORDED = "unrecorded"
-"""``MCFFDetector.calibrated_box_nms_iou`` of a detector whose checkpoint records no
-calibration (or that was built in memory): its decoding is not checked."""
-
 ProposalSource = Literal["merged", "rgb", "lidar", "oracle"]
 PROPOSAL_SOURCES: tuple[str, ...] = ("merged", "rgb", "lidar", "oracle")
 CALIBRATOR_CLASSES: dict[str, type[CoordinateCQR | BoxwiseCQR | NormalizedCQR | MondrianCQR]] = {
@@ -317,7 +313,8 @@ class MCFFDetector:
         self.calibrators = dict(calibrators or {})
         self.calibrator = self._pick_calibrator(self.config.calibration)
         self.clear_range = self._load_clear_range()
-        self.calibrated_box_nms_iou: float | None | str = UNRECORDED
+        self.calibration_record: Mapping[str, Any] | None = None
+        """The checkpoint's ``meta["calibration"]`` (None: none recorded, or built in memory)."""
         with torch_threads(self.config.num_threads):
             # Batch norms folded once: the same outputs as eval mode, faster per frame.
             self.proposal_net = proposal_net.fused()
@@ -488,8 +485,7 @@ class MCFFDetector:
         )
         record = payload.get("meta", {}).get("calibration")
         if isinstance(record, Mapping):
-            # Calibrations from before the box NMS existed ran the 3 x 3 peaks.
-            detector.calibrated_box_nms_iou = record.get("proposal_box_nms_iou")
+            detector.calibration_record = record
         detector._check_decoding()
         return detector
 
@@ -500,9 +496,10 @@ class MCFFDetector:
         under another their level is not the one calibrated. Ablations may want that,
         so it is a warning, not an error; uncalibrated runs (``calibration="none"``, as
         ``calibrate`` itself loads) are not checked."""
-        recorded = self.calibrated_box_nms_iou
-        if recorded is UNRECORDED or self.config.calibration == "none":
+        if self.calibration_record is None or self.config.calibration == "none":
             return
+        # Calibrations from before the box NMS existed ran the 3 x 3 peaks (None).
+        recorded = self.calibration_record.get("proposal_box_nms_iou")
         wanted = self.config.proposal_box_nms_iou
         if recorded != wanted:  # None (the peaks) equals only None; 0.5 == 0.5
             warnings.warn(

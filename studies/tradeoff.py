@@ -444,17 +444,14 @@ def fit_tradeoff(
             if math.isfinite(se2)
             else (0.0, math.inf)
         )
-    if len(no_crash) == 2:
-        profile = quasi = (0.0, math.inf)
-    else:
-        profile_b2 = profile_interval(design, k, n, 2, full)
-        quasi_b2 = (
-            profile_interval(design, k, n, 2, full, threshold=CHI2_1_95 * dispersion)
-            if math.isfinite(dispersion)
-            else (-math.inf, math.inf)
-        )
-        profile = (_exp(profile_b2[0]), _exp(profile_b2[1]))
-        quasi = (_exp(quasi_b2[0]), _exp(quasi_b2[1]))
+
+    def odds_interval(threshold: float) -> tuple[float, float]:
+        if len(no_crash) == 2 or not math.isfinite(threshold):
+            return 0.0, math.inf
+        low_b2, high_b2 = profile_interval(design, k, n, 2, full, threshold=threshold)
+        return _exp(low_b2), _exp(high_b2)
+
+    profile, quasi = odds_interval(CHI2_1_95), odds_interval(CHI2_1_95 * dispersion)
     return TradeoffResult(
         a=a,
         b=b,
