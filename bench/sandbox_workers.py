@@ -3,17 +3,17 @@
     python bench/sandbox_workers.py --frames 600 --rounds 3 [--seed 7] [--out DIR] [--json OUT]
 
 Each round runs three commands back to back, each a fresh ``mcff sandbox
-generate`` process with one BLAS/OpenMP thread, timed from its start to its exit:
+generate`` process under ``OMP_NUM_THREADS=1``, timed from its start to its exit:
 
 - ``one``: ``--workers 1`` over ``--frames`` frames;
 - ``two``: ``--workers 2`` over the same frames, which must be byte-identical to ``one``'s;
-- ``ceiling``: two ``--workers 1`` processes of half the frames each, started
-  together, which share nothing: what two cores give this machine at that
-  moment for the same work, start-up included.
+- ``ceiling``: two ``--workers 1`` processes of the first half of the frames
+  each, started together, which share nothing: what two cores give this
+  machine at that moment for as much work, start-up included.
 
-The speed-up is ``one / two``; ``one / ceiling`` is the most any split of the
-work into two processes could give in that round, since these machines' cores
-do not always run two processes at full speed. Medians over the rounds. Exits
+The speed-up is ``one / two``; ``one / ceiling`` is about the most any split
+of the work into two processes could give in that round, since these
+machines' cores do not always run two processes at full speed. Medians over the rounds. Exits
 with status 1 if any ``two`` differs from ``one``.
 """
 
