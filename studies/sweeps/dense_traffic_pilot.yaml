@@ -6,7 +6,7 @@
 #   mcff agent sweep --config studies/sweeps/dense_traffic_pilot.yaml \
 #       --out ROOT/dense_traffic_pilot --num-cpus 2 --resume
 
-seeds: [0]
+seeds: [0, 1, 2]
 
 train:
   algo: ppo
