@@ -13,8 +13,8 @@ generate`` process under ``OMP_NUM_THREADS=1``, timed from its start to its exit
 
 The speed-up is ``one / two``; ``one / ceiling`` is about the most any split
 of the work into two processes could give in that round, since these
-machines' cores do not always run two processes at full speed. Medians over the rounds. Exits
-with status 1 if any ``two`` differs from ``one``.
+machines' cores do not always run two processes at full speed. Medians over
+the rounds. Exits with status 1 if any ``two`` differs from ``one``.
 """
 
 from __future__ import annotations
@@ -73,13 +73,12 @@ def run_rounds(frames: int, rounds: int, seed: int, scratch: Path) -> dict[str, 
         t_two = _timed(_command(two, frames, seed, 2))
         t_ceiling = _timed(*(_command(h, frames // 2, seed, 1) for h in halves))
         same = tree_digest(one) == tree_digest(two)
-        rows.append(
-            {"one_s": t_one, "two_s": t_two, "ceiling_s": t_ceiling, "byte_identical": same,
-             "speed_up": t_one / t_two, "ceiling_speed_up": t_one / t_ceiling}
-        )  # fmt: skip
+        row = {"one_s": t_one, "two_s": t_two, "ceiling_s": t_ceiling, "byte_identical": same,
+               "speed_up": t_one / t_two, "ceiling_speed_up": t_one / t_ceiling}  # fmt: skip
+        rows.append(row)
         print(
-            f"round {r + 1}: one {t_one:.2f} s, two {t_two:.2f} s ({t_one / t_two:.2f}x), "
-            f"ceiling {t_ceiling:.2f} s ({t_one / t_ceiling:.2f}x), "
+            f"round {r + 1}: one {t_one:.2f} s, two {t_two:.2f} s ({row['speed_up']:.2f}x), "
+            f"ceiling {t_ceiling:.2f} s ({row['ceiling_speed_up']:.2f}x), "
             f"{'byte-identical' if same else 'OUTPUTS DIFFER'}",
             flush=True,
         )
