@@ -24,6 +24,16 @@ lane clear and ``v`` below the target -> FASTER; else IDLE. A lane is safe
 when its front gap exceeds ``clear_factor s*`` and its rear gap exceeds
 ``s0 + T max(0, dv_rear)`` for the follower's closing speed ``dv_rear``.
 
+With ``clear_range`` on, the rule also drives within what perception
+certifies: each lane's certified clear range ``R`` (``obs["clear_range"]``,
+camera ``z`` in metres: no visible car in the lane's corridor went
+unreported up to it) is read as a car just beyond it moving at the ego's
+speed, so the lane's front gap is at most ``R + x_cam - l_ego / 2`` (``x_cam``
+the camera's mounting ahead of the ego's centre) with no closing speed. In
+fog, where the range shrinks, the own lane's desired gap ``s0 + v T`` then
+caps the speed at about ``(R - s0) / T``. It needs a perception that reports a
+clear range: the blind observation's zeros read as nothing certified.
+
 The sensors look forward only, so a car that draws alongside vanishes from
 the observation: a lane that was not safe stays unsafe for
 ``blind_hold_steps`` decisions after it last looked unsafe (the policy's
@@ -48,6 +58,10 @@ from highway_env.vehicle.kinematics import Vehicle
 from agents.policies.constant import ACTION_INDEX, batch_size
 from detector.errors import ConfigError
 from mcff_gym.observation import (
+    CLEAR_EGO,
+    CLEAR_L,
+    CLEAR_R,
+    CLEAR_RANGE_HORIZON_M,
     DX_SCALE_M,
     DY_SCALE_M,
     EGO_LANE,
@@ -66,9 +80,12 @@ from mcff_gym.observation import (
     OBJ_WIDTH,
     WIDTH_SCALE_M,
 )
+from mcff_gym.sensing.rig import RigConfig
 
 LANE_OFFSETS = (-1, 0, 1)
 """Neighbouring lanes relative to the ego's, in ego-frame y order: right, own, left."""
+CLEAR_COLUMNS = (CLEAR_R, CLEAR_EGO, CLEAR_L)
+"""The ``"clear_range"`` entries of the ``LANE_OFFSETS`` lanes, in that order."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +115,10 @@ class CautiousRuleConfig:
     blind_hold_steps: int = 5
     """Decisions for which a neighbouring lane stays unsafe after a close car in it was
     last seen, >= 0: the sensors look forward, so a car that drew alongside vanishes."""
+    clear_range: bool = False
+    """Also keep each lane's front gap within its certified clear range (module docstring)."""
+    camera_forward_m: float = RigConfig().camera_position_m[0]
+    """The camera's mounting ahead of the ego's centre (m), where the clear range starts."""
 
     def __post_init__(self) -> None:
         positive = ("time_headway_s", "accel_mps2", "decel_mps2", "target_speed_mps")
@@ -107,6 +128,14 @@ class CautiousRuleConfig:
                 raise ConfigError(
                     f"CautiousRuleConfig.{name} must be finite and > 0, got {value!r}"
                 )
+        if not math.isfinite(self.camera_forward_m):
+            raise ConfigError(
+                f"CautiousRuleConfig.camera_forward_m must be finite, got {self.camera_forward_m!r}"
+            )
+        if not isinstance(self.clear_range, bool):
+            raise ConfigError(
+                f"CautiousRuleConfig.clear_range must be true or false, got {self.clear_range!r}"
+            )
         for name in ("min_gap_m", "mau_margin"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -210,6 +239,26 @@ def lane_gaps(
     return LaneGaps(front, rear, front_closing, rear_closing)
 
 
+def within_clear_range(
+    gaps: LaneGaps, clear_range: np.ndarray, config: CautiousRuleConfig
+) -> LaneGaps:
+    """``gaps`` with each lane's front gap capped by its certified clear range.
+
+    ``clear_range`` (B, 5) the observation's normalised ``"clear_range"``; the
+    range ``R`` acts as a car just beyond it at the ego's speed (module
+    docstring): front gap ``min(gap, R + x_cam - l_ego / 2)``, closing 0 where it binds.
+    """
+    ranges = np.asarray(clear_range, dtype=np.float64)[:, list(CLEAR_COLUMNS)]
+    virtual = ranges * CLEAR_RANGE_HORIZON_M + config.camera_forward_m - 0.5 * config.ego_length_m
+    binds = virtual < gaps.front_m
+    return LaneGaps(
+        front_m=np.where(binds, virtual, gaps.front_m),
+        rear_m=gaps.rear_m,
+        front_closing_mps=np.where(binds, 0.0, gaps.front_closing_mps),
+        rear_closing_mps=gaps.rear_closing_mps,
+    )
+
+
 def decide(
     observation: dict[str, np.ndarray], config: CautiousRuleConfig, hold: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -220,6 +269,12 @@ def decide(
     """
     ego = np.asarray(observation["ego"], dtype=np.float64)
     gaps = lane_gaps(observation["objects"], observation["mask"], ego, config)
+    if config.clear_range:
+        if "clear_range" not in observation:
+            raise ValueError(
+                "CautiousRuleConfig.clear_range needs the observation's 'clear_range' entry"
+            )
+        gaps = within_clear_range(gaps, observation["clear_range"], config)
     speed = ego[:, EGO_SPEED] * MAX_SPEED_MPS
     lane = np.rint(ego[:, EGO_LANE] * max(1, config.lanes_count - 1))
     has_lane = np.stack(
@@ -274,7 +329,10 @@ class CautiousRulePolicy:
         batch = batch_size(observation)
         single = batch is None
         if single:
-            observation = {k: np.asarray(observation[k])[None] for k in ("ego", "objects", "mask")}
+            keys = ("ego", "objects", "mask") + (
+                ("clear_range",) if self.config.clear_range else ()
+            )
+            observation = {k: np.asarray(observation[k])[None] for k in keys if k in observation}
         hold = None if state is None else np.array(state, dtype=np.int64).reshape(-1, 3)
         if hold is not None and episode_start is not None:
             starts = np.asarray(episode_start, dtype=bool).reshape(-1)

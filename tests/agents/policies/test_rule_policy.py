@@ -14,9 +14,13 @@ from agents.policies.rule import (
     CautiousRuleConfig,
     CautiousRulePolicy,
     desired_gap_m,
+    lane_gaps,
     rule_config,
+    within_clear_range,
 )
+from detector.errors import ConfigError
 from mcff_gym.observation import (
+    CLEAR_RANGE_HORIZON_M,
     DX_SCALE_M,
     DY_SCALE_M,
     LENGTH_SCALE_M,
@@ -194,3 +198,60 @@ def test_constant_policy() -> None:
     assert actions.shape == (4,) and set(actions.tolist()) == {ACTION_INDEX["IDLE"]}
     with pytest.raises(ValueError, match="action"):
         ConstantPolicy("BRAKE")
+
+
+def _with_clear(obs: dict[str, np.ndarray], ranges_m: list[float]) -> dict[str, np.ndarray]:
+    """``obs`` with a ``"clear_range"`` entry (metres per CLEAR_LANE_OFFSETS lane)."""
+    return {**obs, "clear_range": np.asarray(ranges_m, np.float32) / CLEAR_RANGE_HORIZON_M}
+
+
+CLEAR_RULE = CautiousRuleConfig(clear_range=True)
+
+
+def test_clear_range_caps_speed_at_the_headway_it_certifies() -> None:
+    # No car seen; the own lane's range R reads as a same-speed car: the rule brakes
+    # when R + x_cam - l_ego / 2 < s0 + v T (closed form), and only with clear_range on.
+    speed = 20.0
+    needed = float(desired_gap_m(speed, 0.0, CONFIG))  # 5 + 20 * 1.5 = 35 m
+    offset = CLEAR_RULE.camera_forward_m - 0.5 * CLEAR_RULE.ego_length_m
+    lanes = {"lane": 0, "lanes": 1}  # one lane: no lane change can be chosen
+    short = _with_clear(_obs([], speed_mps=speed, **lanes), [0, 0, needed - offset - 0.5, 0, 0])
+    long = _with_clear(_obs([], speed_mps=speed, **lanes), [0, 0, 80.0, 0, 0])
+    rule = CautiousRulePolicy(CautiousRuleConfig(clear_range=True, lanes_count=1))
+    assert int(rule.predict(short)[0]) == SLOWER
+    assert int(rule.predict(long)[0]) == ACTION_INDEX["FASTER"]
+    # Without the option the same observation reads as an empty road.
+    plain = CautiousRulePolicy(CautiousRuleConfig(lanes_count=1))
+    assert int(plain.predict(short)[0]) == ACTION_INDEX["FASTER"]
+
+
+def test_clear_range_binds_only_when_shorter_than_the_seen_gap() -> None:
+    lead = {"dx": 30.0, "vx": -10.0}  # closing at 10 m/s on a car 30 m ahead
+    obs = _obs([lead], speed_mps=25.0)
+    gaps = lane_gaps(obs["objects"][None], obs["mask"][None], obs["ego"][None], CONFIG)
+    far = within_clear_range(gaps, np.full((1, 5), 1.0), CLEAR_RULE)
+    np.testing.assert_array_equal(far.front_m[:, 1], gaps.front_m[:, 1])
+    np.testing.assert_array_equal(far.front_closing_mps[:, 1], [10.0])
+    near = within_clear_range(gaps, np.full((1, 5), 10.0 / CLEAR_RANGE_HORIZON_M), CLEAR_RULE)
+    offset = CLEAR_RULE.camera_forward_m - 0.5 * CLEAR_RULE.ego_length_m
+    np.testing.assert_allclose(near.front_m[0], 10.0 + offset)
+    np.testing.assert_array_equal(near.front_closing_mps[0], [0.0, 0.0, 0.0])
+    # The lanes are read right, own, left from the (LL, L, ego, R, RR) entries.
+    ranges = np.array([[0.0, 0.5, 0.25, 0.75, 0.0]])
+    mapped = within_clear_range(
+        lane_gaps(*(np.zeros((1, K, OBJECT_FEATURES)), np.zeros((1, K)), obs["ego"][None]), CONFIG),
+        ranges,
+        CLEAR_RULE,
+    )
+    np.testing.assert_allclose(
+        mapped.front_m[0], ranges[0, [3, 2, 1]] * CLEAR_RANGE_HORIZON_M + offset
+    )
+
+
+def test_clear_range_rule_needs_the_entry() -> None:
+    with pytest.raises(ValueError, match="clear_range"):
+        CautiousRulePolicy(CLEAR_RULE).predict(_obs([]))
+    with pytest.raises(ConfigError, match="clear_range"):
+        CautiousRuleConfig(clear_range=1)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="camera_forward_m"):
+        CautiousRuleConfig(camera_forward_m=float("nan"))
