@@ -6,14 +6,21 @@
         --pattern 'ppo_{perception}_mix_g99_lag03_s{seed}_25000' [--pattern ...]
     # the fit, the speed bands and the plot:
     python studies/agent_tradeoff.py report --runs docs/results/ppo_mix_runs.csv --out tradeoff
+    # runs without a training seed (a rule's settings): one row per report, numbered
+    python studies/agent_tradeoff.py add-reports --runs rules.csv --perception blind \\
+        --limit none rule_eval/blind_T2.0.json rule_eval/blind_T2.5.json
 
 ``add`` pools the ``--pattern`` reports of each run (disjoint episode sets, as
 studies/agent_seeds.py does) into one row per perception, limit and seed, and
 refuses a row the table already has, or a missing report, before it writes
-anything. ``report`` writes ``tradeoff.md`` (the logistic fit of
-``tradeoff`` with its three tests, fitted crash rates at a few speeds, the
-runs per speed band) and ``tradeoff.png`` (each run a point with its Wilson
-interval, the two fitted curves).
+anything. ``add-reports`` adds one row per given report under one
+perception, for policies that have no training seed (the cautious rule at
+several settings): its ``seed`` column numbers them after that perception's
+rows already in the table, and ``source`` names each report. ``report``
+writes ``tradeoff.md`` (the logistic fit of ``tradeoff`` with its three
+tests, fitted crash rates at a few speeds, the runs per speed band) and
+``tradeoff.png`` (each run a point with its Wilson interval, the two
+fitted curves).
 """
 
 from __future__ import annotations
@@ -68,6 +75,24 @@ def collect(
                 )
             )
     return runs
+
+
+def run_from_report(path: Path, perception: str, limit: str, seed: int) -> TradeoffRun:
+    """One row from one evaluation report (its only preset); FileNotFoundError if missing."""
+    report = load(path)
+    if report is None:
+        raise FileNotFoundError(f"missing evaluation report: {path}")
+    episodes = only_preset(report)["episodes"]
+    return TradeoffRun(
+        perception=perception,
+        limit=limit,
+        seed=seed,
+        episodes=len(episodes),
+        crashes=sum(bool(e["crashed"]) for e in episodes),
+        mean_speed_mps=round(metric(report, "mean_speed_mps"), 2),
+        mean_return=round(metric(report, "return"), 2),
+        source=path.name,
+    )
 
 
 def fit_lines(result: TradeoffResult, speeds: list[float]) -> list[str]:
@@ -144,7 +169,7 @@ def plot(runs: list[TradeoffRun], result: TradeoffResult, path: Path) -> None:
         ax.plot(speeds, [result.crash_rate(side, v) for v in speeds], color=colour, lw=1.5)
     ax.set_xlabel("mean speed of the run (m/s)")
     ax.set_ylabel("collision rate (per episode)")
-    ax.set_title(f"PPO, weather mix: odds ratio at equal speed {result.odds_ratio:.2f}")
+    ax.set_title(f"{result.a} / {result.b}: odds ratio at equal speed {result.odds_ratio:.2f}")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -166,6 +191,13 @@ def main() -> None:
     )
     add.add_argument("--seeds", required=True)
     add.add_argument("--perceptions", default="mcff,blind")
+    reports = commands.add_parser(
+        "add-reports", help="append one row per report, for runs without a training seed"
+    )
+    reports.add_argument("--runs", type=Path, required=True)
+    reports.add_argument("--perception", required=True)
+    reports.add_argument("--limit", default="none")
+    reports.add_argument("reports", type=Path, nargs="+")
     report = commands.add_parser("report", help="the fit, speed bands and plot")
     report.add_argument("--runs", type=Path, required=True)
     report.add_argument("--out", type=Path, required=True)
@@ -188,6 +220,21 @@ def main() -> None:
             print(
                 f"{run.perception} limit {run.limit} seed {run.seed}:"
                 f" {run.crashes} / {run.episodes}, {run.mean_speed_mps} m/s"
+            )
+        return
+
+    if args.command == "add-reports":
+        old = read_runs(args.runs) if args.runs.exists() else []
+        first = 1 + max((r.seed for r in old if r.perception == args.perception), default=-1)
+        new = [
+            run_from_report(path, args.perception, args.limit, first + i)
+            for i, path in enumerate(args.reports)
+        ]
+        write_runs(old + new, args.runs)
+        for run in new:
+            print(
+                f"{run.perception} run {run.seed} ({run.source}): {run.crashes} / {run.episodes},"
+                f" {run.mean_speed_mps} m/s"
             )
         return
 

@@ -364,3 +364,42 @@ def test_a_blind_group_that_never_crashed_is_reported_separated_without_overflow
     nobody = fit_tradeoff([run("mcff", 0, 0, 19.0), run("blind", 0, 0, 19.2)])
     assert nobody.separated == "mcff and blind" and math.isnan(nobody.odds_ratio)
     assert nobody.odds_ratio_profile_ci == (0.0, math.inf)
+
+
+def test_add_reports_numbers_runs_without_seeds_after_the_table_and_names_them(
+    tmp_path: Path,
+) -> None:
+    import json
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[2] / "studies" / "agent_tradeoff.py"
+    paths = []
+    for name, crashes, speed in (
+        ("rule_T2.json", [True, False], 19.0),
+        ("rule_T3.json", [False] * 3, 18.5),
+    ):
+        episodes = [{"seed": i, "crashed": c} for i, c in enumerate(crashes)]
+        metrics = {"mean_speed_mps": {"value": speed}, "return": {"value": 4.0}}
+        report = {"policy": "r", "presets": {"mix": {"episodes": episodes, "metrics": metrics}}}
+        (tmp_path / name).write_text(json.dumps(report))
+        paths.append(str(tmp_path / name))
+    table = tmp_path / "runs.csv"
+    write_runs(
+        [run("blind", 4, 1, 20.0, limit="none"), run("mcff", 9, 1, 20.0, limit="none")], table
+    )
+    command = [sys.executable, str(script), "add-reports", "--runs", str(table), "--perception"]
+    subprocess.run([*command, "blind", *paths], check=True, capture_output=True)
+    added = read_runs(table)[2:]
+    assert [
+        (r.perception, r.seed, r.crashes, r.episodes, r.mean_speed_mps, r.source) for r in added
+    ] == [
+        ("blind", 5, 1, 2, 19.0, "rule_T2.json"),
+        ("blind", 6, 0, 3, 18.5, "rule_T3.json"),
+    ]
+    before = table.read_text()
+    missing = subprocess.run(
+        [*command, "mcff", str(tmp_path / "none.json")], capture_output=True, text=True
+    )
+    assert missing.returncode != 0 and "none.json" in missing.stderr
+    assert table.read_text() == before
