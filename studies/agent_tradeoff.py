@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from agent_seeds import merge, metric, only_preset  # studies/, beside this script
@@ -61,27 +62,15 @@ def collect(
                 raise FileNotFoundError(f"missing evaluation report(s): {', '.join(missing)}")
             report = merge(loaded)
             assert report is not None  # every report loaded
-            episodes = only_preset(report)["episodes"]
-            runs.append(
-                TradeoffRun(
-                    perception=perception,
-                    limit=limit,
-                    seed=seed,
-                    episodes=len(episodes),
-                    crashes=sum(bool(e["crashed"]) for e in episodes),
-                    mean_speed_mps=round(metric(report, "mean_speed_mps"), 2),
-                    mean_return=round(metric(report, "return"), 2),
-                    source=" + ".join(path.name for path in paths),
-                )
-            )
+            source = " + ".join(path.name for path in paths)
+            runs.append(run_row(report, perception, limit, seed, source))
     return runs
 
 
-def run_from_report(path: Path, perception: str, limit: str, seed: int) -> TradeoffRun:
-    """One row from one evaluation report (its only preset); FileNotFoundError if missing."""
-    report = load(path)
-    if report is None:
-        raise FileNotFoundError(f"missing evaluation report: {path}")
+def run_row(
+    report: dict[str, Any], perception: str, limit: str, seed: int, source: str
+) -> TradeoffRun:
+    """The table row of one (pooled) evaluation report's only preset."""
     episodes = only_preset(report)["episodes"]
     return TradeoffRun(
         perception=perception,
@@ -91,8 +80,16 @@ def run_from_report(path: Path, perception: str, limit: str, seed: int) -> Trade
         crashes=sum(bool(e["crashed"]) for e in episodes),
         mean_speed_mps=round(metric(report, "mean_speed_mps"), 2),
         mean_return=round(metric(report, "return"), 2),
-        source=path.name,
+        source=source,
     )
+
+
+def run_from_report(path: Path, perception: str, limit: str, seed: int) -> TradeoffRun:
+    """One row from one evaluation report; FileNotFoundError if it is missing."""
+    report = load(path)
+    if report is None:
+        raise FileNotFoundError(f"missing evaluation report: {path}")
+    return run_row(report, perception, limit, seed, path.name)
 
 
 def fit_lines(result: TradeoffResult, speeds: list[float]) -> list[str]:
