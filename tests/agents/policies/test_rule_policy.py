@@ -255,3 +255,22 @@ def test_clear_range_rule_needs_the_entry() -> None:
         CautiousRuleConfig(clear_range=1)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="camera_forward_m"):
         CautiousRuleConfig(camera_forward_m=float("nan"))
+
+
+def test_clear_range_rule_on_the_oracle_env_drives_as_the_plain_rule() -> None:
+    # The oracle certifies every lane to the horizon (80 m): read in the observation's units
+    # that binds at no speed the ego can reach, so both rules choose the same actions on the
+    # env's own observations. Read in the wrong units (or the wrong lanes), it would brake.
+    import gymnasium as gym
+
+    from agents.evaluate import run_episode
+
+    actions: dict[bool, list[int]] = {False: [], True: []}
+    for on, seen in actions.items():
+        env = gym.make("mcff_gym:MCFFDriveOracle-v0", vehicles_count=8, duration_s=20.0)
+        policy = CautiousRulePolicy(CautiousRuleConfig(clear_range=on))
+        run_episode(env, policy, seed=3, observer=lambda obs, info, a, out=seen: out.append(int(a)))
+        env.close()
+    assert len(actions[True]) > 10
+    assert actions[True] == actions[False]
+    assert ACTION_INDEX["FASTER"] in actions[True]
