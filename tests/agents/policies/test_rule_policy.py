@@ -269,7 +269,11 @@ def test_clear_range_rule_on_the_oracle_env_drives_as_the_plain_rule() -> None:
     for on, seen in actions.items():
         env = gym.make("mcff_gym:MCFFDriveOracle-v0", vehicles_count=8, duration_s=20.0)
         policy = CautiousRulePolicy(CautiousRuleConfig(clear_range=on))
-        run_episode(env, policy, seed=3, observer=lambda obs, info, a, out=seen: out.append(int(a)))
+
+        def record(obs: Any, info: Any, action: Any, out: list[int] = seen) -> None:
+            out.append(int(action))
+
+        run_episode(env, policy, seed=3, observer=record)
         env.close()
     assert len(actions[True]) > 10
     assert actions[True] == actions[False]
