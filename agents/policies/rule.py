@@ -329,9 +329,7 @@ class CautiousRulePolicy:
         batch = batch_size(observation)
         single = batch is None
         if single:
-            keys = ("ego", "objects", "mask") + (
-                ("clear_range",) if self.config.clear_range else ()
-            )
+            keys = ("ego", "objects", "mask", "clear_range")  # decide() reads what it needs
             observation = {k: np.asarray(observation[k])[None] for k in keys if k in observation}
         hold = None if state is None else np.array(state, dtype=np.int64).reshape(-1, 3)
         if hold is not None and episode_start is not None:

@@ -25,6 +25,16 @@ def run(
     return TradeoffRun(perception, limit, seed, episodes, crashes, speed, 10.0, "test")
 
 
+def write_report(path: Path, crashes: list[bool], speed_mps: float, mean_return: float) -> None:
+    """A one-preset evaluation report with these episodes' crashes and metrics."""
+    import json
+
+    episodes = [{"seed": i, "crashed": c} for i, c in enumerate(crashes)]
+    metrics = {"mean_speed_mps": {"value": speed_mps}, "return": {"value": mean_return}}
+    report = {"policy": "p", "presets": {"mix": {"episodes": episodes, "metrics": metrics}}}
+    path.write_text(json.dumps(report))
+
+
 def logit(p: float) -> float:
     return math.log(p / (1 - p))
 
@@ -220,21 +230,14 @@ def test_speed_bands_put_each_run_in_one_band() -> None:
 
 
 def test_bench_script_adds_runs_from_reports_and_reports_the_fit(tmp_path: Path) -> None:
-    import json
     import subprocess
     import sys
 
     script = Path(__file__).resolve().parents[2] / "studies" / "agent_tradeoff.py"
     eval_dir = tmp_path / "eval"
     eval_dir.mkdir()
-    for perception, crashes, speed in (
-        ("mcff", [True, False, False, False], 15.0),
-        ("blind", [True, True, False, False], 18.0),
-    ):
-        episodes = [{"seed": i, "crashed": c} for i, c in enumerate(crashes)]
-        metrics = {"mean_speed_mps": {"value": speed}, "return": {"value": 9.0}}
-        report = {"policy": "p", "presets": {"mix": {"episodes": episodes, "metrics": metrics}}}
-        (eval_dir / f"{perception}_s0.json").write_text(json.dumps(report))
+    write_report(eval_dir / "mcff_s0.json", [True, False, False, False], 15.0, 9.0)
+    write_report(eval_dir / "blind_s0.json", [True, True, False, False], 18.0, 9.0)
     table = tmp_path / "runs.csv"
     write_runs(
         [run("mcff", 0, 1, 19.0, limit="none"), run("blind", 0, 3, 20.0, limit="none")], table
@@ -369,21 +372,13 @@ def test_a_blind_group_that_never_crashed_is_reported_separated_without_overflow
 def test_add_reports_numbers_runs_without_seeds_after_the_table_and_names_them(
     tmp_path: Path,
 ) -> None:
-    import json
     import subprocess
     import sys
 
     script = Path(__file__).resolve().parents[2] / "studies" / "agent_tradeoff.py"
-    paths = []
-    for name, crashes, speed in (
-        ("rule_T2.json", [True, False], 19.0),
-        ("rule_T3.json", [False] * 3, 18.5),
-    ):
-        episodes = [{"seed": i, "crashed": c} for i, c in enumerate(crashes)]
-        metrics = {"mean_speed_mps": {"value": speed}, "return": {"value": 4.0}}
-        report = {"policy": "r", "presets": {"mix": {"episodes": episodes, "metrics": metrics}}}
-        (tmp_path / name).write_text(json.dumps(report))
-        paths.append(str(tmp_path / name))
+    write_report(tmp_path / "rule_T2.json", [True, False], 19.0, 4.0)
+    write_report(tmp_path / "rule_T3.json", [False] * 3, 18.5, 4.0)
+    paths = [str(tmp_path / "rule_T2.json"), str(tmp_path / "rule_T3.json")]
     table = tmp_path / "runs.csv"
     write_runs(
         [run("blind", 4, 1, 20.0, limit="none"), run("mcff", 9, 1, 20.0, limit="none")], table

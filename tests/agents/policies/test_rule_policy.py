@@ -239,7 +239,7 @@ def test_clear_range_binds_only_when_shorter_than_the_seen_gap() -> None:
     # The lanes are read right, own, left from the (LL, L, ego, R, RR) entries.
     ranges = np.array([[0.0, 0.5, 0.25, 0.75, 0.0]])
     mapped = within_clear_range(
-        lane_gaps(*(np.zeros((1, K, OBJECT_FEATURES)), np.zeros((1, K)), obs["ego"][None]), CONFIG),
+        lane_gaps(np.zeros((1, K, OBJECT_FEATURES)), np.zeros((1, K)), obs["ego"][None], CONFIG),
         ranges,
         CLEAR_RULE,
     )
