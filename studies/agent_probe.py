@@ -102,7 +102,7 @@ def sensitivity_json(rows: list[Sensitivity]) -> list[dict[str, Any]]:
     ]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--policies", nargs="+", required=True, type=Path)
     parser.add_argument("--labels", nargs="+")
@@ -114,7 +114,7 @@ def main() -> None:
     parser.add_argument("--permutation-seed", type=int, default=0)
     parser.add_argument("--quantiles", default="0.1,0.9")
     parser.add_argument("--json", type=Path)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     labels = args.labels or [p.parent.name or str(p) for p in args.policies]  # "default"
     if len(labels) != len(args.policies):
         parser.error(f"{len(args.policies)} policies but {len(labels)} labels")

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import cast
 
 import pytest
 
@@ -84,27 +87,44 @@ def test_one_episode_probe_writes_its_table_and_json(
     assert names[-1] == "ego speed at q0.9" and len(names) == 11
     for entry in quantile["policies"]["b"]["all"][1:7]:  # widths, NMI, scene: all 0 blind
         assert entry["total_variation"] == 0.0, entry["variant"]
-    again = _run(*args, "--episodes", "1", "--json", str(out))
-    assert again.returncode == 2 and "not overwriting" in again.stderr
 
 
-def test_a_dqn_or_missing_policy_is_refused_before_any_episode(
-    policies: tuple[Path, Path, Path], tmp_path: Path
+@pytest.fixture(scope="module")
+def probe_main() -> Callable[[list[str]], None]:
+    """The script's ``main``, loaded in this process (its sibling modules on the path)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.syspath_prepend(str(SCRIPT.parent))
+        spec = importlib.util.spec_from_file_location("agent_probe", SCRIPT)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    return cast(Callable[[list[str]], None], module.main)
+
+
+def test_a_dqn_or_missing_policy_and_bad_flags_are_refused_before_any_episode(
+    policies: tuple[Path, Path, Path],
+    probe_main: Callable[[list[str]], None],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     _, dqn, _ = policies
-    refused = _run("--policies", str(dqn), "--episodes", "1")
-    # Without a manifest the zip is read as PPO and refused as not one.
-    assert refused.returncode == 2 and "dqn.zip is not a readable SB3 ppo" in refused.stderr
-    missing = _run("--policies", str(tmp_path / "none.zip"))
-    assert missing.returncode == 2 and "none.zip" in missing.stderr
-    mismatched = _run("--policies", str(dqn), "--labels", "a", "b")
-    assert mismatched.returncode == 2 and "1 policies but 2 labels" in mismatched.stderr
-    for flag, value, message in [
-        ("--factors", "2,x", "numbers separated by commas"),
-        ("--factors", "-1", "finite and >= 0"),
-        ("--episodes", "0", "--episodes must be >= 1"),
-        ("--quantiles", "0.1,y", "--quantiles must be numbers"),
-        ("--quantiles", "1.5", "--quantiles must be in [0, 1]"),
-    ]:
-        bad = _run("--policies", str(dqn), flag, value)
-        assert bad.returncode == 2 and message in bad.stderr, bad.stderr
+    existing = tmp_path / "probe.json"
+    existing.write_text("{}")
+    cases = [
+        # Without a manifest the zip is read as PPO and refused as not one.
+        (["--episodes", "1"], "dqn.zip is not a readable SB3 ppo"),
+        (["--labels", "a", "b"], "1 policies but 2 labels"),
+        (["--factors", "2,x"], "numbers separated by commas"),
+        (["--factors", "-1"], "finite and >= 0"),
+        (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--quantiles", "0.1,y"], "--quantiles must be numbers"),
+        (["--quantiles", "1.5"], "--quantiles must be in [0, 1]"),
+        (["--json", str(existing)], "not overwriting"),
+    ]
+    for args, message in [*cases, (["--policies", str(tmp_path / "none.zip")], "none.zip")]:
+        policy = [] if args[0] == "--policies" else ["--policies", str(dqn)]
+        with pytest.raises(SystemExit) as exit_info:
+            probe_main(policy + args)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err, args
+    assert existing.read_text() == "{}"

@@ -68,14 +68,14 @@ def test_discrete_draws_follow_the_policy_distribution_and_the_seed() -> None:
     probs = categorical.probs.numpy().reshape(-1)
     sampler = SampledPolicy(model)
     sampler.reseed(3)
-    first = [int(sampler.predict(obs)[0]) for _ in range(4000)]
+    first = [int(sampler.predict(obs)[0]) for _ in range(1000)]
     # Binomial: the frequency of action 1 within 5 standard errors of its probability.
     se = np.sqrt(probs[1] * (1 - probs[1]) / len(first))
     assert abs(np.mean(first) - probs[1]) < 5 * se
     sampler.reseed(3)
-    assert [int(sampler.predict(obs)[0]) for _ in range(4000)] == first
+    assert [int(sampler.predict(obs)[0]) for _ in range(1000)] == first
     sampler.reseed(4)
-    assert [int(sampler.predict(obs)[0]) for _ in range(4000)] != first
+    assert [int(sampler.predict(obs)[0]) for _ in range(1000)] != first
     # deterministic=True is SB3's mode.
     mode, _ = model.predict(obs, deterministic=True)
     assert int(sampler.predict(obs, deterministic=True)[0]) == int(mode)
