@@ -7,6 +7,10 @@ Each mode builds ``gymnasium.make_vec(ENV_ID, num_envs=N, vectorization_mode=MOD
 takes ``--steps`` random steps (sub-envs reset themselves at an episode's end).
 Every observation must lie in the space and be finite, every reward finite,
 and nothing may raise. Exits with status 1 when a check fails.
+
+With both modes, ``speed_up`` is sync's time over async's: ``stepping``
+counts only the ``vec.step`` calls (the steady state a training loop sees),
+``whole_run`` includes building, resetting and closing the envs.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ class VectorRun:
     errors: list[str] = field(default_factory=list)
     gt_counts_at_reset: list[int] = field(default_factory=list)
     elapsed_s: float = 0.0
+    stepping_s: float = 0.0
+    """Wall time inside ``vec.step`` alone: no building, reset, checks or closing."""
 
     @property
     def ok(self) -> bool:
@@ -60,7 +66,10 @@ def run_vector(
         obs, info = vec.reset(seed=list(range(num_envs)))
         result.gt_counts_at_reset = [int(c) for c in info["gt_count"]]
         for _ in range(steps):
-            obs, rewards, terminated, truncated, info = vec.step(vec.action_space.sample())
+            action = vec.action_space.sample()
+            before = time.perf_counter()
+            obs, rewards, terminated, truncated, info = vec.step(action)
+            result.stepping_s += time.perf_counter() - before
             result.steps += 1
             result.episodes += int(np.sum(terminated | truncated))
             ok_obs = vec.observation_space.contains(obs) and _finite(obs)
@@ -85,7 +94,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 0 or args.num_envs < 1:
         parser.error("--steps must be >= 0 and --num-envs >= 1")
     runs = [run_vector(mode, args.steps, args.num_envs) for mode in args.modes]
-    figures = [asdict(run) | {"ok": run.ok} for run in runs]
+    figures: dict[str, Any] = {"runs": [asdict(run) | {"ok": run.ok} for run in runs]}
+    by_mode = {run.mode: run for run in runs}
+    if {"sync", "async"} <= set(by_mode) and by_mode["async"].stepping_s > 0:
+        sync, parallel = by_mode["sync"], by_mode["async"]
+        figures["speed_up"] = {
+            "stepping": sync.stepping_s / parallel.stepping_s,
+            "whole_run": sync.elapsed_s / parallel.elapsed_s,
+        }
     text = json.dumps(figures, indent=2)
     print(text)
     if args.json:

@@ -9,6 +9,7 @@ scene would fail to stack.
 from __future__ import annotations
 
 import importlib.util
+import json
 import multiprocessing
 import sys
 import threading
@@ -111,5 +112,33 @@ def test_the_vector_env_bench_counts_steps_and_records_errors() -> None:
     }
     run = bench.run_vector("sync", 3, env_id="MCFFDriveOracle-v0", **small)
     assert run.ok and run.steps == 3 and run.errors == [] and len(run.gt_counts_at_reset) == 2
+    assert 0.0 < run.stepping_s < run.elapsed_s
     broken = bench.run_vector("sync", 3, env_id="MCFFDriveOracle-v0", no_such_option=1)
     assert not broken.ok and broken.steps == 0 and "no_such_option" in broken.errors[0]
+
+
+def test_the_vector_env_bench_reports_sync_over_async_for_stepping_and_the_whole_run(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    bench = load_bench()
+    times = {"sync": (10.0, 8.0), "async": (6.0, 4.0)}  # (whole run, stepping) seconds
+
+    def fake(mode: str, steps: int, num_envs: int) -> Any:
+        return bench.VectorRun(
+            mode=mode,
+            num_envs=num_envs,
+            steps=steps,
+            elapsed_s=times[mode][0],
+            stepping_s=times[mode][1],
+        )
+
+    monkeypatch.setattr(bench, "run_vector", fake)
+    out = tmp_path / "vector.json"
+    assert bench.main(["--steps", "5", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert [r["mode"] for r in report["runs"]] == ["sync", "async"]
+    assert report["speed_up"] == {"stepping": 2.0, "whole_run": 10.0 / 6.0}
+    assert (
+        bench.main(["--steps", "5", "--modes", "sync", "--json", str(tmp_path / "one.json")]) == 0
+    )
+    assert "speed_up" not in json.loads((tmp_path / "one.json").read_text())
