@@ -1,10 +1,11 @@
 """The vector traffic backend against highway-env's own step, from identical states.
 
     OMP_NUM_THREADS=1 python bench/traffic_parity.py --episodes 500 --json OUT
-        [--steps 40] [--seed 0] [--timing-episodes 20] [--timing-steps 30]
+        [--steps 40] [--seed 0] [--timing-episodes 20] [--timing-steps 30] [--stalled 0]
 
 1. Parity: episode ``e`` resets both backends (``TrafficConfig.traffic_backend``
-   ``"highway-env"`` and ``"vector"``, default traffic otherwise) from
+   ``"highway-env"`` and ``"vector"``, default traffic otherwise, with
+   ``--stalled`` stalled cars) from
    ``numpy.random.default_rng(seed + e)`` -- highway-env builds both initial
    states, so they start identical -- and drives ``--steps`` decisions of a
    fixed random policy (meta-actions uniform over the 5, drawn from
@@ -40,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from detector.errors import ConfigError
 from mcff_gym.world.traffic import Traffic, TrafficConfig, TrafficState
 
 BACKENDS = ("highway-env", "vector")
@@ -169,13 +171,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--timing-episodes", type=int, default=20)
     parser.add_argument("--timing-steps", type=int, default=30)
+    parser.add_argument(
+        "--stalled", type=int, default=0, help="TrafficConfig.stalled_vehicles (default 0)"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     for name in ("episodes", "steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1")
+    try:
+        configs = {
+            b: TrafficConfig(traffic_backend=b, stalled_vehicles=args.stalled) for b in BACKENDS
+        }
+    except ConfigError as error:
+        parser.error(str(error))
 
-    traffics = {b: Traffic(TrafficConfig(traffic_backend=b)) for b in BACKENDS}
+    traffics = {b: Traffic(configs[b]) for b in BACKENDS}
     rows: list[dict[str, Any]] = []
     stats: dict[str, list[dict[str, float]]] = {b: [] for b in BACKENDS}
     t_start = time.perf_counter()
@@ -211,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         "episodes": args.episodes,
         "steps": args.steps,
         "seed": args.seed,
+        "stalled_vehicles": args.stalled,
         "tolerances": {"position_m": POSITION_TOL_M, "speed_mps": SPEED_TOL_MPS},
         "parity_first_200": {
             k: fraction(k, first)

@@ -66,6 +66,11 @@ class DriveConfig:
     """Decisions (``step`` calls) per second, >= 1."""
     initial_lane_id: int | None = None
     """Lane the ego starts in (0 = leftmost), or None for a random one."""
+    stalled_vehicles: int = 0
+    """Broken-down cars standing in the road ahead at reset, in [0, 10], besides
+    ``vehicles_count`` (``TrafficConfig.stalled_vehicles``: speed 0, each in a random lane)."""
+    stalled_distance_m: tuple[float, float] = (100.0, 500.0)
+    """Range of each stalled car's distance ahead of the ego at reset (m), 0 < lo <= hi <= 2000."""
     action_type: str = "discrete"
     """``"discrete"`` (highway-env's DiscreteMetaAction) or ``"continuous"`` (ContinuousAction)."""
     target_speeds_mps: tuple[float, ...] = (10.0, 15.0, 20.0, 25.0, 30.0)
@@ -235,8 +240,10 @@ class DriveConfig:
             )
         self._check_detector_lidar()
         # Fails here, naming the traffic's field, rather than at the first reset;
-        # TrafficConfig also gives the speeds their canonical tuple form.
-        object.__setattr__(self, "target_speeds_mps", self.traffic.target_speeds_mps)
+        # TrafficConfig also gives the speeds and distances their canonical tuple form.
+        traffic = self.traffic
+        object.__setattr__(self, "target_speeds_mps", traffic.target_speeds_mps)
+        object.__setattr__(self, "stalled_distance_m", traffic.stalled_distance_m)
 
     def _check_detector_lidar(self) -> None:
         # The numpy-only LiDAR stage: checked here without loading torch.
@@ -283,6 +290,8 @@ class DriveConfig:
             action_type=self.action_type,
             target_speeds_mps=self.target_speeds_mps,
             initial_lane_id=self.initial_lane_id,
+            stalled_vehicles=self.stalled_vehicles,
+            stalled_distance_m=self.stalled_distance_m,
             traffic_backend=self.traffic_backend,
         )
 

@@ -150,8 +150,8 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
       ``mean_speed_mps``, ``time_s``, ``ttc_s`` (floats; ``ttc_s`` is ``inf`` when
       nothing closes in ahead), ``detections`` (int), ``weather`` (str),
       ``severity`` (float);
-    - ``gt_boxes`` (vehicles_count, 7) float64 ego-frame ``x, y, z (centre), l, w,
-      h, yaw`` of the camera-visible vehicles in rows ``0 .. gt_count - 1``,
+    - ``gt_boxes`` (vehicles_count + stalled_vehicles, 7) float64 ego-frame ``x, y,
+      z (centre), l, w, h, yaw`` of the camera-visible vehicles in rows ``0 .. gt_count - 1``,
       zeros below; ``gt_count`` (int) the number of them
       (``info["gt_boxes"][: info["gt_count"]]``);
     - ``timings_ms``, ``detector_timings_ms`` (:class:`StepTimings`);
@@ -398,16 +398,17 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         return info
 
     def _padded_gt_boxes(self, boxes: np.ndarray) -> tuple[int, np.ndarray]:
-        """(G, 7) ego-frame boxes -> (G, (vehicles_count, 7) with rows G.. zero).
+        """(G, 7) ego-frame boxes -> (G, (vehicles_count + stalled_vehicles, 7) with rows G.. zero).
 
         A fixed shape, so that vector envs can stack ``info["gt_boxes"]``; at most
-        ``vehicles_count`` other vehicles exist, so no box is ever cut.
+        that many other vehicles exist, so no box is ever cut.
         """
-        capacity = self.config.vehicles_count
+        capacity = self.config.vehicles_count + self.config.stalled_vehicles
         count = len(boxes)
         if count > capacity:
             raise RuntimeError(
-                f"{count} ground-truth boxes but only vehicles_count={capacity} other vehicles"
+                f"{count} ground-truth boxes but only {capacity} other vehicles "
+                "(vehicles_count + stalled_vehicles)"
             )
         padded = np.zeros((capacity, 7), dtype=np.float64)
         padded[:count] = boxes

@@ -74,6 +74,17 @@ MAX_LANES = 10
 """Most lanes a TrafficConfig takes."""
 MAX_VEHICLES = 200
 """Most other vehicles a TrafficConfig takes (each is simulated and drawn every step)."""
+MAX_STALLED = 10
+"""Most stalled cars a TrafficConfig takes."""
+MAX_STALLED_DISTANCE_M = 2000.0
+"""Upper bound of ``TrafficConfig.stalled_distance_m``."""
+STALLED_CLEAR_BEHIND_M = 80.0
+"""Free lane a stalled car gets behind it at reset (m): an IDMVehicle at the lanes'
+30 m/s speed limit braking at highway-env's ``ACC_MAX`` (6 m/s^2) stops within 75 m,
+so none starts too close to stop (the others do not check collisions among
+themselves and would drive through it)."""
+STALLED_CLEAR_AHEAD_M = 10.0
+"""Free lane a stalled car gets ahead of it at reset (m), so that it overlaps no car."""
 
 
 @dataclass(frozen=True)
@@ -120,6 +131,15 @@ class TrafficConfig:
     """Whether other vehicles check collisions among themselves (highway-fast-v0: no)."""
     color_jitter: float = 0.05
     """Uniform jitter in [0, 0.5] added to each channel of a vehicle's base paint."""
+    stalled_vehicles: int = 0
+    """Broken-down cars standing in the road ahead of the ego at reset, in [0,
+    MAX_STALLED = 10], besides the ``vehicles_count`` others: highway-env ``Vehicle`` s
+    at speed 0 that never act; the others' IDM brakes behind them and MOBIL passes
+    them. Each gets a lane drawn uniformly and a distance ahead of the ego drawn from
+    ``stalled_distance_m`` (see :func:`stalled_placements`)."""
+    stalled_distance_m: tuple[float, float] = (100.0, 500.0)
+    """Range of each stalled car's distance ahead of the ego along the road at reset (m),
+    ``0 < lo <= hi <= 2000``, before it is pushed on to a free stretch of its lane."""
     traffic_backend: str = "highway-env"
     """Who steps the traffic after highway-env's reset: ``"highway-env"`` (its own
     per-vehicle Python) or ``"vector"`` (the same models as numpy array operations,
@@ -130,6 +150,7 @@ class TrafficConfig:
             ("lanes_count", 1, MAX_LANES),
             ("vehicles_count", 0, MAX_VEHICLES),
             ("policy_frequency_hz", 1, 100),
+            ("stalled_vehicles", 0, MAX_STALLED),
         ):
             value = getattr(self, name)
             if (
@@ -180,6 +201,11 @@ class TrafficConfig:
             ("vehicle_height_m", 4.0),
         ):
             object.__setattr__(self, name, _check_range(name, getattr(self, name), upper))
+        object.__setattr__(
+            self,
+            "stalled_distance_m",
+            _check_range("stalled_distance_m", self.stalled_distance_m, MAX_STALLED_DISTANCE_M),
+        )
         lane = self.initial_lane_id
         if lane is not None and (
             isinstance(lane, bool)
@@ -199,6 +225,51 @@ class TrafficConfig:
                 f"TrafficConfig.traffic_backend must be one of {list(TRAFFIC_BACKENDS)}, "
                 f"got {self.traffic_backend!r}"
             )
+
+
+def stalled_placements(
+    lane_of: np.ndarray,
+    s_of: np.ndarray,
+    s_ego: float,
+    lanes_count: int,
+    count: int,
+    distance_m: tuple[float, float],
+    rng: np.random.Generator,
+) -> list[tuple[int, float]]:
+    """Where ``count`` stalled cars stand at reset: ``(lane, s)`` each, in draw order.
+
+    ``lane_of`` / ``s_of`` (N,): the lane index and longitudinal coordinate (m,
+    along the straight road) of every vehicle on the road, the ego included.
+    Each car draws a lane uniformly and a distance ahead of the ego from
+    ``distance_m``; while a vehicle (or a stalled car placed before it) of that
+    lane lies less than ``STALLED_CLEAR_BEHIND_M`` behind or
+    ``STALLED_CLEAR_AHEAD_M`` ahead of it, it moves on to ``STALLED_CLEAR_BEHIND_M``
+    past that vehicle, so that every car placed has a free stretch and the
+    search ends. Two draws per car, from ``rng`` only.
+    """
+    lanes = [float(s) for s in np.asarray(s_of, dtype=np.float64)]
+    occupied = list(zip((int(k) for k in lane_of), lanes, strict=True))
+    out: list[tuple[int, float]] = []
+    for _ in range(count):
+        lane = int(rng.integers(lanes_count))
+        s = float(s_ego + rng.uniform(*distance_m))
+        # Each push passes at least one more vehicle, so len(occupied) pushes suffice.
+        for _ in range(len(occupied) + 1):
+            # v + behind > s, not v > s - behind: the test must fail for the s it just
+            # set, max(blocking) + behind, whatever the rounding.
+            blocking = [
+                v
+                for k, v in occupied
+                if k == lane and v + STALLED_CLEAR_BEHIND_M > s and v < s + STALLED_CLEAR_AHEAD_M
+            ]
+            if not blocking:
+                break
+            s = max(blocking) + STALLED_CLEAR_BEHIND_M
+        else:
+            raise RuntimeError(f"stalled_placements: no free stretch found in lane {lane}")
+        occupied.append((lane, s))
+        out.append((lane, s))
+    return out
 
 
 @dataclass(frozen=True)
@@ -377,6 +448,41 @@ class Traffic:
                 "neighbour_vehicles_connected_lanes"
             ]
         env.define_spaces()  # again, to link the action type to the new vehicles
+        if self.config.stalled_vehicles:
+            self._add_stalled()
+
+    def _add_stalled(self) -> None:
+        """Append ``stalled_vehicles`` motionless highway-env ``Vehicle`` s to the road."""
+        from highway_env.vehicle.kinematics import Vehicle
+
+        assert self._rng is not None
+        road = self._env.road
+        ego = self._env.vehicle
+        start, end, _ = ego.lane_index
+        lanes = road.network.graph[start][end]  # the one straight road's lanes
+        lane_of = np.array([v.lane_index[2] for v in road.vehicles])
+        s_of = np.array(
+            [
+                lanes[k].local_coordinates(v.position)[0]
+                for k, v in zip(lane_of, road.vehicles, strict=True)
+            ]
+        )
+        s_ego = float(lanes[ego.lane_index[2]].local_coordinates(ego.position)[0])
+        cfg = self.config
+        for lane_id, s in stalled_placements(
+            lane_of,
+            s_of,
+            s_ego,
+            len(lanes),
+            cfg.stalled_vehicles,
+            cfg.stalled_distance_m,
+            self._rng,
+        ):
+            lane = lanes[lane_id]
+            vehicle = Vehicle(road, lane.position(s, 0.0), lane.heading_at(s), 0.0)
+            # As highway-env's HighwayEnvFast sets it for every vehicle it does not control.
+            vehicle.check_collisions = cfg.others_check_collisions
+            road.vehicles.append(vehicle)
 
     def step(self, action: Any) -> TrafficState:
         """Apply one decision and advance ``1 / policy_frequency_hz`` seconds."""

@@ -15,6 +15,9 @@ constant are highway-env's, read from its classes and objects at reset:
   ``(x + y) * pi mod LANE_CHANGE_DELAY`` by highway-env: deterministic, not
   random), and the abort of a lane change when a vehicle ahead targets the same
   lane (``change_lane_policy``); steering by ``ControlledVehicle.steering_control``;
+- plain ``Vehicle`` others (``TrafficConfig.stalled_vehicles``): they decide
+  nothing and keep their held action (zero), so only ``Vehicle.step`` (below)
+  moves them; the others' IDM and MOBIL see them as any vehicle;
 - the ego, ``MDPVehicle`` under ``DiscreteMetaAction`` (FASTER / SLOWER step
   between the target speeds from the current speed, LANE_LEFT / RIGHT move the
   target lane if reachable, then ``speed_control`` and ``steering_control`` at
@@ -55,10 +58,11 @@ might seem to):
 2. Scope: the straight multi-lane road of ``RoadNetwork.straight_road_network``
    (one road of ``StraightLane`` s; reaching its end, where ``follow_road``
    finds no next road, changes nothing in highway-env either), ``IDMVehicle``
-   others without a route, parallel lanes starting side by side, no road
-   objects, no trajectory history (``show_trajectories``), no connected-lane
-   neighbour search; :meth:`VectorTraffic.from_highway_env` refuses anything
-   else with a ``ConfigError``. Crash detection is not simplified: the rotated
+   others without a route (and plain ``Vehicle`` s that never act), parallel
+   lanes starting side by side, no road objects, no trajectory history
+   (``show_trajectories``), no connected-lane neighbour search;
+   :meth:`VectorTraffic.from_highway_env` refuses anything else with a
+   ``ConfigError``. Crash detection is not simplified: the rotated
    rectangles and their separating-axis test are highway-env's.
    After reset highway-env's own objects are no longer stepped: with this
    backend ``Traffic``'s highway-env env keeps the reset state.
@@ -214,6 +218,7 @@ class VectorTraffic:
         from highway_env.road.lane import StraightLane
         from highway_env.vehicle.behavior import IDMVehicle
         from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
+        from highway_env.vehicle.kinematics import Vehicle
 
         road = env.road
         graph = road.network.graph
@@ -234,9 +239,10 @@ class VectorTraffic:
         others = [v for v in road.vehicles if v is not ego]
         if road.vehicles[:1] != [ego]:
             raise ConfigError("traffic_backend='vector' needs the ego first on the road")
-        if any(type(v) is not IDMVehicle or v.route for v in others):
+        if any(type(v) not in (IDMVehicle, Vehicle) or getattr(v, "route", None) for v in others):
             raise ConfigError(
-                "traffic_backend='vector' needs IDMVehicle other vehicles without a route"
+                "traffic_backend='vector' needs IDMVehicle (or plain, never acting Vehicle) "
+                "other vehicles without a route"
             )
         action_type = env.action_type
         discrete = isinstance(action_type, DiscreteMetaAction)
@@ -315,7 +321,9 @@ class VectorTraffic:
         self.target_speed = column([getattr(v, "target_speed", 0.0) for v in vehicles])
         self.delta = column([getattr(v, "DELTA", np.nan) for v in vehicles])
         self.timer = column([getattr(v, "timer", 0.0) for v in vehicles])
-        self.is_idm = np.arange(n) > 0
+        self.is_idm = column(
+            [i > 0 and type(v) is IDMVehicle for i, v in enumerate(vehicles)], bool
+        )
         self.lane_changes = column(
             [getattr(v, "enable_lane_change", False) for v in vehicles], bool
         )
@@ -712,7 +720,7 @@ class VectorTraffic:
             acc = np.where(fast, np.minimum(acc, 1.0 * (self.max_speed - speed)), acc)
             acc = np.where(slow & ~fast, np.maximum(acc, 1.0 * (self.min_speed - speed)), acc)
         self.steer_held, self.acc_held = steer, acc
-        self.timer[1:] += dt  # every vehicle but the ego is an IDMVehicle (is_idm)
+        self.timer[1:] += dt  # IDMVehicle.step's; read only for IDMVehicles (is_idm)
         beta = np.arctan(1 / 2 * np.tan(steer))
         course = self.heading + beta
         position = np.empty_like(self.position)

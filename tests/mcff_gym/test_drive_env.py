@@ -136,6 +136,34 @@ def test_step_info_fresh_arrays_and_episode_end() -> None:
         env.close()
 
 
+def test_a_stalled_car_ahead_is_ground_truth_and_an_obstacle_to_the_ego() -> None:
+    small = {k: v for k, v in SMALL.items() if k != "vehicles_count"}
+    env = gym.make(
+        "MCFFDriveOracle-v0",
+        lanes_count=1,
+        vehicles_count=0,
+        stalled_vehicles=1,
+        stalled_distance_m=(80.0, 80.0),
+        **small,
+    )
+    try:
+        _, info = env.reset(seed=0)
+        # The one other vehicle, at rest 80 m straight ahead (centre, ego frame).
+        assert info["gt_boxes"].shape == (1, 7) and info["gt_count"] == 1
+        np.testing.assert_allclose(info["gt_boxes"][0, :2], [80.0, 0.0], atol=1e-9)
+        gaps = [80.0]
+        for _ in range(10):
+            _, _, terminated, truncated, info = env.step(1)  # IDLE at 25 m/s
+            if terminated or truncated:
+                break
+            gaps.append(float(info["gt_boxes"][0, 0]))
+        # It closes at the ego's speed, 25 m a decision, and the ego runs into it.
+        np.testing.assert_allclose(np.diff(gaps), -25.0, atol=1e-6)
+        assert terminated and info["crashed"]
+    finally:
+        env.close()
+
+
 def test_bad_input_raises_clear_errors() -> None:
     with pytest.raises(TypeError, match="vehicle_count"):
         gym.make("MCFFDriveOracle-v0", vehicle_count=3)

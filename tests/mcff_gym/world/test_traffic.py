@@ -12,10 +12,13 @@ from mcff_gym.observation import MAX_SPEED_MPS
 from mcff_gym.world.traffic import (
     LANE_WIDTH_M,
     MAX_TARGET_SPEED_MPS,
+    STALLED_CLEAR_AHEAD_M,
+    STALLED_CLEAR_BEHIND_M,
     Traffic,
     TrafficConfig,
     TrafficState,
     lane_center_y_m,
+    stalled_placements,
 )
 
 LANE_LEFT, IDLE, LANE_RIGHT = 0, 1, 2
@@ -45,6 +48,12 @@ def states_equal(a, b) -> bool:
         ("target_speeds_mps", (-5.0, 30.0)),
         ("target_speeds_mps", (20.0, 45.0)),
         ("target_speeds_mps", ()),
+        ("stalled_vehicles", -1),
+        ("stalled_vehicles", 11),
+        ("stalled_vehicles", True),
+        ("stalled_distance_m", (0.0, 100.0)),
+        ("stalled_distance_m", (300.0, 100.0)),
+        ("stalled_distance_m", (100.0, 2500.0)),
     ],
 )
 def test_bad_config_names_the_field(field, value):
@@ -217,3 +226,84 @@ def test_reset_without_highway_envs_observation_is_its_own_reset(backend):
     finally:
         ours.close()
         reference.close()
+
+
+def test_stalled_placements_keep_a_free_stretch_of_their_lane():
+    rng = np.random.default_rng(0)
+    lane_of = rng.integers(3, size=40)
+    s_of = rng.uniform(0.0, 800.0, size=40)
+    placed = stalled_placements(lane_of, s_of, 50.0, 3, 6, (100.0, 300.0), rng)
+    assert len(placed) == 6
+    for i, (lane, s) in enumerate(placed):
+        assert s >= 150.0
+        earlier = [v for k, v in placed[:i] if k == lane]
+        for v in [*s_of[lane_of == lane], *earlier]:
+            assert not s - STALLED_CLEAR_BEHIND_M < v < s + STALLED_CLEAR_AHEAD_M
+    again = stalled_placements(lane_of, s_of, 50.0, 3, 6, (100.0, 300.0), np.random.default_rng(0))
+    assert placed != again  # the generator had moved on: the draws are its own
+    first = stalled_placements(lane_of, s_of, 50.0, 3, 6, (100.0, 300.0), np.random.default_rng(1))
+    assert first == stalled_placements(
+        lane_of, s_of, 50.0, 3, 6, (100.0, 300.0), np.random.default_rng(1)
+    )
+
+
+def test_a_stalled_car_in_a_lane_full_of_traffic_goes_past_its_last_car():
+    # A car every 50 m from 0 to 1000 m: no gap is 80 m long, so only past the last one.
+    s_of = np.arange(0.0, 1001.0, 50.0)
+    placed = stalled_placements(
+        np.zeros(len(s_of), dtype=int), s_of, 0.0, 1, 2, (100.0, 500.0), np.random.default_rng(3)
+    )
+    assert placed == [
+        (0, 1000.0 + STALLED_CLEAR_BEHIND_M),
+        (0, 1000.0 + 2 * STALLED_CLEAR_BEHIND_M),
+    ]
+    # An empty lane keeps the draw: the ego's s plus a distance in the range.
+    ((lane, s),) = stalled_placements(
+        np.zeros(1, dtype=int), np.zeros(1), 0.0, 1, 1, (100.0, 500.0), np.random.default_rng(3)
+    )
+    assert lane == 0 and 100.0 <= s <= 500.0
+    # (v + 80) - 80 < v in floating point for this v: the push must still end past it.
+    v = 40.97352393619469
+    assert (v + STALLED_CLEAR_BEHIND_M) - STALLED_CLEAR_BEHIND_M < v
+    ((_, s),) = stalled_placements(
+        np.zeros(1, dtype=int), np.array([v]), 0.0, 1, 1, (40.0, 40.0), np.random.default_rng(0)
+    )
+    assert s == v + STALLED_CLEAR_BEHIND_M
+
+
+@pytest.mark.parametrize("backend", ["highway-env", "vector"])
+def test_stalled_cars_stand_still_and_the_traffic_does_not_drive_through_them(backend):
+    config = TrafficConfig(stalled_vehicles=3, traffic_backend=backend)
+    traffic = Traffic(config)
+    try:
+        for seed in range(4):
+            state = traffic.reset(np.random.default_rng(seed))
+            assert len(state) == 1 + config.vehicles_count + 3
+            stalled = np.arange(len(state))[-3:]
+            assert np.all(state.speed_mps[stalled] == 0.0)
+            ahead = state.position_m[stalled, 0] - state.position_m[0, 0]
+            assert np.all(ahead >= config.stalled_distance_m[0])
+            start = state.position_m[stalled].copy()
+            for _ in range(20):
+                state = traffic.step(LANE_LEFT if state.crashed else IDLE)
+                dx = np.abs(state.position_m[:, None, 0] - state.position_m[None, stalled, 0])
+                dy = np.abs(state.position_m[:, None, 1] - state.position_m[None, stalled, 1])
+                reach_x = (state.length_m[:, None] + state.length_m[None, stalled]) / 2
+                reach_y = (state.width_m[:, None] + state.width_m[None, stalled]) / 2
+                overlap = (dx < reach_x) & (dy < reach_y)
+                overlap[stalled, np.arange(3)] = False
+                overlap[0] = False  # the ego checks collisions: it crashes instead
+                assert not overlap.any(), (seed, np.argwhere(overlap))
+            if not state.crashed:
+                np.testing.assert_array_equal(state.position_m[stalled], start)
+    finally:
+        traffic.close()
+
+
+def test_no_stalled_cars_leave_the_default_traffic_as_it_was():
+    a, b = Traffic(TrafficConfig()), Traffic(TrafficConfig(stalled_distance_m=(10.0, 20.0)))
+    try:
+        assert states_equal(a.reset(np.random.default_rng(4)), b.reset(np.random.default_rng(4)))
+    finally:
+        a.close()
+        b.close()

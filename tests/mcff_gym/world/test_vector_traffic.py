@@ -69,8 +69,10 @@ def test_discrete_episodes_agree_with_highway_env(seed):
         TrafficConfig(action_type="continuous", vehicles_count=12),
         TrafficConfig(others_check_collisions=True, vehicles_count=25, vehicles_density=2.0),
         TrafficConfig(lanes_count=4, simulation_frequency_hz=10, policy_frequency_hz=2),
+        TrafficConfig(stalled_vehicles=3, stalled_distance_m=(100.0, 200.0)),
+        TrafficConfig(stalled_vehicles=2, others_check_collisions=True),
     ],
-    ids=["continuous", "all-pairs-collisions", "4-lanes-10hz"],
+    ids=["continuous", "all-pairs-collisions", "4-lanes-10hz", "stalled", "stalled-all-pairs"],
 )
 def test_other_configurations_agree(config):
     rng = np.random.default_rng(7)
