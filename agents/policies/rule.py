@@ -17,7 +17,8 @@ closing speed ``dv`` (= -relative velocity along x)::
     s*(v, dv) = s0 + max(0, v T + v dv / (2 sqrt(a b)))
 
 Decision, in order: ahead in the own lane ``g_eff < s*`` -> change to a safe
-neighbouring lane (right first) or else SLOWER; a safe lane to the right ->
+neighbouring lane (right first) or else SLOWER; ``v`` more than 0.5 m/s over
+the target speed -> SLOWER; a safe lane to the right ->
 LANE_RIGHT (keep right, as the reward asks); the own lane not clear (``g_eff <
 clear_factor s*``) and a safe lane to the left -> LANE_LEFT (overtake); the own
 lane clear and ``v`` below the target -> FASTER; else IDLE. A lane is safe
@@ -105,7 +106,8 @@ class CautiousRuleConfig:
     clear_factor: float = 1.5
     """A gap counts as clear above clear_factor * s*, >= 1."""
     target_speed_mps: float = 30.0
-    """Speed above which the policy stops asking for FASTER (m/s), > 0."""
+    """Speed the policy drives at (m/s), > 0: FASTER below it, SLOWER 0.5 m/s over it
+    (before 2026-12-25, seventh session, only the former: it never slowed down to it)."""
     lanes_count: int = 3
     """Lanes of the road (MCFFDrive's default); the observation's lane index is normalised by it."""
     lane_width_m: float = float(AbstractLane.DEFAULT_WIDTH)
@@ -290,10 +292,11 @@ def decide(
     brake = gaps.front_m[:, own] < desired[:, own]
     clear = gaps.front_m[:, own] > config.clear_factor * desired[:, own]
     slow = speed < config.target_speed_mps - 0.5
+    fast = speed > config.target_speed_mps + 0.5
     conditions = [
         brake & safe[:, right],
         brake & safe[:, left],
-        brake,
+        brake | fast,
         safe[:, right],
         ~clear & slow & safe[:, left],
         clear & slow,

@@ -131,6 +131,16 @@ def test_clear_road_accelerates_and_keeps_right() -> None:
     assert _act([], lane=1, speed_mps=30.0) == ACTION_INDEX["LANE_RIGHT"]
 
 
+def test_a_lower_target_speed_slows_the_rule_down_to_it() -> None:
+    slow_rule = CautiousRulePolicy(CautiousRuleConfig(target_speed_mps=15.0))
+    for speed, expected in [(25.0, "SLOWER"), (15.4, "IDLE"), (15.0, "IDLE"), (10.0, "FASTER")]:
+        action, _ = slow_rule.predict(_obs([], lane=2, speed_mps=speed))
+        assert int(action) == ACTION_INDEX[expected], speed
+    # Over the target it slows before it keeps right.
+    action, _ = slow_rule.predict(_obs([], lane=1, speed_mps=25.0))
+    assert int(action) == ACTION_INDEX["SLOWER"]
+
+
 def test_lane_stays_unsafe_after_a_neighbour_vanishes() -> None:
     policy = CautiousRulePolicy(CautiousRuleConfig(blind_hold_steps=2))
     lead = {"dx": 25.0}
