@@ -398,7 +398,8 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
         return info
 
     def _padded_gt_boxes(self, boxes: np.ndarray) -> tuple[int, np.ndarray]:
-        """(G, 7) ego-frame boxes -> (G, (vehicles_count + stalled_vehicles, 7) with rows G.. zero).
+        """(G, 7) ego-frame boxes -> G and the (vehicles_count + stalled_vehicles, 7) array
+        holding them in rows 0 .. G - 1, zeros below.
 
         A fixed shape, so that vector envs can stack ``info["gt_boxes"]``; at most
         that many other vehicles exist, so no box is ever cut.

@@ -247,8 +247,8 @@ def stalled_placements(
     past that vehicle, so that every car placed has a free stretch and the
     search ends. Two draws per car, from ``rng`` only.
     """
-    lanes = [float(s) for s in np.asarray(s_of, dtype=np.float64)]
-    occupied = list(zip((int(k) for k in lane_of), lanes, strict=True))
+    positions = [float(v) for v in np.asarray(s_of, dtype=np.float64)]
+    occupied = list(zip((int(k) for k in lane_of), positions, strict=True))
     out: list[tuple[int, float]] = []
     for _ in range(count):
         lane = int(rng.integers(lanes_count))

@@ -238,7 +238,7 @@ def test_stalled_placements_keep_a_free_stretch_of_their_lane():
         assert s >= 150.0
         earlier = [v for k, v in placed[:i] if k == lane]
         for v in [*s_of[lane_of == lane], *earlier]:
-            assert not s - STALLED_CLEAR_BEHIND_M < v < s + STALLED_CLEAR_AHEAD_M
+            assert not (v + STALLED_CLEAR_BEHIND_M > s and v < s + STALLED_CLEAR_AHEAD_M)
     again = stalled_placements(lane_of, s_of, 50.0, 3, 6, (100.0, 300.0), np.random.default_rng(0))
     assert placed != again  # the generator had moved on: the draws are its own
     first = stalled_placements(lane_of, s_of, 50.0, 3, 6, (100.0, 300.0), np.random.default_rng(1))
