@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 from detector.io import kitti as kitti_io
@@ -12,9 +11,13 @@ from detector.io import kitti as kitti_io
 SCRIPT = Path(__file__).resolve().parents[2] / "studies" / "near_clutter.py"
 
 
-def run(*args: str) -> str:
-    cmd = [sys.executable, str(SCRIPT), *args]
-    return subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+def run(*args: str) -> None:
+    """The script's ``main`` on ``args``, in this process (an interpreter costs ~2 s)."""
+    spec = importlib.util.spec_from_file_location("near_clutter", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(list(args)) == 0
 
 
 def test_cells_time_and_sweep_on_dense_fog(tmp_path: Path, write_untrained_checkpoint) -> None:
