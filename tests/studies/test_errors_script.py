@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -88,19 +89,38 @@ def test_a_frame_without_a_result_file_is_counted_as_missed_with_a_warning(
     assert json.loads(out.read_text())["runs"]["a"]["errors"]["recall"] == pytest.approx(40 / 42)
 
 
-def test_bad_input_is_refused_before_reading(data: Path, tmp_path: Path) -> None:
+def refused(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    """The script's ``main`` on ``args`` in this process: exit status 2, its stderr."""
+    spec = importlib.util.spec_from_file_location("detector_errors", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    try:
+        code = module.main(list(args))
+    except SystemExit as exit_info:  # argparse's own refusals
+        code = exit_info.code
+    assert code == 2, args
+    return capsys.readouterr().err
+
+
+def test_bad_input_is_refused_before_reading(
+    data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     a = predictions(tmp_path / "a", [(0.0, 20.0, 4.0)])
-    labels = run("--data", str(data), "--pred", str(a), "--labels", "x,y")
-    assert labels.returncode == 2 and "one name per --pred" in labels.stderr
-    missing = run("--data", str(data), "--pred", str(tmp_path / "none"))
-    assert missing.returncode == 2 and "no such folder" in missing.stderr
-    distance = run("--data", str(data), "--pred", str(a), "--max-distance", "0")
-    assert distance.returncode == 2 and "--max-distance" in distance.stderr
+    assert "one name per --pred" in refused(
+        capsys, "--data", str(data), "--pred", str(a), "--labels", "x,y"
+    )
+    assert "no such folder" in refused(
+        capsys, "--data", str(data), "--pred", str(tmp_path / "none")
+    )
+    assert "--max-distance" in refused(
+        capsys, "--data", str(data), "--pred", str(a), "--max-distance", "0"
+    )
     for bad in ("30,15", "0,15", "15,nan", "x"):
-        ranges = run("--data", str(data), "--pred", str(a), "--ranges", bad)
-        assert ranges.returncode == 2 and "--ranges" in ranges.stderr, bad
-    split = run("--data", str(data), "--pred", str(a), "--split", "val")
-    assert split.returncode == 2 and "ImageSets/val.txt" in split.stderr
+        assert "--ranges" in refused(capsys, "--data", str(data), "--pred", str(a), "--ranges", bad)
+    assert "ImageSets/val.txt" in refused(
+        capsys, "--data", str(data), "--pred", str(a), "--split", "val"
+    )
 
 
 def test_bounds_split_the_mau_between_detections_near_a_car_and_the_rest(
