@@ -467,7 +467,7 @@ class Traffic:
                 for k, v in zip(lane_of, road.vehicles, strict=True)
             ]
         )
-        s_ego = float(lanes[ego.lane_index[2]].local_coordinates(ego.position)[0])
+        s_ego = float(s_of[road.vehicles.index(ego)])
         cfg = self.config
         for lane_id, s in stalled_placements(
             lane_of,

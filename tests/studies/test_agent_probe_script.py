@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
-from collections.abc import Callable
 from pathlib import Path
-from typing import cast
 
 import pytest
+from agent_probe import main as probe_main  # studies/ is on pytest's path
 
 SCRIPT = Path(__file__).resolve().parents[2] / "studies" / "agent_probe.py"
 
@@ -89,21 +87,8 @@ def test_one_episode_probe_writes_its_table_and_json(
         assert entry["total_variation"] == 0.0, entry["variant"]
 
 
-@pytest.fixture(scope="module")
-def probe_main() -> Callable[[list[str]], None]:
-    """The script's ``main``, loaded in this process (its sibling modules on the path)."""
-    with pytest.MonkeyPatch.context() as patch:
-        patch.syspath_prepend(str(SCRIPT.parent))
-        spec = importlib.util.spec_from_file_location("agent_probe", SCRIPT)
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    return cast(Callable[[list[str]], None], module.main)
-
-
 def test_a_dqn_or_missing_policy_and_bad_flags_are_refused_before_any_episode(
     policies: tuple[Path, Path, Path],
-    probe_main: Callable[[list[str]], None],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:

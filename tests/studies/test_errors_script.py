@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -10,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from detector_errors import main as errors_main  # studies/ is on pytest's path
 
 from detector.io import kitti as kitti_io
 
@@ -91,12 +91,8 @@ def test_a_frame_without_a_result_file_is_counted_as_missed_with_a_warning(
 
 def refused(capsys: pytest.CaptureFixture[str], *args: str) -> str:
     """The script's ``main`` on ``args`` in this process: exit status 2, its stderr."""
-    spec = importlib.util.spec_from_file_location("detector_errors", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
     try:
-        code = module.main(list(args))
+        code = errors_main(list(args))
     except SystemExit as exit_info:  # argparse's own refusals
         code = exit_info.code
     assert code == 2, args

@@ -2,22 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
-from detector.io import kitti as kitti_io
+from near_clutter import main as near_clutter_main  # studies/ is on pytest's path
 
-SCRIPT = Path(__file__).resolve().parents[2] / "studies" / "near_clutter.py"
+from detector.io import kitti as kitti_io
 
 
 def run(*args: str) -> None:
     """The script's ``main`` on ``args``, in this process (an interpreter costs ~2 s)."""
-    spec = importlib.util.spec_from_file_location("near_clutter", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    assert module.main(list(args)) == 0
+    assert near_clutter_main(list(args)) == 0
 
 
 def test_cells_time_and_sweep_on_dense_fog(tmp_path: Path, write_untrained_checkpoint) -> None:
