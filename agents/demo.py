@@ -176,8 +176,8 @@ def run_demo(
     except BaseException:
         env.close()
         raise
-    limit = env.spec.max_episode_steps if env.spec is not None else None
-    total = config.steps if limit is None else min(config.steps or limit, limit)
+    limit = int(env.get_wrapper_attr("config").max_episode_steps)
+    total = min(config.steps or limit, limit)
     env = RecordVideo(
         env,
         video_folder=str(out),

@@ -18,11 +18,6 @@ from gymnasium.envs.registration import register, registry
 __version__ = "0.1.0"
 
 ENTRY_POINT = "mcff_gym.drive_env:MCFFDriveEnv"
-DEFAULT_DURATION_S = 40.0
-DEFAULT_POLICY_FREQUENCY_HZ = 1
-MAX_EPISODE_STEPS = int(DEFAULT_DURATION_S * DEFAULT_POLICY_FREQUENCY_HZ)
-"""``duration_s * policy_frequency_hz`` of the defaults (``DriveConfig``); a test checks
-they agree."""
 
 PERCEPTION_MODES: tuple[str, ...] = ("mcff", "oracle", "blind")
 """What the observation holds: the detector's boxes and bounds, the ground truth, or the
@@ -40,6 +35,8 @@ for _env_id, _mode in ENV_IDS.items():
         register(
             id=_env_id,
             entry_point=ENTRY_POINT,
-            max_episode_steps=MAX_EPISODE_STEPS,
+            # No TimeLimit: the env truncates itself at ``duration_s``, so an episode lasts
+            # as long at any ``policy_frequency_hz`` (a registered step count would not
+            # follow the options given to ``gym.make``). highway-env registers the same way.
             kwargs={"perception": _mode},
         )

@@ -137,8 +137,9 @@ class MCFFDriveEnv(gym.Env[dict[str, np.ndarray], Any]):
 
     ## Episode End
 
-    Terminated when the ego crashes; truncated at ``duration_s`` (also the
-    registered ``max_episode_steps = duration_s * policy_frequency_hz``).
+    Terminated when the ego crashes; truncated at ``duration_s``, after
+    ``config.max_episode_steps = ceil(duration_s * policy_frequency_hz)`` decisions.
+    The ids register no ``max_episode_steps``: the env itself truncates.
 
     ## Info
 

@@ -67,7 +67,33 @@ def test_registration_matches_the_config() -> None:
         spec = gym.spec(env_id)
         assert spec.entry_point == "mcff_gym.drive_env:MCFFDriveEnv"
         assert spec.kwargs["perception"] == mode
-        assert spec.max_episode_steps == DriveConfig().max_episode_steps == 40
+        # The env truncates itself, so the episode follows the options given to gym.make.
+        assert spec.max_episode_steps is None
+    assert DriveConfig().max_episode_steps == 40
+
+
+@pytest.mark.parametrize(
+    ("options", "steps"),
+    [({}, 40), ({"duration_s": 3.0}, 3), ({"policy_frequency_hz": 5, "duration_s": 10.0}, 50)],
+)
+def test_an_episode_lasts_duration_s_at_any_decision_rate(
+    options: dict[str, float], steps: int
+) -> None:
+    # Alone on the road the ego cannot crash, so only the clock ends the episode.
+    env = gym.make("MCFFDriveOracle-v0", **{**SMALL, "vehicles_count": 0, **options})
+    try:
+        env.reset(seed=3)
+        truncated_at = None
+        for step in range(1, 80):
+            _, _, terminated, truncated, info = env.step(1)  # IDLE
+            assert not terminated
+            if truncated:
+                truncated_at = step
+                break
+        assert truncated_at == steps
+        assert info["time_s"] == pytest.approx(steps / env.unwrapped.config.policy_frequency_hz)
+    finally:
+        env.close()
 
 
 def test_gymnasium_and_sb3_env_checkers_pass_without_warnings() -> None:
