@@ -346,9 +346,10 @@ def run_eval(args: argparse.Namespace) -> int:
         check_writable(args.json, "--json")
     env_kwargs = _env_kwargs(args.env_arg)  # checked before the policy loads
     rule = None
-    if args.rule_arg:
+    if args.rule_arg or args.policy == "cautious-rule":
         try:
-            rule = rule_config(dict(args.rule_arg))
+            # The rule counts its hold in the env's decisions: it drives at the env's rate.
+            rule = rule_config(dict(args.rule_arg or []), env_kwargs)
         except ValueError as exc:
             return usage_error("agent eval", f"argument --rule-arg: {exc}")
     try:
@@ -462,8 +463,8 @@ def run_crashes(args: argparse.Namespace) -> int:
             reports.append(report)
             # A rule evaluated with --rule-arg is replayed with the configuration it drove with.
             rule = None
-            if spec == "cautious-rule" and "rule_config" in report:
-                rule = rule_config(report["rule_config"])
+            if spec == "cautious-rule":
+                rule = rule_config(report.get("rule_config", {}), report["env_kwargs"])
             policies.append(load_policy(spec, args.algo, rule))
         except FileNotFoundError as exc:
             print(f"mcff agent crashes: {exc}", file=sys.stderr)

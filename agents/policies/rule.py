@@ -37,8 +37,9 @@ clear range: the blind observation's zeros read as nothing certified.
 
 The sensors look forward only, so a car that draws alongside vanishes from
 the observation: a lane that was not safe stays unsafe for
-``blind_hold_steps`` decisions after it last looked unsafe (the policy's
-``state``, passed back like an SB3 recurrent policy's).
+``blind_hold_s`` seconds after it last looked unsafe, counted in decisions of
+``policy_frequency_hz`` (the policy's ``state``, passed back like an SB3
+recurrent policy's).
 
 Under ``perception="blind"`` (uncertainty features zeroed) this reduces to
 plain IDM gap keeping on the detected boxes. Discrete meta-actions only.
@@ -114,16 +115,28 @@ class CautiousRuleConfig:
     """Lane width W (m), > 0."""
     ego_length_m: float = Vehicle.LENGTH
     """The ego's length (m), > 0."""
-    blind_hold_steps: int = 5
-    """Decisions for which a neighbouring lane stays unsafe after a close car in it was
-    last seen, >= 0: the sensors look forward, so a car that drew alongside vanishes."""
+    blind_hold_s: float = 5.0
+    """Seconds for which a neighbouring lane stays unsafe after a close car in it was last
+    seen, >= 0: the sensors look forward, so a car that drew alongside vanishes. (Before
+    2026-12-25, eighth session, ``blind_hold_steps`` decisions: 5, the same 5 s at 1 Hz
+    but only 1 s at 5 Hz.)"""
+    policy_frequency_hz: float = 1.0
+    """The env's decisions per second (MCFFDrive's ``policy_frequency_hz``, default 1),
+    > 0: what ``blind_hold_s`` is counted in. ``mcff agent eval`` sets it from
+    ``--env-arg policy_frequency_hz``."""
     clear_range: bool = False
     """Also keep each lane's front gap within its certified clear range (module docstring)."""
     camera_forward_m: float = RigConfig().camera_position_m[0]
     """The camera's mounting ahead of the ego's centre (m), where the clear range starts."""
 
     def __post_init__(self) -> None:
-        positive = ("time_headway_s", "accel_mps2", "decel_mps2", "target_speed_mps")
+        positive = (
+            "time_headway_s",
+            "accel_mps2",
+            "decel_mps2",
+            "target_speed_mps",
+            "policy_frequency_hz",
+        )
         for name in (*positive, "lane_width_m", "ego_length_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -138,7 +151,7 @@ class CautiousRuleConfig:
             raise ConfigError(
                 f"CautiousRuleConfig.clear_range must be true or false, got {self.clear_range!r}"
             )
-        for name in ("min_gap_m", "mau_margin"):
+        for name in ("min_gap_m", "mau_margin", "blind_hold_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(
@@ -149,23 +162,49 @@ class CautiousRuleConfig:
                 "CautiousRuleConfig.clear_factor must be finite and >= 1, "
                 f"got {self.clear_factor!r}"
             )
-        if not (isinstance(self.blind_hold_steps, int) and self.blind_hold_steps >= 0):
-            raise ConfigError(
-                "CautiousRuleConfig.blind_hold_steps must be an integer >= 0, "
-                f"got {self.blind_hold_steps!r}"
-            )
         if not (isinstance(self.lanes_count, int) and self.lanes_count >= 1):
             raise ConfigError(
                 f"CautiousRuleConfig.lanes_count must be an integer >= 1, got {self.lanes_count!r}"
             )
 
+    @property
+    def blind_hold_steps(self) -> int:
+        """``blind_hold_s`` in decisions: ``ceil(blind_hold_s * policy_frequency_hz)``."""
+        return int(math.ceil(self.blind_hold_s * self.policy_frequency_hz - 1e-9))
 
-def rule_config(overrides: Mapping[str, Any]) -> CautiousRuleConfig:
+
+LEGACY_HOLD_FIELD = "blind_hold_steps"
+"""The hold's field in decisions, as reports written before ``blind_hold_s`` record it."""
+
+
+def rule_config(
+    overrides: Mapping[str, Any], env_kwargs: Mapping[str, Any] | None = None
+) -> CautiousRuleConfig:
     """The default ``CautiousRuleConfig`` with ``overrides`` (field name -> value) applied.
 
-    ValueError naming the unknown fields and the known ones, the field
-    ``__post_init__`` refuses, or a value of the wrong type.
+    ``env_kwargs``, the ``gym.make`` options of the env it will drive, sets
+    ``policy_frequency_hz`` to the env's (a different one in ``overrides`` is
+    refused). ValueError naming the unknown fields and the known ones, the
+    field ``__post_init__`` refuses, or a value of the wrong type.
     """
+    if env_kwargs is not None and "policy_frequency_hz" in env_kwargs:
+        env_hz = float(env_kwargs["policy_frequency_hz"])
+        given = overrides.get("policy_frequency_hz", env_hz)
+        if float(given) != env_hz:
+            raise ValueError(
+                f"policy_frequency_hz={given!r} differs from the env's policy_frequency_hz="
+                f"{env_kwargs['policy_frequency_hz']!r}; give it once, as --env-arg"
+            )
+        overrides = {**overrides, "policy_frequency_hz": env_hz}
+    if LEGACY_HOLD_FIELD in overrides:
+        # A report of the earlier rule: its hold was so many decisions of the env's rate.
+        overrides = dict(overrides)
+        steps = overrides.pop(LEGACY_HOLD_FIELD)
+        if "blind_hold_s" in overrides:
+            raise ValueError(f"give blind_hold_s or {LEGACY_HOLD_FIELD}, not both")
+        if not (isinstance(steps, int) and steps >= 0):
+            raise ValueError(f"{LEGACY_HOLD_FIELD} must be an integer >= 0, got {steps!r}")
+        overrides["blind_hold_s"] = steps / float(overrides.get("policy_frequency_hz", 1.0))
     known = [f.name for f in fields(CautiousRuleConfig)]
     unknown = sorted(set(overrides) - set(known))
     if unknown:

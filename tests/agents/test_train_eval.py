@@ -220,6 +220,13 @@ def test_rule_args_configure_the_rule_and_are_recorded(
     assert report["policy"] == "cautious-rule mau_margin=2.5 min_gap_m=7"
     assert main([*base, "--policy", "cautious-rule"]) == 0
     assert json.loads(out.read_text())["rule_config"] == dataclasses.asdict(CautiousRuleConfig())
+    # The rule drives at the env's decision rate, so its hold stays blind_hold_s seconds.
+    five_hz = [*base, "--policy", "cautious-rule", "--env-arg", "policy_frequency_hz=5"]
+    assert main([*five_hz, "--rule-arg", "policy_frequency_hz=2"]) == 2
+    assert "differs from the env's policy_frequency_hz=5" in capsys.readouterr().err
+    assert main([*five_hz, "--env-arg", "duration_s=2"]) == 0
+    recorded = json.loads(out.read_text())["rule_config"]
+    assert (recorded["policy_frequency_hz"], recorded["blind_hold_s"]) == (5.0, 5.0)
 
 
 def test_load_policy_passes_the_rule_config_to_the_rule_only() -> None:

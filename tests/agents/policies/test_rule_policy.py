@@ -141,21 +141,25 @@ def test_a_lower_target_speed_slows_the_rule_down_to_it() -> None:
     assert int(action) == ACTION_INDEX["SLOWER"]
 
 
-def test_lane_stays_unsafe_after_a_neighbour_vanishes() -> None:
-    policy = CautiousRulePolicy(CautiousRuleConfig(blind_hold_steps=2))
+@pytest.mark.parametrize(("hold_s", "hz", "steps"), [(2.0, 1.0, 2), (2.0, 5.0, 10), (0.5, 5.0, 3)])
+def test_lane_stays_unsafe_for_blind_hold_s_after_a_neighbour_vanishes(
+    hold_s: float, hz: float, steps: int
+) -> None:
+    policy = CautiousRulePolicy(CautiousRuleConfig(blind_hold_s=hold_s, policy_frequency_hz=hz))
+    assert policy.config.blind_hold_steps == steps  # ceil(hold_s * hz) decisions
     lead = {"dx": 25.0}
     right_blocked = {"dx": -2.0, "dy": -4.0}
     beside_left = {"dx": 1.0, "dy": 4.0}
     action, state = policy.predict(_obs([lead, right_blocked, beside_left]))
     assert int(action) == SLOWER
     # The car on the left drew alongside and left the sensors' view: still no LANE_LEFT.
-    for _ in range(2):
+    for _ in range(steps):
         action, state = policy.predict(_obs([lead, right_blocked]), state=state)
         assert int(action) == SLOWER
     action, state = policy.predict(_obs([lead, right_blocked]), state=state)
     assert int(action) == ACTION_INDEX["LANE_LEFT"]
     # A new episode forgets.
-    action, _ = policy.predict(
+    policy.predict(
         _obs([lead, right_blocked, beside_left]), state=state, episode_start=np.ones(1, bool)
     )
     fresh, _ = policy.predict(_obs([lead, right_blocked]), state=None)
@@ -187,11 +191,35 @@ def test_config_rejects_bad_values() -> None:
         CautiousRuleConfig(clear_factor=0.5)
     with pytest.raises(ValueError, match="lanes_count"):
         CautiousRuleConfig(lanes_count=0)
+    with pytest.raises(ValueError, match="policy_frequency_hz"):
+        CautiousRuleConfig(policy_frequency_hz=0.0)
+    with pytest.raises(ValueError, match="blind_hold_s"):
+        CautiousRuleConfig(blind_hold_s=-1.0)
+
+
+def test_rule_config_follows_the_envs_decision_rate() -> None:
+    assert rule_config({}, {"policy_frequency_hz": 5}).policy_frequency_hz == 5.0
+    assert rule_config({}, {"policy_frequency_hz": 5}).blind_hold_steps == 25  # 5 s
+    assert rule_config({"policy_frequency_hz": 5}, {"policy_frequency_hz": 5}).blind_hold_s == 5
+    assert rule_config({}, {}) == CautiousRuleConfig()
+    with pytest.raises(ValueError, match=r"policy_frequency_hz=2 differs .* policy_frequency_hz=5"):
+        rule_config({"policy_frequency_hz": 2}, {"policy_frequency_hz": 5})
+
+
+def test_a_report_of_the_hold_in_decisions_replays_with_the_same_hold() -> None:
+    # Reports written before blind_hold_s recorded blind_hold_steps (decisions).
+    assert rule_config({"blind_hold_steps": 5}) == CautiousRuleConfig()
+    at_5hz = rule_config({"blind_hold_steps": 5}, {"policy_frequency_hz": 5})
+    assert (at_5hz.blind_hold_s, at_5hz.blind_hold_steps) == (1.0, 5)
+    with pytest.raises(ValueError, match="not both"):
+        rule_config({"blind_hold_steps": 5, "blind_hold_s": 5.0})
+    with pytest.raises(ValueError, match="integer >= 0"):
+        rule_config({"blind_hold_steps": -1})
 
 
 def test_rule_config_applies_overrides_and_names_unknown_fields() -> None:
-    config = rule_config({"mau_margin": 2, "blind_hold_steps": 3})
-    assert config == CautiousRuleConfig(mau_margin=2.0, blind_hold_steps=3)
+    config = rule_config({"mau_margin": 2, "blind_hold_s": 3})
+    assert config == CautiousRuleConfig(mau_margin=2.0, blind_hold_s=3.0)
     assert rule_config({}) == CautiousRuleConfig()
     with pytest.raises(ValueError, match=r"unknown CautiousRuleConfig field\(s\) \['gap'\]"):
         rule_config({"gap": 1.0})
