@@ -32,8 +32,14 @@ unreported up to it) is read as a car just beyond it moving at the ego's
 speed, so the lane's front gap is at most ``R + x_cam - l_ego / 2`` (``x_cam``
 the camera's mounting ahead of the ego's centre) with no closing speed. In
 fog, where the range shrinks, the own lane's desired gap ``s0 + v T`` then
-caps the speed at about ``(R - s0) / T``. It needs a perception that reports a
-clear range: the blind observation's zeros read as nothing certified.
+caps the speed at about ``(R - s0) / T``. With ``clear_range_reading="stop"``
+the range is read instead as what it certifies, that nothing unreported,
+a stalled car included, stands before it: the rule keeps a speed from which
+it can stop within it, ``v tau + v^2 / (2 b) <= R + x_cam - l_ego / 2 - s0``
+(``tau`` one decision, ``b`` the rule's deceleration), in its own lane by
+slowing to that speed and in a neighbouring lane by not changing into it
+faster. It needs a perception that reports a clear range: the blind
+observation's zeros read as nothing certified.
 
 The sensors look forward only, so a car that draws alongside vanishes from
 the observation: a lane that was not safe stays unsafe for
@@ -90,6 +96,10 @@ CLEAR_COLUMNS = (CLEAR_R, CLEAR_EGO, CLEAR_L)
 """The ``"clear_range"`` entries of the ``LANE_OFFSETS`` lanes, in that order."""
 
 
+CLEAR_RANGE_READINGS = ("follow", "stop")
+"""The readings of the certified clear range: ``CautiousRuleConfig.clear_range_reading``."""
+
+
 @dataclass(frozen=True)
 class CautiousRuleConfig:
     """Parameters of ``CautiousRulePolicy`` (highway-env's IDM defaults where it has them)."""
@@ -126,6 +136,10 @@ class CautiousRuleConfig:
     ``--env-arg policy_frequency_hz``."""
     clear_range: bool = False
     """Also keep each lane's front gap within its certified clear range (module docstring)."""
+    clear_range_reading: str = "follow"
+    """How ``clear_range`` reads the range (module docstring): ``"follow"``, a car just
+    beyond it at the ego's speed (the rule's reading before 2026-12-25, eighth session),
+    or ``"stop"``, a speed from which the ego can stop within it."""
     camera_forward_m: float = RigConfig().camera_position_m[0]
     """The camera's mounting ahead of the ego's centre (m), where the clear range starts."""
 
@@ -150,6 +164,11 @@ class CautiousRuleConfig:
         if not isinstance(self.clear_range, bool):
             raise ConfigError(
                 f"CautiousRuleConfig.clear_range must be true or false, got {self.clear_range!r}"
+            )
+        if self.clear_range_reading not in CLEAR_RANGE_READINGS:
+            raise ConfigError(
+                f"CautiousRuleConfig.clear_range_reading must be one of {CLEAR_RANGE_READINGS}, "
+                f"got {self.clear_range_reading!r}"
             )
         for name in ("min_gap_m", "mau_margin", "blind_hold_s"):
             value = getattr(self, name)
@@ -289,8 +308,7 @@ def within_clear_range(
     range ``R`` acts as a car just beyond it at the ego's speed (module
     docstring): front gap ``min(gap, R + x_cam - l_ego / 2)``, closing 0 where it binds.
     """
-    ranges = np.asarray(clear_range, dtype=np.float64)[:, list(CLEAR_COLUMNS)]
-    virtual = ranges * CLEAR_RANGE_HORIZON_M + config.camera_forward_m - 0.5 * config.ego_length_m
+    virtual = certified_gap_m(clear_range, config)
     binds = virtual < gaps.front_m
     return LaneGaps(
         front_m=np.where(binds, virtual, gaps.front_m),
@@ -298,6 +316,29 @@ def within_clear_range(
         front_closing_mps=np.where(binds, 0.0, gaps.front_closing_mps),
         rear_closing_mps=gaps.rear_closing_mps,
     )
+
+
+def certified_gap_m(clear_range: np.ndarray, config: CautiousRuleConfig) -> np.ndarray:
+    """(B, 3) bumper gap the clear range certifies per ``LANE_OFFSETS`` lane (m).
+
+    ``clear_range`` (B, 5) the observation's normalised ``"clear_range"``: the
+    range ``R`` (camera ``z``) from the ego's front bumper, ``R + x_cam - l_ego / 2``.
+    """
+    ranges = np.asarray(clear_range, dtype=np.float64)[:, list(CLEAR_COLUMNS)]
+    return ranges * CLEAR_RANGE_HORIZON_M + config.camera_forward_m - 0.5 * config.ego_length_m
+
+
+def stopping_speed_mps(
+    gap_m: np.ndarray, reaction_s: float, decel_mps2: float, min_gap_m: float
+) -> np.ndarray:
+    """Largest speed ``v`` (m/s) with ``v tau + v^2 / (2 b) <= gap - s0``; broadcasts.
+
+    ``tau`` = ``reaction_s`` before braking starts, ``b`` = ``decel_mps2`` > 0; 0
+    where the gap is under ``s0`` = ``min_gap_m``. The closed form of the quadratic:
+    ``b (sqrt(tau^2 + 2 (gap - s0) / b) - tau)``.
+    """
+    room = np.maximum(np.asarray(gap_m, dtype=np.float64) - min_gap_m, 0.0)
+    return decel_mps2 * (np.sqrt(reaction_s**2 + 2.0 * room / decel_mps2) - reaction_s)
 
 
 def decide(
@@ -315,8 +356,17 @@ def decide(
             raise ValueError(
                 "CautiousRuleConfig.clear_range needs the observation's 'clear_range' entry"
             )
-        gaps = within_clear_range(gaps, observation["clear_range"], config)
     speed = ego[:, EGO_SPEED] * MAX_SPEED_MPS
+    cap = np.full((speed.shape[0], len(LANE_OFFSETS)), np.inf)  # (B, 3) speed each lane allows
+    if config.clear_range and config.clear_range_reading == "follow":
+        gaps = within_clear_range(gaps, observation["clear_range"], config)
+    elif config.clear_range:
+        cap = stopping_speed_mps(
+            certified_gap_m(observation["clear_range"], config),
+            1.0 / config.policy_frequency_hz,
+            config.decel_mps2,
+            config.min_gap_m,
+        )
     lane = np.rint(ego[:, EGO_LANE] * max(1, config.lanes_count - 1))
     has_lane = np.stack(
         [lane < config.lanes_count - 1, np.ones_like(lane, dtype=bool), lane > 0], axis=1
@@ -326,12 +376,13 @@ def decide(
     seen_clear = (gaps.front_m > config.clear_factor * desired) & (gaps.rear_m > rear_needed)
     previous = np.zeros_like(seen_clear, dtype=np.int64) if hold is None else np.asarray(hold)
     next_hold = np.where(seen_clear, np.maximum(previous - 1, 0), config.blind_hold_steps)
-    safe = has_lane & seen_clear & (previous == 0)
+    safe = has_lane & seen_clear & (previous == 0) & (speed[:, None] <= cap + 0.5)
     right, own, left = 0, 1, 2
     brake = gaps.front_m[:, own] < desired[:, own]
     clear = gaps.front_m[:, own] > config.clear_factor * desired[:, own]
-    slow = speed < config.target_speed_mps - 0.5
-    fast = speed > config.target_speed_mps + 0.5
+    target = np.minimum(config.target_speed_mps, cap[:, own])
+    slow = speed < target - 0.5
+    fast = speed > target + 0.5
     conditions = [
         brake & safe[:, right],
         brake & safe[:, left],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from agents.policies.rule import (
     desired_gap_m,
     lane_gaps,
     rule_config,
+    stopping_speed_mps,
     within_clear_range,
 )
 from detector.errors import ConfigError
@@ -286,6 +288,70 @@ def test_clear_range_binds_only_when_shorter_than_the_seen_gap() -> None:
     )
 
 
+@settings(max_examples=50, deadline=None)
+@given(
+    gap=st.floats(0.0, 200.0),
+    reaction=st.floats(0.0, 2.0),
+    decel=st.floats(0.5, 10.0),
+    min_gap=st.floats(0.0, 10.0),
+)
+def test_stopping_speed_is_the_root_of_the_stopping_distance(
+    gap: float, reaction: float, decel: float, min_gap: float
+) -> None:
+    v = float(stopping_speed_mps(np.array(gap), reaction, decel, min_gap))
+    assert v >= 0.0
+    # v tau + v^2 / (2 b) = gap - s0 where the gap exceeds s0, else a standstill.
+    assert v * reaction + v**2 / (2 * decel) == pytest.approx(max(gap - min_gap, 0.0), abs=1e-9)
+
+
+def test_stopping_speed_known_values() -> None:
+    # No reaction time: v = sqrt(2 b (gap - s0)) = sqrt(2 * 5 * 10) = 10 m/s.
+    assert float(stopping_speed_mps(np.array(15.0), 0.0, 5.0, 5.0)) == pytest.approx(10.0)
+    # 1 s to react, b = 5: 10 m/s covers 10 m + 10 m braking = 20 m.
+    assert float(stopping_speed_mps(np.array(25.0), 1.0, 5.0, 5.0)) == pytest.approx(10.0)
+    np.testing.assert_array_equal(stopping_speed_mps(np.array([0.0, 5.0]), 1.0, 5.0, 5.0), 0.0)
+
+
+STOP_RULE = CautiousRuleConfig(
+    clear_range=True, clear_range_reading="stop", policy_frequency_hz=5.0
+)
+
+
+def _range_for_speed(v: float, config: CautiousRuleConfig) -> float:
+    """The clear range (m, camera z) whose stopping speed is ``v``."""
+    tau = 1.0 / config.policy_frequency_hz
+    room = v * tau + v**2 / (2 * config.decel_mps2)
+    return room + config.min_gap_m - config.camera_forward_m + 0.5 * config.ego_length_m
+
+
+def test_stop_reading_keeps_a_speed_it_can_stop_from_within_the_range() -> None:
+    one_lane = CautiousRulePolicy(dataclasses.replace(STOP_RULE, lanes_count=1))
+    r = _range_for_speed(15.0, STOP_RULE)  # 15 m/s at 5 Hz, b = 5: 3 + 22.5 m of room
+    for speed, expected in ((20.0, "SLOWER"), (15.0, "IDLE"), (10.0, "FASTER")):
+        obs = _with_clear(_obs([], speed_mps=speed, lane=0, lanes=1), [0, 0, r, 0, 0])
+        assert int(one_lane.predict(obs)[0]) == ACTION_INDEX[expected], speed
+    # At 1 Hz the reaction takes a whole second: the same range allows less speed.
+    one_hz = CautiousRulePolicy(
+        dataclasses.replace(STOP_RULE, lanes_count=1, policy_frequency_hz=1)
+    )
+    obs = _with_clear(_obs([], speed_mps=15.0, lane=0, lanes=1), [0, 0, r, 0, 0])
+    assert int(one_hz.predict(obs)[0]) == SLOWER  # 5 (sqrt(1 + 2 * 25.5 / 5) - 1) = 12.2 m/s
+
+
+def test_stop_reading_does_not_change_into_a_lane_it_could_not_stop_in() -> None:
+    rule = CautiousRulePolicy(STOP_RULE)
+    lead = {"dx": 25.0}  # brake or change lanes, at 20 m/s
+    far = 80.0
+    short = _range_for_speed(10.0, STOP_RULE)
+    # (LL, L, own, R, RR): the right lane is tried first, then the left.
+    both = _with_clear(_obs([lead], speed_mps=20.0), [0, far, far, far, 0])
+    assert int(rule.predict(both)[0]) == ACTION_INDEX["LANE_RIGHT"]
+    right_short = _with_clear(_obs([lead], speed_mps=20.0), [0, far, far, short, 0])
+    assert int(rule.predict(right_short)[0]) == ACTION_INDEX["LANE_LEFT"]
+    none = _with_clear(_obs([lead], speed_mps=20.0), [0, short, far, short, 0])
+    assert int(rule.predict(none)[0]) == SLOWER
+
+
 def test_clear_range_rule_needs_the_entry() -> None:
     with pytest.raises(ValueError, match="clear_range"):
         CautiousRulePolicy(CLEAR_RULE).predict(_obs([]))
@@ -293,6 +359,10 @@ def test_clear_range_rule_needs_the_entry() -> None:
         CautiousRuleConfig(clear_range=1)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="camera_forward_m"):
         CautiousRuleConfig(camera_forward_m=float("nan"))
+    with pytest.raises(
+        ConfigError, match=r"clear_range_reading must be one of \('follow', 'stop'\)"
+    ):
+        CautiousRuleConfig(clear_range_reading="brake")
 
 
 def test_clear_range_rule_on_the_oracle_env_drives_as_the_plain_rule() -> None:
