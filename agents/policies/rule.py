@@ -319,10 +319,10 @@ def within_clear_range(
 
 
 def certified_gap_m(clear_range: np.ndarray, config: CautiousRuleConfig) -> np.ndarray:
-    """(B, 3) bumper gap the clear range certifies per ``LANE_OFFSETS`` lane (m).
+    """(B, 3) gap ahead of the ego's front bumper that the clear range certifies (m).
 
-    ``clear_range`` (B, 5) the observation's normalised ``"clear_range"``: the
-    range ``R`` (camera ``z``) from the ego's front bumper, ``R + x_cam - l_ego / 2``.
+    ``clear_range`` (B, 5) the observation's normalised ``"clear_range"``, whose
+    range ``R`` is camera ``z``; per ``LANE_OFFSETS`` lane ``R + x_cam - l_ego / 2``.
     """
     ranges = np.asarray(clear_range, dtype=np.float64)[:, list(CLEAR_COLUMNS)]
     return ranges * CLEAR_RANGE_HORIZON_M + config.camera_forward_m - 0.5 * config.ego_length_m
