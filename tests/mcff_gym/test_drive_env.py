@@ -91,7 +91,9 @@ def test_an_episode_lasts_duration_s_at_any_decision_rate(
                 truncated_at = step
                 break
         assert truncated_at == steps
-        assert info["time_s"] == pytest.approx(steps / env.unwrapped.config.policy_frequency_hz)
+        assert info["time_s"] == pytest.approx(
+            steps / env.get_wrapper_attr("config").policy_frequency_hz
+        )
     finally:
         env.close()
 
