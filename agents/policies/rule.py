@@ -335,10 +335,12 @@ def stopping_speed_mps(
 
     ``tau`` = ``reaction_s`` before braking starts, ``b`` = ``decel_mps2`` > 0; 0
     where the gap is under ``s0`` = ``min_gap_m``. The closed form of the quadratic:
-    ``b (sqrt(tau^2 + 2 (gap - s0) / b) - tau)``.
+    ``b (sqrt(tau^2 + 2 (gap - s0) / b) - tau)``, clipped at 0 (for a ``tau`` whose
+    square underflows, the difference rounds below it).
     """
     room = np.maximum(np.asarray(gap_m, dtype=np.float64) - min_gap_m, 0.0)
-    return decel_mps2 * (np.sqrt(reaction_s**2 + 2.0 * room / decel_mps2) - reaction_s)
+    speed = decel_mps2 * (np.sqrt(reaction_s**2 + 2.0 * room / decel_mps2) - reaction_s)
+    return np.maximum(speed, 0.0)
 
 
 def decide(

@@ -310,6 +310,8 @@ def test_stopping_speed_known_values() -> None:
     # 1 s to react, b = 5: 10 m/s covers 10 m + 10 m braking = 20 m.
     assert float(stopping_speed_mps(np.array(25.0), 1.0, 5.0, 5.0)) == pytest.approx(10.0)
     np.testing.assert_array_equal(stopping_speed_mps(np.array([0.0, 5.0]), 1.0, 5.0, 5.0), 0.0)
+    # A reaction time whose square underflows still gives a standstill, not -tau.
+    assert float(stopping_speed_mps(np.array(0.0), 1e-168, 1.0, 0.0)) == 0.0
 
 
 STOP_RULE = CautiousRuleConfig(
