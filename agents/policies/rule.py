@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -215,23 +215,27 @@ def rule_config(
                 f"{env_kwargs['policy_frequency_hz']!r}; give it once, as --env-arg"
             )
         overrides = {**overrides, "policy_frequency_hz": env_hz}
+    legacy_steps = None
     if LEGACY_HOLD_FIELD in overrides:
-        # A report of the earlier rule: its hold was so many decisions of the env's rate.
+        # A report of the earlier rule: its hold was so many decisions of the env's rate,
+        # converted once the rate is known to be valid.
         overrides = dict(overrides)
-        steps = overrides.pop(LEGACY_HOLD_FIELD)
+        legacy_steps = overrides.pop(LEGACY_HOLD_FIELD)
         if "blind_hold_s" in overrides:
             raise ValueError(f"give blind_hold_s or {LEGACY_HOLD_FIELD}, not both")
-        if not (isinstance(steps, int) and steps >= 0):
-            raise ValueError(f"{LEGACY_HOLD_FIELD} must be an integer >= 0, got {steps!r}")
-        overrides["blind_hold_s"] = steps / float(overrides.get("policy_frequency_hz", 1.0))
+        if not (isinstance(legacy_steps, int) and legacy_steps >= 0):
+            raise ValueError(f"{LEGACY_HOLD_FIELD} must be an integer >= 0, got {legacy_steps!r}")
     known = [f.name for f in fields(CautiousRuleConfig)]
     unknown = sorted(set(overrides) - set(known))
     if unknown:
         raise ValueError(f"unknown CautiousRuleConfig field(s) {unknown}; the fields: {known}")
     try:
-        return CautiousRuleConfig(**overrides)
+        config = CautiousRuleConfig(**overrides)
     except TypeError as exc:  # a value of the wrong type, e.g. a string where a number goes
         raise ValueError(f"CautiousRuleConfig{dict(overrides)}: {exc}") from exc
+    if legacy_steps is None:
+        return config
+    return replace(config, blind_hold_s=legacy_steps / config.policy_frequency_hz)
 
 
 def desired_gap_m(
@@ -353,22 +357,22 @@ def decide(
     """
     ego = np.asarray(observation["ego"], dtype=np.float64)
     gaps = lane_gaps(observation["objects"], observation["mask"], ego, config)
+    speed = ego[:, EGO_SPEED] * MAX_SPEED_MPS
+    cap = np.full((speed.shape[0], len(LANE_OFFSETS)), np.inf)  # (B, 3) speed each lane allows
     if config.clear_range:
         if "clear_range" not in observation:
             raise ValueError(
                 "CautiousRuleConfig.clear_range needs the observation's 'clear_range' entry"
             )
-    speed = ego[:, EGO_SPEED] * MAX_SPEED_MPS
-    cap = np.full((speed.shape[0], len(LANE_OFFSETS)), np.inf)  # (B, 3) speed each lane allows
-    if config.clear_range and config.clear_range_reading == "follow":
-        gaps = within_clear_range(gaps, observation["clear_range"], config)
-    elif config.clear_range:
-        cap = stopping_speed_mps(
-            certified_gap_m(observation["clear_range"], config),
-            1.0 / config.policy_frequency_hz,
-            config.decel_mps2,
-            config.min_gap_m,
-        )
+        if config.clear_range_reading == "follow":
+            gaps = within_clear_range(gaps, observation["clear_range"], config)
+        else:
+            cap = stopping_speed_mps(
+                certified_gap_m(observation["clear_range"], config),
+                1.0 / config.policy_frequency_hz,
+                config.decel_mps2,
+                config.min_gap_m,
+            )
     lane = np.rint(ego[:, EGO_LANE] * max(1, config.lanes_count - 1))
     has_lane = np.stack(
         [lane < config.lanes_count - 1, np.ones_like(lane, dtype=bool), lane > 0], axis=1

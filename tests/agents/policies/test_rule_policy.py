@@ -217,6 +217,9 @@ def test_a_report_of_the_hold_in_decisions_replays_with_the_same_hold() -> None:
         rule_config({"blind_hold_steps": 5, "blind_hold_s": 5.0})
     with pytest.raises(ValueError, match="integer >= 0"):
         rule_config({"blind_hold_steps": -1})
+    # The rate is checked before the hold is converted by it.
+    with pytest.raises(ValueError, match="policy_frequency_hz must be finite and > 0"):
+        rule_config({"blind_hold_steps": 5, "policy_frequency_hz": 0})
 
 
 def test_rule_config_applies_overrides_and_names_unknown_fields() -> None:
